@@ -1,0 +1,131 @@
+"""One Kalman filter over one record, and exact simulation from a model's law."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from . import _kalman as kf
+from ._models import AbstractModel, Theta
+
+
+def time_steps(ts: Float[Array, " T"]) -> Float[Array, " T"]:
+    """Δt_i = t_i − t_{i−1}, with Δt_1 = t_2 − t_1 (x_0 sits one step before t_1)."""
+    if ts.shape[0] < 2:
+        return jnp.ones_like(ts)
+    d = jnp.diff(ts)
+    return jnp.concatenate([d[:1], d])
+
+
+def as_records(ys, ts, m: int):
+    """Validate and shape a record: ys (T, m) (or (T,) when m = 1), ts (T,)."""
+    ys = jnp.asarray(ys)
+    ts = jnp.asarray(ts)
+    if not jnp.issubdtype(ys.dtype, jnp.floating):
+        ys = ys.astype(jnp.result_type(float))
+    if ys.ndim == 1 and m == 1:
+        ys = ys[:, None]
+    if ys.ndim != 2 or ys.shape[1] != m:
+        raise ValueError(f"ys must have shape (T, {m}), got {ys.shape}")
+    if ts.ndim != 1 or ts.shape[0] != ys.shape[0]:
+        raise ValueError(f"ts must have shape ({ys.shape[0]},), got {ts.shape}")
+    if ys.shape[0] == 0:
+        raise ValueError("ys must hold at least one measurement")
+    return ys, ts.astype(jnp.result_type(ts.dtype, float))
+
+
+class FilterResult(eqx.Module):
+    """Output of `kalman_filter` for a record of T measurements (m-dim, state n)."""
+
+    log_likelihood: Float[Array, ""]  # Σ_i log N(y_i; H x̂_{i|i−1} + χ, Λ_i)   (eq. (5))
+    means: Float[Array, "T n"]  # x̂_i
+    covariances: Float[Array, "T n n"]  # P_i
+    predicted_means: Float[Array, "T n"]  # x̂_{i|i−1}
+    predicted_covariances: Float[Array, "T n n"]  # P_{i|i−1}
+    innovations: Float[Array, "T m"]  # y_i − H x̂_{i|i−1} − χ (0 where missing)
+    innovation_covariances: Float[Array, "T m m"]  # Λ_i
+
+
+@eqx.filter_jit
+def kalman_filter(
+    model: AbstractModel,
+    theta: Theta,
+    ys: Float[Array, "T m"],
+    ts: Float[Array, " T"],
+    *,
+    square_root: bool = False,
+) -> FilterResult:
+    """Run one Kalman filter of `model` at parameters `theta` over the record (ys, ts).
+
+    Covariance form with Joseph update by default; `square_root=True` carries QR-based factors
+    (for float32 and singular covariances). NaN entries of ys are missing components. Works
+    under jit, vmap (over theta and ys) and grad/jvp with respect to theta and ys.
+    """
+    dims = model.check(theta)
+    ys, ts = as_records(ys, ts, dims["m"])
+    x0, P0 = model.initial(theta)
+    dtype = jnp.result_type(ys.dtype, x0.dtype)
+    x0 = x0.astype(dtype)
+    P0 = P0.astype(dtype)
+    dts = time_steps(ts)
+
+    def step(carry, inp):
+        x, P = carry
+        y, t, dt = inp
+        Phi, Gamma = model.transition(theta, t, dt)
+        H, Psi = model.observation(theta, t)
+        chi = model.chi(theta, t)
+        if square_root:
+            xp, Lp = kf.sqrt_predict(x, P, Phi, Gamma)
+            xn, Ln, ll, e, S = kf.sqrt_update(xp, Lp, y, H, Psi, chi)
+            out = (xn, Ln @ Ln.T, xp, Lp @ Lp.T, e, S, ll)
+            return (xn, Ln), out
+        xp, Pp = kf.predict(x, P, Phi, Gamma)
+        xn, Pn, ll, e, S = kf.update(xp, Pp, y, H, Psi @ Psi.T, chi)
+        return (xn, Pn), (xn, Pn, xp, Pp, e, S, ll)
+
+    init = (x0, _sqrt_psd(P0) if square_root else P0)
+    _, (xs, Ps, xps, Pps, es, Ss, lls) = jax.lax.scan(step, init, (ys, ts, dts))
+    return FilterResult(jnp.sum(lls), xs, Ps, xps, Pps, es, Ss)
+
+
+def _sqrt_psd(P):
+    """A square factor L with L Lᵀ = P for symmetric PSD P (eigendecomposition; P may be singular)."""
+    if P.shape[0] == 0:
+        return P
+    w, V = jnp.linalg.eigh(kf.symmetrize(P))
+    return kf.tria(V * jnp.sqrt(jnp.clip(w, 0.0))[None, :])
+
+
+@eqx.filter_jit
+def simulate(
+    model: AbstractModel,
+    theta: Theta,
+    key: PRNGKeyArray,
+    ts: Float[Array, " T"],
+):
+    """Draw states (T, n) and measurements (T, m) exactly from the model's law at θ."""
+    dims = model.check(theta)
+    ts = jnp.asarray(ts)
+    ts = ts.astype(jnp.result_type(ts.dtype, float))
+    x0, P0 = model.initial(theta)
+    k0, kw, kv = jr.split(key, 3)
+    T = ts.shape[0]
+    dtype = ts.dtype
+    x = x0.astype(dtype) + _sqrt_psd(P0.astype(dtype)) @ jr.normal(k0, (dims["n"],), dtype)
+    ws = jr.normal(kw, (T, dims["q"]), dtype)
+    vs = jr.normal(kv, (T, dims["r"]), dtype)
+
+    def step(x, inp):
+        t, dt, w, v = inp
+        Phi, Gamma = model.transition(theta, t, dt)
+        H, Psi = model.observation(theta, t)
+        x = Phi @ x + Gamma @ w
+        y = H @ x + model.chi(theta, t) + Psi @ v
+        return x, (x, y)
+
+    _, (xs, ys) = jax.lax.scan(step, x, (ts, time_steps(ts), ws, vs))
+    return xs, ys
