@@ -213,12 +213,16 @@ class LinearGaussian(AbstractModel):
             for k in ("Phi", "Gamma", "H", "Psi", "x0", "P0")
             if isinstance(getattr(self, k), jax.Array)
         }
-        n = None
+        n = src = None
         for k, idx in (("x0", 0), ("Phi", 0), ("Phi", 1), ("P0", 0), ("P0", 1), ("Gamma", 0)):
             if k in shapes:
-                n = shapes[k][idx] if n is None else n
+                if n is None:
+                    n, src = shapes[k][idx], k
                 if shapes[k][idx] != n:
-                    raise ValueError(f"{k} has shape {shapes[k]}, inconsistent with state dim {n}")
+                    raise ValueError(
+                        f"{k} has shape {shapes[k]}, inconsistent with state dim {n} "
+                        f"(from {src} of shape {shapes[src]})"
+                    )
         if n is not None and "H" in shapes and shapes["H"][1] != n:
             raise ValueError(f"H has shape {shapes['H']}, expected (m, {n})")
         if "H" in shapes and "Psi" in shapes and shapes["H"][0] != shapes["Psi"][0]:
