@@ -16,3 +16,19 @@ from ._models import Sum as Sum
 from ._models import WhiteNoise as WhiteNoise
 
 __version__ = "0.1.0"
+from ._bank import BankResult as BankResult
+from ._bank import BankState as BankState
+from ._bank import BankSummary as BankSummary
+from ._bank import HypothesisSummary as HypothesisSummary
+from ._bank import bank_init as bank_init
+from ._bank import bank_summary as bank_summary
+from ._bank import bank_update as bank_update
+from ._bank import continue_bank as continue_bank
+from ._bank import run_bank as run_bank
+from ._grid import CircularNodes as CircularNodes
+from ._grid import Hypothesis as Hypothesis
+from ._grid import Nodes as Nodes
+from ._grid import circular_axis as circular_axis
+from ._grid import dependent_params as dependent_params
+from ._grid import linear_axis as linear_axis
+from ._grid import log_axis as log_axis

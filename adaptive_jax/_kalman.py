@@ -60,9 +60,10 @@ def _mask(y, H, R, chi):
     f = obs.astype(H.dtype)
     y0 = jnp.where(obs, y, 0.0)
     H = H * f[..., :, None]
-    R = R * f[..., :, None] * f[..., None, :] + jnp.eye(y.shape[-1], dtype=H.dtype) * (1 - f)[
-        ..., :, None
-    ]
+    R = (
+        R * f[..., :, None] * f[..., None, :]
+        + jnp.eye(y.shape[-1], dtype=H.dtype) * (1 - f)[..., :, None]
+    )
     return y0, H, R, chi * f, f
 
 

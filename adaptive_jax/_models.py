@@ -123,7 +123,11 @@ class AbstractModel(eqx.Module):
         """Static sizes n, q, m, r (evaluated abstractly)."""
         t = jnp.zeros(())
         (Phi, Gamma), (H, Psi), x0 = jax.eval_shape(
-            lambda th: (self.transition(th, t, t + 1), self.observation(th, t), self.initial(th)[0]),
+            lambda th: (
+                self.transition(th, t, t + 1),
+                self.observation(th, t),
+                self.initial(th)[0],
+            ),
             theta,
         )
         return {"n": Phi.shape[0], "q": Gamma.shape[1], "m": H.shape[0], "r": Psi.shape[1]}
@@ -329,7 +333,9 @@ class RandomConstant(_OneState):
 
     def initial(self, theta):
         s = _resolve(self.sigma, theta)
-        return jnp.reshape(_resolve(self.mean, theta), (1,)) * jnp.ones(1), jnp.reshape(s**2, (1, 1))
+        return jnp.reshape(_resolve(self.mean, theta), (1,)) * jnp.ones(1), jnp.reshape(
+            s**2, (1, 1)
+        )
 
 
 class RandomWalk(_OneState):
@@ -370,7 +376,9 @@ class GaussMarkov(_OneState):
         s, tau = _resolve(self.sigma, theta), _resolve(self.tau, theta)
         phi = jnp.exp(-dt / tau)
         # -expm1(-2dt/tau) = 1 - phi² without cancellation for dt << tau
-        return jnp.reshape(phi, (1, 1)), jnp.reshape(s * jnp.sqrt(-jnp.expm1(-2 * dt / tau)), (1, 1))
+        return jnp.reshape(phi, (1, 1)), jnp.reshape(
+            s * jnp.sqrt(-jnp.expm1(-2 * dt / tau)), (1, 1)
+        )
 
     def initial(self, theta):
         s = _resolve(self.sigma, theta)

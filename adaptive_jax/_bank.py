@@ -1,0 +1,726 @@
+"""The filter bank: hypotheses × θ-nodes, log-sum-exp weights, eqs (5)-(8), decisions.
+
+Layout. For each hypothesis the grid is split into covariance axes (parameters that enter
+Φ, Γ, H, Ψ or P0, found from the traced program) and mean axes (parameters that enter only χ
+and x0). Nodes are laid out as an (Mc, Mm) array: one Riccati recursion per covariance node,
+shared by its Mm mean nodes (DESIGN.md §4a). Two kernels act on this layout:
+
+- "shared": every node carries its own state mean; P, the gain and Λ are per covariance node.
+- "regression": χ(θ, t) = B(t) g(θ) with B free of grid parameters (and x0 free of mean
+  parameters); per covariance node the filter runs on the data and on each regressor column, and
+  the exact log-likelihood of every mean node follows from running sums (de Jong's augmented
+  filter, DESIGN.md §4b): log L = −½ (c + s00 − 2 gᵀ s0 + gᵀ S g).
+
+`structure="general"` forces one covariance node per grid node (no sharing) with the shared
+kernel: that is the per-node reference path every fast path is tested against.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from . import _kalman as kf
+from ._filter import as_records, time_steps
+from ._grid import Hypothesis, dependent_params
+
+# --------------------------------------------------------------------------------------------
+# Static plan of one hypothesis
+
+
+class _Plan(eqx.Module):
+    """What the bank does with one hypothesis: everything here is static structure."""
+
+    kind: str = eqx.field(static=True)  # "shared" | "regression"
+    names: tuple = eqx.field(static=True)  # grid parameter names, in the hypothesis' order
+    periods: tuple = eqx.field(static=True)
+    cov_axes: tuple = eqx.field(static=True)  # axis indices on the covariance side
+    mean_axes: tuple = eqx.field(static=True)
+    axis_sizes: tuple = eqx.field(static=True)
+    product: bool = eqx.field(static=True)
+    n: int = eqx.field(static=True)
+    m: int = eqx.field(static=True)
+    p: int = eqx.field(static=True)
+    Mc: int = eqx.field(static=True)
+    Mm: int = eqx.field(static=True)
+    label: str = eqx.field(static=True)
+
+
+class _Arrays(eqx.Module):
+    """Traced numbers of one hypothesis in the (Mc, Mm) layout."""
+
+    model: Any
+    fixed: dict
+    cov_theta: dict  # name -> (Mc,)
+    mean_theta: dict  # name -> (Mm,)
+    log_prior: Array  # (Mc, Mm)
+    node_values: tuple  # per grid name: (Mc, Mm)
+    G: Array  # (Mc, Mm, p) regression coefficients (p = 0 for "shared")
+
+
+def _theta_at(arrs: _Arrays, c_theta, m_theta):
+    return {**arrs.fixed, **c_theta, **m_theta}
+
+
+def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
+    names = h.names
+    scalar = jnp.zeros((), dtype)
+    probe = {**{k: jnp.asarray(v, dtype) for k, v in h.fixed.items()}, **{k: scalar for k in names}}
+    dims = h.model.check(probe)
+    model = h.model
+    t = jnp.zeros((), dtype)
+
+    def cov_part(th, t, dt):
+        return (
+            model.transition(th, t, dt),
+            model.observation(th, t),
+            model.initial(th)[1],
+        )
+
+    cov_names = dependent_params(cov_part, probe, t, t) & set(names)
+    lin = model.linear_chi()
+    regression = False
+    if structure == "auto" and lin is not None:
+        B_deps = dependent_params(lambda th, t: lin[0](th, t), probe, t) & set(names)
+        x0_deps = dependent_params(lambda th: model.initial(th)[0], probe) & set(names)
+        regression = not B_deps and not (x0_deps - cov_names) and bool(set(names) - cov_names)
+    if structure == "general":
+        cov_names = set(names)
+    elif structure not in ("auto", "shared"):
+        raise ValueError(f"structure must be 'auto', 'shared' or 'general', got {structure!r}")
+
+    if h.product and structure != "general":
+        cov_axes = tuple(i for i, k in enumerate(names) if k in cov_names)
+        mean_axes = tuple(i for i, k in enumerate(names) if k not in cov_names)
+    elif not cov_names and structure != "general":
+        cov_axes, mean_axes = (), tuple(range(len(names)))
+    else:  # explicit list with mixed parameters, or forced general: one cov node per node
+        cov_axes, mean_axes = tuple(range(len(names))), ()
+    sizes = h.shape
+    if h.product:
+        Mc = int(np.prod([sizes[i] for i in cov_axes])) if cov_axes else 1
+        Mm = int(np.prod([sizes[i] for i in mean_axes])) if mean_axes else 1
+        if structure == "general":
+            Mc, Mm = int(np.prod(sizes)), 1
+    else:
+        M = sizes[0]
+        Mc, Mm = (M, 1) if cov_axes else (1, M)
+    p = 0
+    if regression:
+        B = jax.eval_shape(lambda th: lin[0](th, t), probe)
+        p = B.shape[1]
+    plan = _Plan(
+        kind="regression" if regression else "shared",
+        names=names,
+        periods=h.periods,
+        cov_axes=cov_axes,
+        mean_axes=mean_axes,
+        axis_sizes=tuple(sizes),
+        product=h.product,
+        n=dims["n"],
+        m=dims["m"],
+        p=p,
+        Mc=Mc,
+        Mm=Mm,
+        label=h.name if h.name is not None else f"h{index}",
+    )
+    return plan, _arrays(h, plan, structure, dtype)
+
+
+def _arrays(h: Hypothesis, plan: _Plan, structure: str, dtype) -> _Arrays:
+    fixed = {k: jnp.asarray(v, dtype) for k, v in h.fixed.items()}
+    names = plan.names
+    if h.product and structure != "general":
+        order = plan.cov_axes + plan.mean_axes
+        mesh = jnp.meshgrid(*[jnp.asarray(v, dtype) for v in h.axis_values], indexing="ij")
+        full = [jnp.transpose(g, order).reshape(plan.Mc, plan.Mm) for g in mesh]
+        lp = jnp.transpose(h.log_prior.reshape(plan.axis_sizes), order).reshape(plan.Mc, plan.Mm)
+    else:
+        nodes = h.nodes()
+        full = [jnp.asarray(nodes[k], dtype).reshape(plan.Mc, plan.Mm) for k in names]
+        lp = h.log_prior.reshape(plan.Mc, plan.Mm)
+    cov_names = [names[i] for i in plan.cov_axes]
+    mean_names = [names[i] for i in plan.mean_axes]
+    cov_theta = {k: full[names.index(k)][:, 0] for k in cov_names}
+    mean_theta = {k: full[names.index(k)][0, :] for k in mean_names}
+    arrs = _Arrays(
+        h.model, fixed, cov_theta, mean_theta, lp.astype(dtype), tuple(full), jnp.zeros(())
+    )
+    if plan.kind == "regression":
+        coef = h.model.linear_chi()[1]
+        G = _over_nodes(arrs, lambda th: coef(th).astype(dtype))
+    else:
+        G = jnp.zeros((plan.Mc, plan.Mm, 0), dtype)
+    return eqx.tree_at(lambda a: a.G, arrs, G)
+
+
+def _over_nodes(arrs: _Arrays, fn):
+    """Evaluate fn(θ) over all (Mc, Mm) nodes."""
+
+    def over_mean(c_theta):
+        return _vmap_dict(lambda m: fn(_theta_at(arrs, c_theta, m)), arrs.mean_theta)
+
+    return _vmap_dict(over_mean, arrs.cov_theta)
+
+
+def _over_cov(arrs: _Arrays, fn):
+    """Evaluate fn(θ) over the Mc covariance nodes (mean parameters at their first node)."""
+    m0 = {k: v[0] for k, v in arrs.mean_theta.items()}
+    return _vmap_dict(lambda c: fn(_theta_at(arrs, c, m0)), arrs.cov_theta)
+
+
+def _vmap_dict(fn, theta: dict):
+    """vmap over the leading axis of a dict of (M,) arrays; an empty dict is one node."""
+    if not theta:
+        return jax.tree.map(lambda a: a[None], fn({}))
+    return jax.vmap(fn)(theta)
+
+
+# --------------------------------------------------------------------------------------------
+# Carries
+
+
+class _SharedCarry(eqx.Module):
+    x: Array  # (Mc, Mm, n) filtered state mean per node
+    P: Array  # (Mc, n, n) filtered covariance per covariance node
+    ll: Array  # (Mc, Mm) cumulative log-likelihood minus `scale`
+    scale: Array  # () running max subtracted from ll (keeps float32 digits)
+
+
+class _RegressionCarry(eqx.Module):
+    xd: Array  # (Mc, n) state mean of the filter run on the data
+    X: Array  # (Mc, n, p) response of the state mean to each regressor column
+    P: Array  # (Mc, n, n)
+    s00: Array  # (Mc,)  Σ e0ᵀ Λ⁻¹ e0
+    s0: Array  # (Mc, p) Σ Eᵀ Λ⁻¹ e0
+    S: Array  # (Mc, p, p) Σ Eᵀ Λ⁻¹ E
+    c: Array  # (Mc,)  Σ (log det Λ + m_obs log 2π)
+
+
+def _init_carry(plan: _Plan, arrs: _Arrays):
+    model = arrs.model
+    P0 = _over_cov(arrs, lambda th: model.initial(th)[1])
+    dtype = arrs.log_prior.dtype
+    P0 = P0.astype(dtype)
+    if plan.kind == "regression":
+        xd = _over_cov(arrs, lambda th: model.initial(th)[0]).astype(dtype)
+        Mc, n, p = plan.Mc, plan.n, plan.p
+        z = jnp.zeros((Mc,), dtype)
+        return _RegressionCarry(
+            xd,
+            jnp.zeros((Mc, n, p), dtype),
+            P0,
+            z,
+            jnp.zeros((Mc, p), dtype),
+            jnp.zeros((Mc, p, p), dtype),
+            z,
+        )
+    x0 = _over_nodes(arrs, lambda th: model.initial(th)[0]).astype(dtype)
+    return _SharedCarry(x0, P0, jnp.zeros((plan.Mc, plan.Mm), dtype), jnp.zeros((), dtype))
+
+
+def _cov_matrices(arrs: _Arrays, t, dt):
+    model = arrs.model
+
+    def one(th):
+        Phi, Gamma = model.transition(th, t, dt)
+        H, Psi = model.observation(th, t)
+        return Phi, Gamma, H, kf.mm(Psi, kf.mT(Psi))
+
+    return _over_cov(arrs, one)
+
+
+def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
+    """One time step of one hypothesis' sub-bank (predict, update, accumulate eq. (5))."""
+    dtype = arrs.log_prior.dtype
+    Phi, Gamma, H, R = (a.astype(dtype) for a in _cov_matrices(arrs, t, dt))
+    zero_chi = jnp.zeros((plan.m,), dtype)
+    y0, Hm, Rm, _, f = kf._mask(y, H, R, zero_chi)
+    nobs = jnp.sum(f)
+    Pp = kf.predict_cov(carry.P, Phi, Gamma)
+    S, K, logdet = kf.gain(Pp, Hm, Rm)
+    S_inv, _ = kf.spd_solve(S, jnp.broadcast_to(jnp.eye(plan.m, dtype=dtype), S.shape))
+    S_inv = kf.symmetrize(S_inv)
+    P = kf.joseph_cov(Pp, K, Hm, Rm)
+    if plan.kind == "regression":
+        B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype) * f[:, None]
+        xdp = kf.mv(Phi, carry.xd)
+        Xp = kf.mm(Phi, carry.X)
+        e0 = y0 - kf.mv(Hm, xdp)  # (Mc, m)
+        E = B - kf.mm(Hm, Xp)  # (Mc, m, p)
+        Sie0 = kf.mv(S_inv, e0)
+        SiE = kf.mm(S_inv, E)
+        return _RegressionCarry(
+            xdp + kf.mv(K, e0),
+            Xp + kf.mm(K, E),
+            P,
+            carry.s00 + jnp.sum(e0 * Sie0, -1),
+            carry.s0 + jnp.sum(E * Sie0[:, :, None], -2),
+            carry.S + kf.mm(kf.mT(E), SiE),
+            carry.c + logdet + nobs * kf.LOG_2PI,
+        )
+    chi = _over_nodes(arrs, lambda th: arrs.model.chi(th, t)).astype(dtype) * f
+    xp = kf.mv(Phi[:, None], carry.x)  # (Mc, Mm, n)
+    e = y0 - kf.mv(Hm[:, None], xp) - chi  # (Mc, Mm, m)
+    quad = jnp.sum(e * kf.mv(S_inv[:, None], e), -1)
+    ll = carry.ll - 0.5 * (quad + logdet[:, None] + nobs * kf.LOG_2PI)
+    top = jnp.max(jnp.where(jnp.isfinite(ll), ll, -jnp.inf))
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    return _SharedCarry(xp + kf.mv(K[:, None], e), P, ll - top, carry.scale + top)
+
+
+def _theta_any(arrs: _Arrays):
+    c0 = {k: v[0] for k, v in arrs.cov_theta.items()}
+    m0 = {k: v[0] for k, v in arrs.mean_theta.items()}
+    return _theta_at(arrs, c0, m0)
+
+
+def _node_loglik(plan: _Plan, arrs: _Arrays, carry) -> Float[Array, "Mc Mm"]:
+    """Cumulative log-likelihood of every node (eq. (5) summed over the steps so far)."""
+    if plan.kind == "regression":
+        G = arrs.G
+        gs0 = jnp.sum(G * carry.s0[:, None, :], -1)
+        gSg = jnp.sum(G * kf.mv(carry.S[:, None], G), -1)
+        return -0.5 * ((carry.c + carry.s00)[:, None] - 2 * gs0 + gSg)
+    return carry.ll + carry.scale
+
+
+def _node_means(plan: _Plan, arrs: _Arrays, carry):
+    """State mean of every node (Mc, Mm, n) and covariance per covariance node (Mc, n, n)."""
+    if plan.kind == "regression":
+        return carry.xd[:, None, :] - kf.mv(carry.X[:, None], arrs.G), carry.P
+    return carry.x, carry.P
+
+
+# --------------------------------------------------------------------------------------------
+# Summaries (eqs (7)-(8))
+
+
+def _wrap(d, period):
+    return d - period * jnp.round(d / period)
+
+
+class HypothesisSummary(eqx.Module):
+    """Posterior summary of one hypothesis at one step (arrays gain a leading step axis in runs)."""
+
+    log_evidence: Array  # () log Σ_j μ0^{kj} L^{kj}
+    theta_mean: dict  # name -> ()  (circular mean for angle axes)
+    theta_sd: dict  # name -> ()
+    theta_cov: Array  # (d, d) over `names`, deviations wrapped for angle axes
+    marginals: dict  # name -> (M_axis,) marginal posterior weights (product grids)
+    x_mean: Array  # (n,) mixture mean, eq. (8)
+    x_cov: Array  # (n, n) mixture covariance, eq. (8)
+    log_weights: Array | None  # (M,) normalised log-weights in grid order, when asked
+
+
+def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
+    logw = arrs.log_prior + _node_loglik(plan, arrs, carry)
+    logZ = _safe_lse(logw)
+    mu = jnp.exp(logw - logZ)  # (Mc, Mm), sums to 1 (0 everywhere if logZ = -inf)
+    means, sds, devs = {}, {}, []
+    for k, vals, period in zip(plan.names, arrs.node_values, plan.periods, strict=True):
+        if period is None:
+            mean = jnp.sum(mu * vals)
+            dev = vals - mean
+        else:
+            ang = vals * (2 * math.pi / period)
+            mean = jnp.arctan2(jnp.sum(mu * jnp.sin(ang)), jnp.sum(mu * jnp.cos(ang)))
+            mean = mean * (period / (2 * math.pi))
+            dev = _wrap(vals - mean, period)
+        means[k] = mean
+        devs.append(dev)
+    D = jnp.stack(devs, -1)  # (Mc, Mm, d)
+    cov = jnp.einsum("cm,cmi,cmj->ij", mu, D, D)
+    for i, k in enumerate(plan.names):
+        sds[k] = jnp.sqrt(jnp.maximum(cov[i, i], 0.0))
+    marg = {}
+    if plan.product:
+        order = plan.cov_axes + plan.mean_axes
+        full = mu.reshape(tuple(plan.axis_sizes[i] for i in order))
+        for pos, axis in enumerate(order):
+            others = tuple(j for j in range(len(order)) if j != pos)
+            marg[plan.names[axis]] = jnp.sum(full, axis=others)
+    xs, Ps = _node_means(plan, arrs, carry)
+    x_mean = jnp.einsum("cm,cmi->i", mu, xs)
+    dx = xs - x_mean
+    x_cov = jnp.einsum("c,cij->ij", jnp.sum(mu, 1), Ps) + jnp.einsum("cm,cmi,cmj->ij", mu, dx, dx)
+    lw = None
+    if save_nodes:
+        lw = _to_grid_order(plan, logw - logZ)
+    return HypothesisSummary(logZ, means, sds, cov, marg, x_mean, kf.symmetrize(x_cov), lw)
+
+
+def _to_grid_order(plan: _Plan, a):
+    """(Mc, Mm) node array back to the hypothesis' own node order, flattened."""
+    if not plan.product or len(plan.axis_sizes) == 1:
+        return a.reshape(-1)
+    order = plan.cov_axes + plan.mean_axes
+    full = a.reshape(tuple(plan.axis_sizes[i] for i in order))
+    return jnp.transpose(full, np.argsort(order)).reshape(-1)
+
+
+def _safe_lse(a, axis=None):
+    """log Σ exp a, −inf (not NaN, and with finite gradients) when every term is −inf."""
+    top = jnp.max(a, axis=axis, keepdims=True)
+    top = jax.lax.stop_gradient(jnp.where(jnp.isfinite(top), top, 0.0))
+    s = jnp.sum(jnp.exp(a - top), axis=axis, keepdims=True)
+    safe = jnp.where(s > 0, s, 1.0)
+    out = jnp.where(s > 0, jnp.log(safe) + top, -jnp.inf)
+    return jnp.squeeze(out, axis) if axis is not None else out.reshape(())
+
+
+# --------------------------------------------------------------------------------------------
+# Bank state and the streaming API
+
+
+class BankState(eqx.Module):
+    """Everything the bank carries between measurements (a pytree; see `bank_init`)."""
+
+    plans: tuple = eqx.field(static=True)
+    arrays: tuple  # _Arrays per hypothesis
+    carries: tuple  # carry per hypothesis
+    log_prior_h: Array  # (K,) log prior probability of each hypothesis
+    log_offset: Array  # (K,) shifts from the probability floor
+    step: Int[Array, ""]  # measurements processed
+    t_prev: Array  # () time of the last measurement
+    decision: Int[Array, ""]  # −1 until a hypothesis passes the threshold
+    decision_step: Int[Array, ""]  # step index (0-based) of that crossing, −1 if none
+    threshold: Array
+    floor: float = eqx.field(static=True)
+    save_nodes: bool = eqx.field(static=True)
+
+
+def bank_init(
+    hypotheses: Sequence[Hypothesis],
+    *,
+    prior_probs=None,
+    threshold: float = 0.99,
+    floor: float = 0.0,
+    t0=0.0,
+    structure: str = "auto",
+    dtype=None,
+    save_nodes: bool = False,
+) -> BankState:
+    """Build the bank for a list of hypotheses (priors over nodes and over hypotheses).
+
+    `t0` is the time of the initial state x_0 (the first measurement's step is t_1 − t0).
+    `floor` > 0 keeps every hypothesis probability at least `floor` (against lock-out); then the
+    top probability cannot exceed 1 − (K−1)·floor, which `threshold` must respect.
+    """
+    hyps = list(hypotheses) if not isinstance(hypotheses, Hypothesis) else [hypotheses]
+    if not hyps:
+        raise ValueError("hypotheses must hold at least one Hypothesis")
+    for i, h in enumerate(hyps):
+        if not isinstance(h, Hypothesis):
+            raise ValueError(f"hypotheses[{i}] must be a Hypothesis, got {type(h).__name__}")
+    K = len(hyps)
+    dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    if not 0.0 <= floor < 1.0 / K:
+        raise ValueError(f"floor must be in [0, 1/K) = [0, {1 / K:.3g}), got {floor}")
+    if floor > 0 and threshold > 1 - (K - 1) * floor:
+        raise ValueError(
+            f"threshold {threshold} cannot be reached under floor {floor}: the top probability "
+            f"is capped at 1 - (K-1)*floor = {1 - (K - 1) * floor:.6g}"
+        )
+    if prior_probs is None:
+        lph = jnp.full((K,), -math.log(K), dtype)
+    else:
+        pp = np.asarray(prior_probs, dtype=float)
+        if pp.shape != (K,) or np.any(pp < 0) or not abs(pp.sum() - 1) < 1e-9:
+            raise ValueError(f"prior_probs must be {K} non-negative numbers summing to 1, got {pp}")
+        with np.errstate(divide="ignore"):
+            lph = jnp.asarray(np.log(pp), dtype)
+    labels = []
+    plans, arrays, carries = [], [], []
+    for i, h in enumerate(hyps):
+        plan, arrs = _plan_hypothesis(h, i, structure, dtype)
+        if plan.label in labels:
+            raise ValueError(f"hypothesis names must be distinct, {plan.label!r} repeats")
+        labels.append(plan.label)
+        plans.append(plan)
+        arrays.append(arrs)
+        carries.append(_init_carry(plan, arrs))
+    if len({p.m for p in plans}) != 1:
+        raise ValueError(f"hypotheses must share the measurement dim, got {[p.m for p in plans]}")
+    return BankState(
+        tuple(plans),
+        tuple(arrays),
+        tuple(carries),
+        lph,
+        jnp.zeros((K,), dtype),
+        jnp.zeros((), jnp.int32),
+        jnp.asarray(t0, dtype),
+        jnp.asarray(-1, jnp.int32),
+        jnp.asarray(-1, jnp.int32),
+        jnp.asarray(threshold, dtype),
+        float(floor),
+        save_nodes,
+    )
+
+
+def _advance(state: BankState, y, t, dt) -> BankState:
+    carries = tuple(
+        _step_one(p, a, c, y, t, dt)
+        for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
+    )
+    state = eqx.tree_at(
+        lambda s: (s.carries, s.step, s.t_prev), state, (carries, state.step + 1, t)
+    )
+    if state.floor > 0:
+        state = _apply_floor(state)
+    return state
+
+
+def _log_evidence(state: BankState):
+    return jnp.stack(
+        [
+            _safe_lse(a.log_prior + _node_loglik(p, a, c))
+            for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
+        ]
+    )
+
+
+def _apply_floor(state: BankState) -> BankState:
+    logp = state.log_prior_h + _log_evidence(state) + state.log_offset
+    logp = logp - _safe_lse(logp)
+    p = jnp.exp(logp)
+    q = jnp.maximum(p, state.floor)
+    q = q / jnp.sum(q)
+    shift = jnp.where(p > 0, jnp.log(q) - jnp.where(p > 0, logp, 0.0), 0.0)
+    return eqx.tree_at(lambda s: s.log_offset, state, state.log_offset + shift)
+
+
+class BankSummary(eqx.Module):
+    """The bank's output at one step (or, in `BankResult`, stacked over saved steps)."""
+
+    probabilities: Array  # (K,) Pr(h_k | Y_i)
+    log_evidence: Array  # (K,) log p(Y_i | h_k)
+    hypotheses: tuple  # HypothesisSummary per hypothesis
+
+
+def bank_summary(state: BankState) -> BankSummary:
+    """Hypothesis probabilities, log-evidences and per-hypothesis posteriors (eqs (7)-(8))."""
+    hs = tuple(
+        _summarise(p, a, c, state.save_nodes)
+        for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
+    )
+    logZ = jnp.stack([h.log_evidence for h in hs])
+    logp = state.log_prior_h + logZ + state.log_offset
+    probs = jnp.exp(logp - _safe_lse(logp))
+    return BankSummary(probs, logZ, hs)
+
+
+def _observe_decision(state: BankState, probs) -> BankState:
+    crossed = (state.decision < 0) & (jnp.max(probs) > state.threshold)
+    decision = jnp.where(crossed, jnp.argmax(probs).astype(jnp.int32), state.decision)
+    when = jnp.where(crossed, state.step - 1, state.decision_step)
+    return eqx.tree_at(lambda s: (s.decision, s.decision_step), state, (decision, when))
+
+
+@eqx.filter_jit
+def bank_update(state: BankState, y, t, dt=None) -> BankState:
+    """Feed one measurement y (m,) taken at time t (step dt, default t − previous t)."""
+    y = jnp.atleast_1d(jnp.asarray(y, state.log_prior_h.dtype))
+    m = state.plans[0].m
+    if y.shape != (m,):
+        raise ValueError(f"y must have shape ({m},), got {y.shape}")
+    t = jnp.asarray(t, state.t_prev.dtype)
+    dt = t - state.t_prev if dt is None else jnp.asarray(dt, t.dtype)
+    state = _advance(state, y, t, dt)
+    return _observe_decision(state, bank_summary(state).probabilities)
+
+
+# --------------------------------------------------------------------------------------------
+# Batch runs
+
+
+class BankResult(eqx.Module):
+    """`run_bank` output; leading axis S = number of saved steps.
+
+    probabilities (S, K); log_evidence (S, K); per hypothesis (tuples in hypothesis order, or
+    look up by name with `result[name]`): theta_mean / theta_sd {name: (S,)}, theta_cov
+    (S, d, d), marginals {name: (S, M_axis)}, x_mean (S, n_k), x_cov (S, n_k, n_k); decision
+    (index of the first hypothesis to pass the threshold at a saved step, −1 if none) and
+    decision_step (its 0-based step index, −1 if none); saved_steps (S,) 0-based indices.
+    """
+
+    probabilities: Float[Array, "S K"]
+    log_evidence: Float[Array, "S K"]
+    theta_mean: tuple
+    theta_sd: tuple
+    theta_cov: tuple
+    marginals: tuple
+    x_mean: tuple
+    x_cov: tuple
+    log_weights: tuple  # per hypothesis (S, M) when save_nodes, else None
+    decision: Int[Array, ""]
+    decision_step: Int[Array, ""]
+    saved_steps: Int[Array, " S"]
+    state: BankState  # final state: feed more data with `bank_update` or `continue_bank`
+    names: tuple = eqx.field(static=True)
+
+    def __getitem__(self, name: str) -> dict:
+        """All per-hypothesis fields of hypothesis `name` as a dict."""
+        if name not in self.names:
+            raise KeyError(f"no hypothesis {name!r}; have {self.names}")
+        k = self.names.index(name)
+        return {
+            "probability": self.probabilities[..., k],
+            "log_evidence": self.log_evidence[..., k],
+            "theta_mean": self.theta_mean[k],
+            "theta_sd": self.theta_sd[k],
+            "theta_cov": self.theta_cov[k],
+            "marginals": self.marginals[k],
+            "x_mean": self.x_mean[k],
+            "x_cov": self.x_cov[k],
+        }
+
+
+def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int):
+    """Scan the record; summaries after every `save_every` steps and after the last."""
+    T = ys.shape[0]
+
+    def step(st, inp):
+        y, t, dt = inp
+        return _advance(st, y, t, dt), None
+
+    def block(st, inp):
+        st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
+        summ = bank_summary(st)
+        st = _observe_decision(st, summ.probabilities)
+        return st, summ
+
+    nblk, rem = divmod(T, save_every)
+    outs = []
+    if nblk:
+        head = jax.tree.map(
+            lambda a: a[: nblk * save_every].reshape((nblk, save_every) + a.shape[1:]),
+            (ys, ts, dts),
+        )
+        state, summ = jax.lax.scan(block, state, head)
+        outs.append(summ)
+    if rem:
+        tail = jax.tree.map(lambda a: a[nblk * save_every :][None], (ys, ts, dts))
+        state, summ = jax.lax.scan(block, state, tail)
+        outs.append(summ)
+    summ = jax.tree.map(lambda *a: jnp.concatenate(a), *outs) if len(outs) > 1 else outs[0]
+    saved = np.arange(save_every - 1, nblk * save_every, save_every)
+    if rem:
+        saved = np.append(saved, T - 1)
+    return state, summ, saved
+
+
+def _result(state: BankState, summ: BankSummary, saved) -> BankResult:
+    hs = summ.hypotheses
+    return BankResult(
+        summ.probabilities,
+        summ.log_evidence,
+        tuple(h.theta_mean for h in hs),
+        tuple(h.theta_sd for h in hs),
+        tuple(h.theta_cov for h in hs),
+        tuple(h.marginals for h in hs),
+        tuple(h.x_mean for h in hs),
+        tuple(h.x_cov for h in hs),
+        tuple(h.log_weights for h in hs),
+        state.decision,
+        state.decision_step,
+        jnp.asarray(saved),
+        state,
+        tuple(p.label for p in state.plans),
+    )
+
+
+@eqx.filter_jit
+def _run_jit(state, ys, ts, dts, save_every, unroll):
+    return _scan_record(state, ys, ts, dts, save_every, unroll)
+
+
+def run_bank(
+    hypotheses: Sequence[Hypothesis],
+    ys: Float[Array, "T m"],
+    ts: Float[Array, " T"],
+    *,
+    save_every: int = 1,
+    threshold: float = 0.99,
+    prior_probs=None,
+    floor: float = 0.0,
+    structure: str = "auto",
+    save_nodes: bool = False,
+    chunk_size: int | None = None,
+    unroll: int = 1,
+) -> BankResult:
+    """Run the adaptive bank (paper §3) over a record and return its saved summaries.
+
+    One Kalman filter per (hypothesis, node); node log-weights log μ0 + Σ log L (eqs (5)-(6))
+    normalised with log-sum-exp; per hypothesis the θ posterior mean and covariance (eq. (7);
+    circular for angle axes), the mixture state mean and covariance (eq. (8)) and the
+    log-evidence; hypothesis probabilities from prior_probs × evidence; the decision is the first
+    hypothesis whose probability exceeds `threshold` at a saved step.
+
+    ys: (T, m) or (T,) for m = 1, NaN = missing; ts: (T,). Summaries are saved after every
+    `save_every` steps and after the last. `chunk_size` (a multiple of save_every) processes the
+    record in time chunks through one compiled function, passing the carry on. `structure`:
+    "auto" picks the fastest exact path, "shared" disables the regression path, "general"
+    forces one independent filter per node. Works under jit and vmap (over records) and is
+    differentiable w.r.t. data and grid node values.
+    """
+    if int(save_every) != save_every or save_every < 1:
+        raise ValueError(f"save_every must be a positive integer, got {save_every}")
+    state = bank_init(
+        hypotheses,
+        prior_probs=prior_probs,
+        threshold=threshold,
+        floor=floor,
+        structure=structure,
+        save_nodes=save_nodes,
+        dtype=_record_dtype(ys),
+    )
+    ys, ts = as_records(ys, ts, state.plans[0].m)
+    ys = ys.astype(state.log_prior_h.dtype)
+    ts = ts.astype(state.log_prior_h.dtype)
+    dts = time_steps(ts)
+    state = eqx.tree_at(lambda s: s.t_prev, state, ts[0] - dts[0])
+    return continue_bank(
+        state, ys, ts, dts, save_every=save_every, chunk_size=chunk_size, unroll=unroll
+    )
+
+
+def continue_bank(
+    state: BankState,
+    ys,
+    ts,
+    dts=None,
+    *,
+    save_every: int = 1,
+    chunk_size: int | None = None,
+    unroll: int = 1,
+    start: int = 0,
+) -> BankResult:
+    """Feed a further record segment to a bank state (the carry is passed on)."""
+    T = ys.shape[0]
+    if dts is None:
+        dts = jnp.concatenate([ts[:1] - state.t_prev, jnp.diff(ts)])
+    if chunk_size is None:
+        chunk_size = T
+    if int(chunk_size) != chunk_size or chunk_size < 1 or chunk_size % save_every:
+        raise ValueError(f"chunk_size must be a positive multiple of save_every, got {chunk_size}")
+    results = []
+    for lo in range(0, T, chunk_size):
+        hi = min(T, lo + chunk_size)
+        state, summ, saved = _run_jit(state, ys[lo:hi], ts[lo:hi], dts[lo:hi], save_every, unroll)
+        results.append((summ, saved + lo + start))
+    summ = jax.tree.map(lambda *a: jnp.concatenate(a), *[r[0] for r in results])
+    saved = np.concatenate([r[1] for r in results])
+    return _result(state, summ, saved)
+
+
+def _record_dtype(ys):
+    dt = jnp.asarray(ys).dtype
+    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)

@@ -1,0 +1,268 @@
+"""Hypotheses: a shaping filter, a grid of θ-nodes with prior weights (point-mass eq. (4))."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.extend.core import Literal
+
+from ._models import AbstractModel, params_of
+
+
+class CircularNodes(np.ndarray):
+    """A 1-D array of angle nodes that remembers its period (see `circular_axis`)."""
+
+    period: float
+
+    def __new__(cls, values, period):
+        obj = np.asarray(values, dtype=float).view(cls)
+        obj.period = float(period)
+        return obj
+
+    def __array_finalize__(self, obj):
+        self.period = getattr(obj, "period", 2 * math.pi)
+
+
+def linear_axis(lo: float, hi: float, num: int) -> np.ndarray:
+    """`num` equally spaced nodes from lo to hi inclusive."""
+    return np.linspace(lo, hi, _count(num))
+
+
+def log_axis(lo: float, hi: float, num: int) -> np.ndarray:
+    """`num` log-spaced nodes from lo to hi inclusive (lo, hi > 0)."""
+    if not (lo > 0 and hi > 0):
+        raise ValueError(f"log_axis needs lo, hi > 0, got {lo}, {hi}")
+    return np.geomspace(lo, hi, _count(num))
+
+
+def circular_axis(num: int, period: float = 2 * math.pi, offset: float = 0.0) -> CircularNodes:
+    """`num` nodes spaced period/num apart over one full turn, starting at `offset`."""
+    return CircularNodes(offset + np.arange(_count(num)) * (period / num), period)
+
+
+def _count(num) -> int:
+    if int(num) != num or num < 1:
+        raise ValueError(f"num must be a positive integer, got {num}")
+    return int(num)
+
+
+class Nodes(eqx.Module):
+    """An explicit list of M θ-nodes: {name: (M,) values}, all the same length (not a product)."""
+
+    values: dict
+
+    def __init__(self, values: Mapping[str, Any]):
+        vals = {k: jnp.asarray(v) for k, v in values.items()}
+        lengths = {k: v.shape for k, v in vals.items()}
+        if len({s for s in lengths.values()}) != 1 or any(len(s) != 1 for s in lengths.values()):
+            raise ValueError(f"Nodes values must all be 1-D of one length, got shapes {lengths}")
+        self.values = vals
+
+
+def _log_cell_volume(nodes: np.ndarray, period: float | None) -> np.ndarray:
+    """Log of each node's cell width along one axis.
+
+    Circular axes: the period split by nearest-neighbour midpoints. Positive geometric axes:
+    cells between geometric midpoints (so a log-uniform prior gives equal weights). Otherwise
+    arithmetic midpoints; end cells mirror their inner half.
+    """
+    x = np.asarray(nodes, dtype=float)
+    if x.size == 1:
+        return np.zeros(1)
+    if period is not None:
+        order = np.argsort(np.mod(x, period))
+        xs = np.mod(x, period)[order]
+        gaps = np.diff(np.concatenate([xs, xs[:1] + period]))
+        width = 0.5 * (gaps + np.roll(gaps, 1))
+        out = np.empty_like(width)
+        out[order] = width
+        return np.log(out)
+    order = np.argsort(x)
+    xs = x[order]
+    ratios = xs[1:] / xs[:-1] if np.all(xs > 0) else None
+    if ratios is not None and np.allclose(ratios, ratios[0], rtol=1e-9):
+        u = np.log(xs)
+        du = np.diff(u)
+        edges = np.concatenate([[u[0] - du[0] / 2], (u[1:] + u[:-1]) / 2, [u[-1] + du[-1] / 2]])
+        width = np.exp(edges[1:]) - np.exp(edges[:-1])
+    else:
+        d = np.diff(xs)
+        edges = np.concatenate([[xs[0] - d[0] / 2], (xs[1:] + xs[:-1]) / 2, [xs[-1] + d[-1] / 2]])
+        width = np.diff(edges)
+    if np.any(width <= 0):
+        raise ValueError("grid nodes along an axis must be distinct")
+    out = np.empty_like(width)
+    out[order] = width
+    return np.log(out)
+
+
+class Hypothesis(eqx.Module):
+    """One hypothesis h_k: a shaping filter with a grid of nodes θ^{kj} and prior log-weights.
+
+    Arguments:
+        model: the shaping filter (an `AbstractModel`).
+        grid: `{name: 1-D array}` — the product grid of these axes, in this order (helpers
+            `linear_axis`, `log_axis`, `circular_axis`) — or `Nodes({name: (M,)})` for an
+            explicit node list.
+        prior: None (uniform over nodes), an array of log-weights over the nodes (shape (M,) or
+            the product grid's shape) that must normalise (logsumexp = 0), or a callable
+            `theta -> log pdf`; then each node gets pdf × its cell volume, so a normalised pdf
+            makes the log-evidence a quadrature of ∫ L(θ) p(θ) dθ.
+        name: label (default "h{index}" in the bank).
+        fixed: `{name: value}` for model parameters that are not on the grid.
+        circular: `{name: period}` for angle axes (a `circular_axis` declares itself).
+
+    Raises ValueError for an empty or non-finite axis, a model parameter with no grid axis and
+    no value, a grid axis the model does not use, and prior weights that do not normalise.
+    """
+
+    model: AbstractModel
+    axis_values: tuple  # (M_a,) per axis (product) or (M,) per parameter (explicit)
+    log_prior: jax.Array  # (M,) over nodes in C order of the axes
+    fixed: dict
+    names: tuple = eqx.field(static=True)
+    periods: tuple = eqx.field(static=True)  # period per axis, None if not circular
+    product: bool = eqx.field(static=True)
+    name: str | None = eqx.field(static=True)
+
+    def __init__(
+        self,
+        model: AbstractModel,
+        grid: Mapping[str, Any] | Nodes,
+        prior: Any = None,
+        name: str | None = None,
+        *,
+        fixed: Mapping[str, Any] | None = None,
+        circular: Mapping[str, float] | None = None,
+    ):
+        if not isinstance(model, AbstractModel):
+            raise ValueError(f"model must be an AbstractModel, got {type(model).__name__}")
+        self.model = model
+        self.name = name
+        self.product = not isinstance(grid, Nodes)
+        raw = dict(grid.values if isinstance(grid, Nodes) else grid)
+        if not raw:
+            raise ValueError("grid must name at least one parameter axis")
+        circular = dict(circular or {})
+        periods = []
+        values = []
+        for key, v in raw.items():
+            period = circular.get(key, getattr(v, "period", None))
+            arr = np.asarray(v, dtype=float) if not isinstance(v, jax.core.Tracer) else v
+            if arr.ndim != 1 or arr.shape[0] == 0:
+                raise ValueError(
+                    f"grid axis {key!r} must be a non-empty 1-D array, got {arr.shape}"
+                )
+            if isinstance(arr, np.ndarray) and not np.all(np.isfinite(arr)):
+                raise ValueError(f"grid axis {key!r} has non-finite nodes")
+            periods.append(None if period is None else float(period))
+            values.append(jnp.asarray(arr))
+        self.names = tuple(raw)
+        self.periods = tuple(periods)
+        self.axis_values = tuple(values)
+        fixed = {k: jnp.asarray(v, dtype=jnp.result_type(float)) for k, v in (fixed or {}).items()}
+        self.fixed = fixed
+        needed = params_of(model)
+        both = set(self.names) & set(fixed)
+        if both:
+            raise ValueError(f"parameters {sorted(both)} are both on the grid and fixed")
+        missing = needed - set(self.names) - set(fixed)
+        if missing:
+            raise ValueError(f"model parameters {sorted(missing)} have no grid axis and no value")
+        extra = set(self.names) - needed
+        if extra:
+            raise ValueError(f"grid axes {sorted(extra)} are not parameters of the model")
+        self.log_prior = self._prior(prior)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Grid shape: one entry per axis (product) or (M,) (explicit list)."""
+        if self.product:
+            return tuple(v.shape[0] for v in self.axis_values)
+        return (self.axis_values[0].shape[0],)
+
+    @property
+    def num_nodes(self) -> int:
+        return int(np.prod(self.shape))
+
+    def nodes(self) -> dict[str, jax.Array]:
+        """All nodes as {name: (M,)} in C order of the axes."""
+        if not self.product:
+            return dict(zip(self.names, self.axis_values, strict=True))
+        mesh = jnp.meshgrid(*self.axis_values, indexing="ij")
+        return {k: g.reshape(-1) for k, g in zip(self.names, mesh, strict=True)}
+
+    def _prior(self, prior):
+        M = self.num_nodes
+        if prior is None:
+            return jnp.full((M,), -math.log(M))
+        if callable(prior):
+            nodes = self.nodes()
+            logpdf = jax.vmap(lambda th: jnp.asarray(prior({**self.fixed, **th})))(nodes)
+            if logpdf.shape != (M,):
+                raise ValueError(
+                    f"prior must return a scalar log pdf, got shape {logpdf.shape[1:]}"
+                )
+            vols = [
+                _log_cell_volume(np.asarray(v), p)
+                for v, p in zip(self.axis_values, self.periods, strict=True)
+            ]
+            if self.product:
+                logvol = sum(
+                    np.reshape(lv, [-1 if i == a else 1 for i in range(len(vols))])
+                    for a, lv in enumerate(vols)
+                ).reshape(-1)
+            else:
+                logvol = np.zeros(M)  # explicit lists: no cells; the pdf values are used as given
+            return logpdf + jnp.asarray(logvol)
+        lp = jnp.asarray(prior, dtype=jnp.result_type(float))
+        if lp.shape not in ((M,), self.shape):
+            raise ValueError(
+                f"prior log-weights must have shape ({M},) or {self.shape}, got {lp.shape}"
+            )
+        lp = lp.reshape(-1)
+        if not isinstance(lp, jax.core.Tracer):
+            if np.any(np.isnan(np.asarray(lp))) or np.any(np.asarray(lp) == np.inf):
+                raise ValueError("prior log-weights must not be NaN or +inf")
+            total = float(jax.scipy.special.logsumexp(lp))
+            if not abs(total) < 1e-6:
+                raise ValueError(
+                    f"prior log-weights must normalise (logsumexp = 0), got logsumexp = {total:.3g}"
+                )
+        return lp
+
+
+# --------------------------------------------------------------------------------------------
+# Which parameters enter which part of the model (read off the jaxpr, conservatively)
+
+
+def dependent_params(fn: Callable, theta: Mapping[str, Any], *args) -> set[str]:
+    """Names of the θ entries that the outputs of `fn(theta, *args)` depend on.
+
+    A walk over the traced program: an equation's outputs depend on everything its inputs
+    depend on (conservative for control flow and nested calls), so the answer may include a
+    parameter that cancels out but never misses one that matters.
+    """
+    names = list(theta)
+    leaves = [jnp.asarray(theta[k]) for k in names]
+
+    def flat_fn(leaves, *a):
+        return fn(dict(zip(names, leaves, strict=True)), *a)
+
+    jaxpr = jax.make_jaxpr(flat_fn)(leaves, *args).jaxpr
+    dep: dict[Any, frozenset] = {}
+    for v, k in zip(jaxpr.invars[: len(names)], names, strict=True):
+        dep[v] = frozenset([k])
+    empty = frozenset()
+    for eqn in jaxpr.eqns:
+        s = empty.union(*(dep.get(v, empty) for v in eqn.invars if not isinstance(v, Literal)))
+        for o in eqn.outvars:
+            dep[o] = s
+    out = empty.union(*(dep.get(v, empty) for v in jaxpr.outvars if not isinstance(v, Literal)))
+    return set(out)
