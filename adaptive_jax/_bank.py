@@ -611,10 +611,15 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int):
         state, summ = jax.lax.scan(block, state, tail)
         outs.append(summ)
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *outs) if len(outs) > 1 else outs[0]
-    saved = np.arange(save_every - 1, nblk * save_every, save_every)
-    if rem:
+    return state, summ
+
+
+def _saved_indices(T: int, save_every: int) -> np.ndarray:
+    """0-based steps after which `_scan_record` saves: every save_every-th and the last."""
+    saved = np.arange(save_every - 1, T, save_every)
+    if T % save_every:
         saved = np.append(saved, T - 1)
-    return state, summ, saved
+    return saved
 
 
 def _result(state: BankState, summ: BankSummary, saved) -> BankResult:
@@ -708,14 +713,14 @@ def continue_bank(
     if dts is None:
         dts = jnp.concatenate([ts[:1] - state.t_prev, jnp.diff(ts)])
     if chunk_size is None:
-        chunk_size = T
-    if int(chunk_size) != chunk_size or chunk_size < 1 or chunk_size % save_every:
+        chunk_size = T  # one chunk: any save_every (the last step is saved too)
+    elif int(chunk_size) != chunk_size or chunk_size < 1 or chunk_size % save_every:
         raise ValueError(f"chunk_size must be a positive multiple of save_every, got {chunk_size}")
     results = []
     for lo in range(0, T, chunk_size):
         hi = min(T, lo + chunk_size)
-        state, summ, saved = _run_jit(state, ys[lo:hi], ts[lo:hi], dts[lo:hi], save_every, unroll)
-        results.append((summ, saved + lo + start))
+        state, summ = _run_jit(state, ys[lo:hi], ts[lo:hi], dts[lo:hi], save_every, unroll)
+        results.append((summ, _saved_indices(hi - lo, save_every) + lo + start))
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *[r[0] for r in results])
     saved = np.concatenate([r[1] for r in results])
     return _result(state, summ, saved)

@@ -1,0 +1,330 @@
+"""North finding with a rotating gyro — the paper's example (eq. (9), DESIGN.md §7).
+
+A single-axis gyro rotates in the horizontal plane at the known rate ω. Its output is
+
+    y(t_i) = A cos(ω t_i + K) + d + ξ_i + v_i,        A = Ω_E cos φ,
+
+with K the unknown heading, d a constant bias (prior SD σ_d), ξ the drift and v white noise
+(SD σ_v). The drift is either a Wiener process ξ_i = ξ_{i−1} + σ_w w_i (the paper) or a
+stationary first-order Gauss–Markov process (SD σ_m, correlation time τ).
+
+The adaptive estimator has two hypotheses about the drift's structure:
+
+- h1 "wiener": θ = [K, σ_w]; K on a circular grid over 360°, σ_w log-spaced over two decades
+  around the truth;
+- h2 "markov": θ = [K, σ_m, τ]; σ_m and τ log-spaced.
+
+The heading enters only χ, linearly in the regressors [cos ωt, −sin ωt], so the bank takes the
+regression fast path: one Riccati recursion per σ_w (or (σ_m, τ)) node, any number of headings.
+
+Units: signals in deg/s, times in s, angles in radians inside the library (degrees in reports).
+Baselines: least squares on [cos ωt, sin ωt, 1] and on [cos ωt, sin ωt, 1, t]; the accuracy
+bound is the exact Cramér–Rao bound for the true model (Fisher information from the Kalman
+innovations of ∂χ/∂K, averaged over headings).
+
+Default Gauss–Markov truth: σ_m = 0.005 deg/s, τ = 10 s. Its short-term increments
+(σ_m √(2Δt/τ) ≈ 2.2e-4 deg/s per sample) are of the same size as the Wiener drift's, so the two
+structures look alike over a few seconds, but over a 300 s record (30 correlation times) the
+Markov drift is plainly stationary while a Wiener drift wanders: the two are distinguishable
+within the record. h2's τ grid stops at 100 s so that h2 cannot mimic a Wiener drift (a
+Gauss–Markov process with τ ≫ the record is a random walk).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _models as md
+from .._bank import run_bank
+from .._filter import kalman_filter, simulate
+from .._grid import Hypothesis, circular_axis, log_axis
+from ..baselines import running_lsq
+
+EARTH_RATE_DEG_H = 15.041
+
+
+@dataclasses.dataclass(frozen=True)
+class NorthFinding:
+    """Settings of the north-finding problem (defaults: the paper's, DESIGN.md §7)."""
+
+    duration_s: float = 300.0
+    dt_s: float = 0.01
+    omega_deg_s: float = 36.0
+    latitude_deg: float = 60.0
+    sigma_v: float = 0.002  # white noise SD, deg/s
+    bias_sd: float = 0.03  # prior SD of the bias, deg/s
+    sigma_w: float = 1e-4  # Wiener drift increment SD per sample, deg/s
+    drift: Literal["wiener", "markov"] = "wiener"
+    markov_sigma: float = 0.005  # stationary SD of the Gauss–Markov drift, deg/s
+    markov_tau_s: float = 10.0
+    hypotheses: Literal["both", "wiener"] = "both"
+    n_heading: int = 360
+    n_sigma_w: int = 24
+    sigma_w_range: tuple = (1e-5, 1e-3)
+    n_markov_sigma: int = 8
+    markov_sigma_range: tuple = (5e-4, 5e-2)
+    n_markov_tau: int = 8
+    markov_tau_range: tuple = (1.0, 100.0)
+    save_every_s: float = 1.0
+
+    def __post_init__(self):
+        for name in ("duration_s", "dt_s", "sigma_v", "bias_sd", "markov_tau_s", "save_every_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+        for name in ("sigma_w", "markov_sigma"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if not -90 < self.latitude_deg < 90:
+            raise ValueError(f"latitude_deg must be in (-90, 90), got {self.latitude_deg}")
+        if self.drift not in ("wiener", "markov"):
+            raise ValueError(f"drift must be 'wiener' or 'markov', got {self.drift!r}")
+        if self.hypotheses not in ("both", "wiener"):
+            raise ValueError(f"hypotheses must be 'both' or 'wiener', got {self.hypotheses!r}")
+        if self.num_steps < 2:
+            raise ValueError("duration_s must cover at least two samples")
+        if self.save_stride < 1:
+            raise ValueError("save_every_s must be at least one sample")
+
+    # derived quantities -----------------------------------------------------------------
+    @property
+    def amplitude(self) -> float:
+        """A = Ω_E cos φ in deg/s."""
+        return EARTH_RATE_DEG_H / 3600.0 * math.cos(math.radians(self.latitude_deg))
+
+    @property
+    def omega(self) -> float:
+        """Rotation rate in rad/s."""
+        return math.radians(self.omega_deg_s)
+
+    @property
+    def num_steps(self) -> int:
+        return int(round(self.duration_s / self.dt_s))
+
+    @property
+    def save_stride(self) -> int:
+        return int(round(self.save_every_s / self.dt_s))
+
+    def times(self):
+        return jnp.arange(1, self.num_steps + 1) * self.dt_s
+
+    @property
+    def hypothesis_names(self) -> tuple[str, ...]:
+        return ("wiener", "markov") if self.hypotheses == "both" else ("wiener",)
+
+    @property
+    def true_index(self) -> int | None:
+        """Index of the true drift structure among the hypotheses (None if not among them)."""
+        names = self.hypothesis_names
+        return names.index(self.drift) if self.drift in names else None
+
+    # models -----------------------------------------------------------------------------
+    def _signal(self, heading):
+        return md.Harmonic(self.amplitude, self.omega, heading) + md.RandomConstant(self.bias_sd)
+
+    def truth_model(self) -> md.AbstractModel:
+        """The true model, heading as `Param("K")`; state [d, ξ]."""
+        drift = (
+            md.RandomWalk(self.sigma_w)
+            if self.drift == "wiener"
+            else md.GaussMarkov(self.markov_sigma, self.markov_tau_s)
+        )
+        return self._signal(md.Param("K")) + drift + md.WhiteNoise(self.sigma_v)
+
+    def hypotheses_list(self) -> list[Hypothesis]:
+        """h1 Wiener drift θ = [K, σ_w]; h2 Gauss–Markov drift θ = [K, σ_m, τ]."""
+        K = circular_axis(self.n_heading)
+        h1 = Hypothesis(
+            self._signal(md.Param("K"))
+            + md.RandomWalk(md.Param("sigma_w"))
+            + md.WhiteNoise(self.sigma_v),
+            {"K": K, "sigma_w": log_axis(*self.sigma_w_range, self.n_sigma_w)},
+            name="wiener",
+        )
+        if self.hypotheses == "wiener":
+            return [h1]
+        h2 = Hypothesis(
+            self._signal(md.Param("K"))
+            + md.GaussMarkov(md.Param("markov_sigma"), md.Param("markov_tau"))
+            + md.WhiteNoise(self.sigma_v),
+            {
+                "K": K,
+                "markov_sigma": log_axis(*self.markov_sigma_range, self.n_markov_sigma),
+                "markov_tau": log_axis(*self.markov_tau_range, self.n_markov_tau),
+            },
+            name="markov",
+        )
+        return [h1, h2]
+
+    def check_grid(self) -> list[str]:
+        """Warnings for true parameters outside the matching hypothesis' grid."""
+        out = []
+        if self.drift == "wiener":
+            lo, hi = self.sigma_w_range
+            if not lo <= self.sigma_w <= hi:
+                out.append(f"true sigma_w {self.sigma_w} is outside the grid [{lo}, {hi}]")
+        elif self.hypotheses == "both":
+            for v, (lo, hi), n in (
+                (self.markov_sigma, self.markov_sigma_range, "markov_sigma"),
+                (self.markov_tau_s, self.markov_tau_range, "markov_tau"),
+            ):
+                if not lo <= v <= hi:
+                    out.append(f"true {n} {v} is outside the grid [{lo}, {hi}]")
+        return out
+
+
+def wrap_deg(a):
+    """Wrap angles in degrees to (−180, 180]."""
+    return 180.0 - jnp.mod(180.0 - a, 360.0)
+
+
+def heading_bound(cfg: NorthFinding, n_headings: int = 8):
+    """Exact Cramér–Rao bound (SD, radians) on K from measurements 1..i, for the true model.
+
+    y ~ N(μ(K), Σ) with Σ independent of K, so J_i = Σ_{j≤i} (∂e_j/∂K)ᵀ Λ_j⁻¹ (∂e_j/∂K) with e
+    the Kalman innovations of the true model (∂e/∂K does not depend on the data). Averaged over
+    `n_headings` headings in [0, π) in the variance, like `baselines.heading_bound`.
+    """
+    model = cfg.truth_model()
+    ts = cfg.times()
+    zeros = jnp.zeros_like(ts)
+
+    def info(K):
+        def innov(k):
+            return kalman_filter(model, {"K": k}, zeros, ts).innovations[:, 0]
+
+        dE = jax.jacfwd(innov)(K)
+        lam = kalman_filter(model, {"K": K}, zeros, ts).innovation_covariances[:, 0, 0]
+        return jnp.cumsum(dE**2 / lam)
+
+    Ks = jnp.arange(n_headings) * (math.pi / n_headings)
+    J = jax.vmap(info)(Ks)
+    return jnp.sqrt(jnp.mean(1.0 / J, axis=0))
+
+
+def simulate_run(cfg: NorthFinding, key):
+    """One realisation: true heading (uniform), states [d, ξ] (T, 2), measurements (T,)."""
+    k_head, k_sim = jax.random.split(key)
+    K = jax.random.uniform(k_head, (), minval=-math.pi, maxval=math.pi, dtype=cfg_dtype())
+    xs, ys = simulate(cfg.truth_model(), {"K": K}, k_sim, cfg.times().astype(cfg_dtype()))
+    return K, xs, ys[:, 0]
+
+
+def cfg_dtype():
+    return jnp.result_type(float)
+
+
+def estimate_run(cfg: NorthFinding, K, ys):
+    """Adaptive bank and both LSQ baselines on one record; values at the saved steps."""
+    ts = cfg.times().astype(ys.dtype)
+    res = run_bank(cfg.hypotheses_list(), ys, ts, save_every=cfg.save_stride)
+    idx = res.saved_steps
+    k = cfg.true_index if cfg.true_index is not None else 0
+    Khat = res.theta_mean[k]["K"]
+    Ksd = res.theta_sd[k]["K"]
+    lsq = running_lsq(ys, ts, cfg.omega)
+    lsq_t = running_lsq(ys, ts, cfg.omega, trend=True)
+    deg = 180.0 / math.pi
+    return dict(
+        error_deg=wrap_deg((Khat - K) * deg),
+        sd_deg=Ksd * deg,
+        lsq_error_deg=wrap_deg((lsq.heading[idx] - K) * deg),
+        lsq_trend_error_deg=wrap_deg((lsq_t.heading[idx] - K) * deg),
+        lsq_sd_deg=lsq.heading_sd[idx] * deg,
+        sigma_w_mean=res.theta_mean[0]["sigma_w"],
+        sigma_w_sd=res.theta_sd[0]["sigma_w"],
+        probabilities=res.probabilities,
+        decision=res.decision,
+        decision_step=res.decision_step,
+    )
+
+
+def saved_times(cfg: NorthFinding) -> np.ndarray:
+    """Times (s) of the saved steps."""
+    stride = cfg.save_stride
+    T = cfg.num_steps
+    idx = np.arange(stride - 1, T, stride)
+    if T % stride:
+        idx = np.append(idx, T - 1)
+    return (idx + 1) * cfg.dt_s
+
+
+def make_batch_fn(cfg: NorthFinding):
+    """A jitted function (root key, run indices (B,)) -> per-run outputs, vmapped over runs."""
+
+    def one(root, r):
+        K, _, ys = simulate_run(cfg, jax.random.fold_in(root, r))
+        out = estimate_run(cfg, K, ys)
+        out["heading_true"] = K
+        return out
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+
+def one_realisation(cfg: NorthFinding, key):
+    """(times, measurements, error-free signal, drift, true heading) for the figure."""
+    K, xs, ys = simulate_run(cfg, key)
+    ts = cfg.times()
+    signal = cfg.amplitude * jnp.cos(cfg.omega * ts + K)
+    return np.asarray(ts), np.asarray(ys), np.asarray(signal), np.asarray(xs[:, 1]), float(K)
+
+
+def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, progress=None):
+    """Monte Carlo over `runs` realisations (run r uses fold_in(PRNGKey(seed), r)).
+
+    Returns a dict of numpy arrays with a leading run axis. `progress(done, total)` is called
+    after each batch of runs.
+    """
+    if int(runs) != runs or runs < 1:
+        raise ValueError(f"runs must be a positive integer, got {runs}")
+    fn = make_batch_fn(cfg)
+    root = jax.random.PRNGKey(seed)
+    batch = max(1, min(batch, runs))
+    parts = []
+    for lo in range(0, runs, batch):
+        idx = jnp.arange(lo, lo + batch)  # constant batch shape: one compile; extras dropped
+        out = jax.device_get(fn(root, idx))
+        n = min(batch, runs - lo)
+        parts.append({k: np.asarray(v)[:n] for k, v in out.items()})
+        if progress is not None:
+            progress(lo + n, runs)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def summarise(cfg: NorthFinding, runs: dict, bound_rad=None) -> dict:
+    """Accuracy curves over runs at the saved steps (units in the key names)."""
+    t = saved_times(cfg)
+    idx = np.round(t / cfg.dt_s).astype(int) - 1
+    if bound_rad is None:
+        bound_rad = heading_bound(cfg)
+    bound = np.degrees(np.asarray(bound_rad))[idx]
+
+    def rms(a):
+        return np.sqrt(np.nanmean(np.asarray(a, dtype=float) ** 2, axis=0))
+
+    out = {
+        "time_s": t,
+        "adaptive_rmse_deg": rms(runs["error_deg"]),
+        "adaptive_rms_sd_deg": rms(runs["sd_deg"]),
+        "lsq_rmse_deg": rms(runs["lsq_error_deg"]),
+        "lsq_trend_rmse_deg": rms(runs["lsq_trend_error_deg"]),
+        "lsq_rms_formal_sd_deg": rms(runs["lsq_sd_deg"]),
+        "bound_deg": bound,
+        "sigma_w_posterior_mean": np.mean(runs["sigma_w_mean"], axis=0),
+        "adaptive_max_abs_error_deg": np.max(np.abs(runs["error_deg"]), axis=0),
+    }
+    k = cfg.true_index
+    if k is not None:
+        out["true_hypothesis_probability_mean"] = np.mean(runs["probabilities"][:, :, k], 0)
+        decided = (runs["decision"][:, None] == k) & (
+            (runs["decision_step"][:, None] >= 0) & (runs["decision_step"][:, None] <= idx)
+        )
+        out["decided_true_fraction"] = np.mean(decided, axis=0)
+    return out
