@@ -62,7 +62,7 @@ class _Arrays(eqx.Module):
     mean_theta: dict  # name -> (Mm,)
     log_prior: Array  # (Mc, Mm)
     node_values: tuple  # per grid name: (Mc, Mm)
-    G: Array  # (Mc, Mm, p) regression coefficients (p = 0 for "shared")
+    G: Array  # (p, Mc, Mm) regression coefficients (p = 0 for "shared")
 
 
 def _theta_at(arrs: _Arrays, c_theta, m_theta):
@@ -157,76 +157,80 @@ def _arrays(h: Hypothesis, plan: _Plan, structure: str, dtype) -> _Arrays:
         coef = h.model.linear_chi()[1]
         G = _over_nodes(arrs, lambda th: coef(th).astype(dtype))
     else:
-        G = jnp.zeros((plan.Mc, plan.Mm, 0), dtype)
+        G = jnp.zeros((0, plan.Mc, plan.Mm), dtype)
     return eqx.tree_at(lambda a: a.G, arrs, G)
 
 
 def _over_nodes(arrs: _Arrays, fn):
-    """Evaluate fn(θ) over all (Mc, Mm) nodes."""
+    """Evaluate fn(θ) over all nodes; outputs gain trailing (Mc, Mm) axes (batch-last)."""
 
     def over_mean(c_theta):
         return _vmap_dict(lambda m: fn(_theta_at(arrs, c_theta, m)), arrs.mean_theta)
 
-    return _vmap_dict(over_mean, arrs.cov_theta)
+    return _vmap_dict(over_mean, arrs.cov_theta, leading=1)
 
 
 def _over_cov(arrs: _Arrays, fn):
-    """Evaluate fn(θ) over the Mc covariance nodes (mean parameters at their first node)."""
+    """Evaluate fn(θ) over the Mc covariance nodes (mean parameters at their first node);
+    outputs gain a trailing Mc axis."""
     m0 = {k: v[0] for k, v in arrs.mean_theta.items()}
     return _vmap_dict(lambda c: fn(_theta_at(arrs, c, m0)), arrs.cov_theta)
 
 
-def _vmap_dict(fn, theta: dict):
-    """vmap over the leading axis of a dict of (M,) arrays; an empty dict is one node."""
+def _vmap_dict(fn, theta: dict, leading: int = 0):
+    """vmap over a dict of (M,) arrays, the new axis placed before the last `leading` axes of
+    each output (batch-last); an empty dict is one node."""
     if not theta:
-        return jax.tree.map(lambda a: a[None], fn({}))
-    return jax.vmap(fn)(theta)
+        return jax.tree.map(lambda a: jnp.expand_dims(a, a.ndim - leading), fn({}))
+    out = jax.eval_shape(fn, jax.tree.map(lambda v: v[0], theta))
+    axes = jax.tree.map(lambda o: o.ndim - leading, out)
+    return jax.vmap(fn, out_axes=axes)(theta)
 
 
 # --------------------------------------------------------------------------------------------
-# Carries
+# Carries (layout: matrix/vector axes first, node axes last; see _kalman)
 
 
 class _SharedCarry(eqx.Module):
-    x: Array  # (Mc, Mm, n) filtered state mean per node
-    P: Array  # (Mc, n, n) filtered covariance per covariance node
+    x: Array  # (n, Mc, Mm) filtered state mean per node
+    P: Array  # (n, n, Mc) filtered covariance per covariance node
     ll: Array  # (Mc, Mm) cumulative log-likelihood minus `scale`
     scale: Array  # () running max subtracted from ll (keeps float32 digits)
 
 
 class _RegressionCarry(eqx.Module):
-    xd: Array  # (Mc, n) state mean of the filter run on the data
-    X: Array  # (Mc, n, p) response of the state mean to each regressor column
-    P: Array  # (Mc, n, n)
+    xd: Array  # (n, Mc) state mean of the filter run on the data
+    X: Array  # (n, p, Mc) response of the state mean to each regressor column
+    P: Array  # (n, n, Mc)
     s00: Array  # (Mc,)  Σ e0ᵀ Λ⁻¹ e0
-    s0: Array  # (Mc, p) Σ Eᵀ Λ⁻¹ e0
-    S: Array  # (Mc, p, p) Σ Eᵀ Λ⁻¹ E
+    s0: Array  # (p, Mc) Σ Eᵀ Λ⁻¹ e0
+    S: Array  # (p, p, Mc) Σ Eᵀ Λ⁻¹ E
     c: Array  # (Mc,)  Σ (log det Λ + m_obs log 2π)
 
 
 def _init_carry(plan: _Plan, arrs: _Arrays):
     model = arrs.model
-    P0 = _over_cov(arrs, lambda th: model.initial(th)[1])
     dtype = arrs.log_prior.dtype
-    P0 = P0.astype(dtype)
+    P0 = _over_cov(arrs, lambda th: model.initial(th)[1]).astype(dtype)
+    Mc, n, p = plan.Mc, plan.n, plan.p
     if plan.kind == "regression":
         xd = _over_cov(arrs, lambda th: model.initial(th)[0]).astype(dtype)
-        Mc, n, p = plan.Mc, plan.n, plan.p
         z = jnp.zeros((Mc,), dtype)
         return _RegressionCarry(
             xd,
-            jnp.zeros((Mc, n, p), dtype),
+            jnp.zeros((n, p, Mc), dtype),
             P0,
             z,
-            jnp.zeros((Mc, p), dtype),
-            jnp.zeros((Mc, p, p), dtype),
+            jnp.zeros((p, Mc), dtype),
+            jnp.zeros((p, p, Mc), dtype),
             z,
         )
     x0 = _over_nodes(arrs, lambda th: model.initial(th)[0]).astype(dtype)
-    return _SharedCarry(x0, P0, jnp.zeros((plan.Mc, plan.Mm), dtype), jnp.zeros((), dtype))
+    return _SharedCarry(x0, P0, jnp.zeros((Mc, plan.Mm), dtype), jnp.zeros((), dtype))
 
 
 def _cov_matrices(arrs: _Arrays, t, dt):
+    """Φ (n, n, Mc), Γ (n, q, Mc), H (m, n, Mc), R = ΨΨᵀ (m, m, Mc) at this step."""
     model = arrs.model
 
     def one(th):
@@ -246,34 +250,36 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
     nobs = jnp.sum(f)
     Pp = kf.predict_cov(carry.P, Phi, Gamma)
     S, K, logdet = kf.gain(Pp, Hm, Rm)
-    S_inv, _ = kf.spd_solve(S, jnp.broadcast_to(jnp.eye(plan.m, dtype=dtype), S.shape))
-    S_inv = kf.symmetrize(S_inv)
+    S_inv, _ = kf.spd_solve(S, kf.eye_like(plan.m, S))
+    S_inv = kf.symmetrize(jnp.broadcast_to(S_inv, S.shape))
     P = kf.joseph_cov(Pp, K, Hm, Rm)
     if plan.kind == "regression":
         B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype) * f[:, None]
-        xdp = kf.mv(Phi, carry.xd)
-        Xp = kf.mm(Phi, carry.X)
-        e0 = y0 - kf.mv(Hm, xdp)  # (Mc, m)
-        E = B - kf.mm(Hm, Xp)  # (Mc, m, p)
+        xdp = kf.mv(Phi, carry.xd)  # (n, Mc)
+        Xp = kf.mm(Phi, carry.X)  # (n, p, Mc)
+        e0 = y0[:, None] - kf.mv(Hm, xdp)  # (m, Mc)
+        E = B[:, :, None] - kf.mm(Hm, Xp)  # (m, p, Mc)
         Sie0 = kf.mv(S_inv, e0)
         SiE = kf.mm(S_inv, E)
+        ET = kf.mT(E)
         return _RegressionCarry(
             xdp + kf.mv(K, e0),
             Xp + kf.mm(K, E),
             P,
-            carry.s00 + jnp.sum(e0 * Sie0, -1),
-            carry.s0 + jnp.sum(E * Sie0[:, :, None], -2),
-            carry.S + kf.mm(kf.mT(E), SiE),
+            carry.s00 + jnp.sum(e0 * Sie0, 0),
+            carry.s0 + kf.mv(ET, Sie0),
+            carry.S + kf.mm(ET, SiE),
             carry.c + logdet + nobs * kf.LOG_2PI,
         )
-    chi = _over_nodes(arrs, lambda th: arrs.model.chi(th, t)).astype(dtype) * f
-    xp = kf.mv(Phi[:, None], carry.x)  # (Mc, Mm, n)
-    e = y0 - kf.mv(Hm[:, None], xp) - chi  # (Mc, Mm, m)
-    quad = jnp.sum(e * kf.mv(S_inv[:, None], e), -1)
+    chi = _over_nodes(arrs, lambda th: arrs.model.chi(th, t)).astype(dtype)  # (m, Mc, Mm)
+    chi = chi * f[:, None, None]
+    xp = kf.mv(Phi[..., None], carry.x)  # (n, Mc, Mm)
+    e = y0[:, None, None] - kf.mv(Hm[..., None], xp) - chi  # (m, Mc, Mm)
+    quad = jnp.sum(e * kf.mv(S_inv[..., None], e), 0)
     ll = carry.ll - 0.5 * (quad + logdet[:, None] + nobs * kf.LOG_2PI)
     top = jnp.max(jnp.where(jnp.isfinite(ll), ll, -jnp.inf))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
-    return _SharedCarry(xp + kf.mv(K[:, None], e), P, ll - top, carry.scale + top)
+    return _SharedCarry(xp + kf.mv(K[..., None], e), P, ll - top, carry.scale + top)
 
 
 def _theta_any(arrs: _Arrays):
@@ -285,17 +291,17 @@ def _theta_any(arrs: _Arrays):
 def _node_loglik(plan: _Plan, arrs: _Arrays, carry) -> Float[Array, "Mc Mm"]:
     """Cumulative log-likelihood of every node (eq. (5) summed over the steps so far)."""
     if plan.kind == "regression":
-        G = arrs.G
-        gs0 = jnp.sum(G * carry.s0[:, None, :], -1)
-        gSg = jnp.sum(G * kf.mv(carry.S[:, None], G), -1)
+        G = arrs.G  # (p, Mc, Mm)
+        gs0 = jnp.sum(G * carry.s0[:, :, None], 0)
+        gSg = jnp.sum(G * kf.mv(carry.S[..., None], G), 0)
         return -0.5 * ((carry.c + carry.s00)[:, None] - 2 * gs0 + gSg)
     return carry.ll + carry.scale
 
 
 def _node_means(plan: _Plan, arrs: _Arrays, carry):
-    """State mean of every node (Mc, Mm, n) and covariance per covariance node (Mc, n, n)."""
+    """State mean of every node (n, Mc, Mm) and covariance per covariance node (n, n, Mc)."""
     if plan.kind == "regression":
-        return carry.xd[:, None, :] - kf.mv(carry.X[:, None], arrs.G), carry.P
+        return carry.xd[:, :, None] - kf.mv(carry.X[..., None], arrs.G), carry.P
     return carry.x, carry.P
 
 
@@ -348,9 +354,9 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
             others = tuple(j for j in range(len(order)) if j != pos)
             marg[plan.names[axis]] = jnp.sum(full, axis=others)
     xs, Ps = _node_means(plan, arrs, carry)
-    x_mean = jnp.einsum("cm,cmi->i", mu, xs)
-    dx = xs - x_mean
-    x_cov = jnp.einsum("c,cij->ij", jnp.sum(mu, 1), Ps) + jnp.einsum("cm,cmi,cmj->ij", mu, dx, dx)
+    x_mean = jnp.einsum("cm,icm->i", mu, xs)
+    dx = xs - x_mean[:, None, None]
+    x_cov = jnp.einsum("c,ijc->ij", jnp.sum(mu, 1), Ps) + jnp.einsum("cm,icm,jcm->ij", mu, dx, dx)
     lw = None
     if save_nodes:
         lw = _to_grid_order(plan, logw - logZ)

@@ -1,8 +1,9 @@
 """Array-level Kalman kernels: predict, update (Joseph form), square-root (QR) variants, eq. (5).
 
-No model objects here. All kernels act on one filter; the bank broadcasts them. Small matrix
-products are written as broadcast-multiply-sum so XLA:CPU fuses them into a few elementwise
-loops instead of one tiny dot call each (DESIGN.md §4e). A NaN measurement component means
+No model objects here. All kernels act on one filter; the bank broadcasts them. Matrices are laid
+out matrix-axes-first, batch-axes-last (see `mm`), so the bank's thousands of small filters
+step as a few fused elementwise loops (DESIGN.md §4e); the square-root kernels are for single
+filters. A NaN measurement component means
 "missing": it gets no update and no likelihood term.
 """
 
@@ -14,26 +15,59 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Float
 
-_SMALL = 8  # up to this size, products are unrolled into elementwise arithmetic
+_UNROLL = 512  # products with at most this many multiply terms are unrolled
 LOG_2PI = math.log(2 * math.pi)
+
+# Layout: matrix axes first, batch axes last — a matrix is (n, k, *batch), a vector (n, *batch).
+# With the batch innermost, every unrolled product is a handful of elementwise operations on
+# contiguous batch vectors, which XLA:CPU fuses and vectorises (10x faster than batch-leading
+# broadcasting for 2x2 problems, and faster than a batched dot up to ~10^4 filters). For a
+# single filter (no batch axes) this is the ordinary matrix convention.
 
 
 def mm(a: Array, b: Array) -> Array:
-    """Matrix product over the last two axes, with broadcasting of leading axes."""
-    if a.shape[-1] <= _SMALL and a.shape[-2] <= _SMALL and b.shape[-1] <= _SMALL:
-        return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
-    return jnp.matmul(a, b)
+    """Matrix product over the leading two axes, broadcasting the trailing batch axes."""
+    n, k = a.shape[:2]
+    m = b.shape[1]
+    batch = jnp.broadcast_shapes(a.shape[2:], b.shape[2:])
+    if k == 0 or n == 0 or m == 0:
+        return jnp.zeros((n, m) + batch, jnp.result_type(a, b))
+    if n * k * m > _UNROLL:
+        return jnp.einsum("ik...,kj...->ij...", a, b)
+    rows = []
+    for i in range(n):
+        row = []
+        for j in range(m):
+            acc = a[i, 0] * b[0, j]
+            for l in range(1, k):
+                acc = acc + a[i, l] * b[l, j]
+            row.append(jnp.broadcast_to(acc, batch))
+        rows.append(jnp.stack(row))
+    return jnp.stack(rows)
 
 
 def mv(a: Array, v: Array) -> Array:
-    """Matrix-vector product over the last axes, with broadcasting of leading axes."""
-    if a.shape[-1] <= _SMALL and a.shape[-2] <= _SMALL:
-        return jnp.sum(a * v[..., None, :], axis=-1)
-    return jnp.einsum("...ij,...j->...i", a, v)
+    """Matrix-vector product: a (n, k, *batch), v (k, *batch) -> (n, *batch)."""
+    n, k = a.shape[:2]
+    batch = jnp.broadcast_shapes(a.shape[2:], v.shape[1:])
+    if k == 0 or n == 0:
+        return jnp.zeros((n,) + batch, jnp.result_type(a, v))
+    if n * k > _UNROLL:
+        return jnp.einsum("ik...,k...->i...", a, v)
+    acc = a[:, 0] * v[0]
+    for l in range(1, k):
+        acc = acc + a[:, l] * v[l]
+    return jnp.broadcast_to(acc, (n,) + batch)
 
 
 def mT(a: Array) -> Array:
-    return jnp.swapaxes(a, -1, -2)
+    """Transpose of the matrix axes."""
+    return jnp.swapaxes(a, 0, 1)
+
+
+def eye_like(n: int, a: Array) -> Array:
+    """The n×n identity shaped to broadcast against a's batch axes (a is (·, ·, *batch))."""
+    return jnp.eye(n, dtype=a.dtype).reshape((n, n) + (1,) * (a.ndim - 2))
 
 
 def symmetrize(P: Array) -> Array:
@@ -41,10 +75,10 @@ def symmetrize(P: Array) -> Array:
 
 
 def predict(
-    m: Float[Array, "... n"],
-    P: Float[Array, "... n n"],
-    Phi: Float[Array, "... n n"],
-    Gamma: Float[Array, "... n q"],
+    m: Float[Array, "n *batch"],
+    P: Float[Array, "n n *batch"],
+    Phi: Float[Array, "n n *batch"],
+    Gamma: Float[Array, "n q *batch"],
 ):
     """x̂_{i|i−1} = Φ x̂, P_{i|i−1} = Φ P Φᵀ + Γ Γᵀ (symmetrised)."""
     return mv(Phi, m), predict_cov(P, Phi, Gamma)
@@ -59,22 +93,22 @@ def _mask(y, H, R, chi):
     obs = ~jnp.isnan(y)
     f = obs.astype(H.dtype)
     y0 = jnp.where(obs, y, 0.0)
-    H = H * f[..., :, None]
-    R = (
-        R * f[..., :, None] * f[..., None, :]
-        + jnp.eye(y.shape[-1], dtype=H.dtype) * (1 - f)[..., :, None]
-    )
+    fb = f.reshape(f.shape + (1,) * (H.ndim - 2))  # (m, 1...) against (m, ·, *batch)
+    H = H * fb[:, None]
+    R = R * fb[:, None] * fb[None, :] + eye_like(y.shape[0], R) * (1 - fb)[:, None]
     return y0, H, R, chi * f, f
 
 
 def spd_solve(S, B):
-    """Solve S X = B for symmetric positive definite S (..., m, m); returns X and log det S."""
-    m = S.shape[-1]
+    """Solve S X = B for symmetric positive definite S (m, m, *batch); returns X, log det S."""
+    m = S.shape[0]
     if m == 1:
-        s = S[..., 0, 0]
-        return B / s[..., None, None], jnp.log(s)
-    c = jnp.linalg.cholesky(S)
-    X = jsl.cho_solve((c, True), B)
+        s = S[0, 0]
+        return B / s, jnp.log(s)
+    Sl = jnp.moveaxis(S, (0, 1), (-2, -1))
+    Bl = jnp.moveaxis(jnp.broadcast_to(B, B.shape[:2] + S.shape[2:]), (0, 1), (-2, -1))
+    c = jnp.linalg.cholesky(Sl)
+    X = jnp.moveaxis(jsl.cho_solve((c, True), Bl), (-2, -1), (0, 1))
     return X, 2 * jnp.sum(jnp.log(jnp.diagonal(c, axis1=-2, axis2=-1)), -1)
 
 
@@ -88,14 +122,13 @@ def gain(P, H, R):
 
 def joseph_cov(P, K, H, R):
     """P_i = (I − K H) P (I − K H)ᵀ + K R Kᵀ, symmetrised."""
-    n = P.shape[-1]
-    A = jnp.eye(n, dtype=P.dtype) - mm(K, H)
+    A = eye_like(P.shape[0], P) - mm(K, H)
     return symmetrize(mm(mm(A, P), mT(A)) + mm(mm(K, R), mT(K)))
 
 
 def gaussian_loglik(e, S_inv_e, logdet, n_obs):
     """log N(e; 0, Λ) given Λ⁻¹e and log det Λ, for n_obs observed components (eq. (5))."""
-    return -0.5 * (jnp.sum(e * S_inv_e, -1) + logdet + n_obs * LOG_2PI)
+    return -0.5 * (jnp.sum(e * S_inv_e, 0) + logdet + n_obs * LOG_2PI)
 
 
 def update(
@@ -115,8 +148,8 @@ def update(
     y0, H, R, chi, f = _mask(y, H, R, chi)
     e = y0 - mv(H, m) - chi
     S, K, logdet = gain(P, H, R)
-    Sie, _ = spd_solve(S, e[..., None])
-    ll = gaussian_loglik(e, Sie[..., 0], logdet, jnp.sum(f, -1))
+    Sie, _ = spd_solve(S, e[:, None])
+    ll = gaussian_loglik(e, Sie[:, 0], logdet, jnp.sum(f, 0))
     return m + mv(K, e), joseph_cov(P, K, H, R), ll, e, S
 
 
@@ -125,18 +158,18 @@ def update(
 # Factors come from QR of stacked arrays, never from a Cholesky of a possibly singular matrix.
 
 
-def tria(A: Float[Array, "... n k"]) -> Float[Array, "... n n"]:
+def tria(A: Float[Array, "n k"]) -> Float[Array, "n n"]:
     """A lower-triangular square factor B with B Bᵀ = A Aᵀ (QR of Aᵀ; k may be < n)."""
-    n, k = A.shape[-2:]
+    n, k = A.shape
     if k < n:
-        A = jnp.concatenate([A, jnp.zeros(A.shape[:-1] + (n - k,), A.dtype)], -1)
-    r = jnp.linalg.qr(mT(A), mode="r")
-    return mT(r[..., :n, :])
+        A = jnp.concatenate([A, jnp.zeros((n, n - k), A.dtype)], 1)
+    r = jnp.linalg.qr(A.T, mode="r")
+    return r[:n, :].T
 
 
 def sqrt_predict(m, L, Phi, Gamma):
     """Predict with factors: L_{i|i−1} = tria([Φ L, Γ])."""
-    return mv(Phi, m), tria(jnp.concatenate([mm(Phi, L), Gamma], -1))
+    return mv(Phi, m), tria(jnp.concatenate([mm(Phi, L), Gamma], 1))
 
 
 def sqrt_update(m, L, y, H, Psi, chi):
