@@ -93,7 +93,7 @@ def kalman_filter(
 
 
 def _sqrt_psd(P):
-    """A square factor L with L Lᵀ = P for symmetric PSD P (eigendecomposition; P may be singular)."""
+    """A square factor L with L Lᵀ = P for symmetric PSD P (via eigh; P may be singular)."""
     if P.shape[0] == 0:
         return P
     w, V = jnp.linalg.eigh(kf.symmetrize(P))

@@ -75,10 +75,10 @@ def symmetrize(P: Array) -> Array:
 
 
 def predict(
-    m: Float[Array, "n *batch"],
-    P: Float[Array, "n n *batch"],
-    Phi: Float[Array, "n n *batch"],
-    Gamma: Float[Array, "n q *batch"],
+    m: Float[Array, " n *batch"],
+    P: Float[Array, " n n *batch"],
+    Phi: Float[Array, " n n *batch"],
+    Gamma: Float[Array, " n q *batch"],
 ):
     """x̂_{i|i−1} = Φ x̂, P_{i|i−1} = Φ P Φᵀ + Γ Γᵀ (symmetrised)."""
     return mv(Phi, m), predict_cov(P, Phi, Gamma)
