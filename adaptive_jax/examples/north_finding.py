@@ -22,12 +22,15 @@ Baselines: least squares on [cos ωt, sin ωt, 1] and on [cos ωt, sin ωt, 1, t
 bound is the exact Cramér–Rao bound for the true model (Fisher information from the Kalman
 innovations of ∂χ/∂K, averaged over headings).
 
-Default Gauss–Markov truth: σ_m = 0.005 deg/s, τ = 10 s. Its short-term increments
-(σ_m √(2Δt/τ) ≈ 2.2e-4 deg/s per sample) are of the same size as the Wiener drift's, so the two
-structures look alike over a few seconds, but over a 300 s record (30 correlation times) the
-Markov drift is plainly stationary while a Wiener drift wanders: the two are distinguishable
-within the record. h2's τ grid stops at 100 s so that h2 cannot mimic a Wiener drift (a
-Gauss–Markov process with τ ≫ the record is a random walk).
+Default Gauss–Markov truth: σ_m = 0.003 deg/s, τ = 1 s. Its short-term increments
+(σ_m √(2Δt/τ) ≈ 4e-4 deg/s per sample) are of the order of the Wiener drift's, so the two
+structures look alike over a fraction of a second, but the Markov spectrum is flat below
+1/(2πτ) ≈ 0.16 Hz while the Wiener spectrum keeps rising as 1/f²: a 300 s record holds about
+2·0.16·300 ≈ 100 independent low-frequency components that tell them apart. h2's grids are
+σ_m ∈ [3e-4, 3e-2] deg/s and τ ∈ [0.1, 10] s (12 log-spaced nodes each): τ stops at 10 s, far
+below the record length, so h2 cannot mimic a Wiener drift (a Gauss–Markov process with τ much
+longer than the record is a random walk) and a Wiener truth is decided as well. The heading
+grid has 180 nodes (2°), several nodes per posterior SD even at the end of the record.
 """
 
 from __future__ import annotations
@@ -61,16 +64,16 @@ class NorthFinding:
     bias_sd: float = 0.03  # prior SD of the bias, deg/s
     sigma_w: float = 1e-4  # Wiener drift increment SD per sample, deg/s
     drift: Literal["wiener", "markov"] = "wiener"
-    markov_sigma: float = 0.005  # stationary SD of the Gauss–Markov drift, deg/s
-    markov_tau_s: float = 10.0
+    markov_sigma: float = 0.003  # stationary SD of the Gauss–Markov drift, deg/s
+    markov_tau_s: float = 1.0
     hypotheses: Literal["both", "wiener"] = "both"
-    n_heading: int = 360
+    n_heading: int = 180
     n_sigma_w: int = 24
     sigma_w_range: tuple = (1e-5, 1e-3)
-    n_markov_sigma: int = 8
-    markov_sigma_range: tuple = (5e-4, 5e-2)
-    n_markov_tau: int = 8
-    markov_tau_range: tuple = (1.0, 100.0)
+    n_markov_sigma: int = 12
+    markov_sigma_range: tuple = (3e-4, 3e-2)
+    n_markov_tau: int = 12
+    markov_tau_range: tuple = (0.1, 10.0)
     save_every_s: float = 1.0
 
     def __post_init__(self):
