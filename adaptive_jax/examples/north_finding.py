@@ -46,6 +46,8 @@ import numpy as np
 from .. import _models as md
 from .._bank import run_bank
 from .._filter import kalman_filter, simulate
+
+__all__ = ["NorthFinding", "heading_bound", "run_study", "simulate", "summarise"]
 from .._grid import Hypothesis, circular_axis, log_axis
 from ..baselines import running_lsq
 

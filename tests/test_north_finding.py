@@ -1,0 +1,129 @@
+"""The paper's example, small versions of the accuracy claims (full study: benchmarks/).
+
+Tolerances come from the Monte Carlo standard error: with R independent runs, the relative SE
+of an RMSE (and of RMSE / RMS SD) at one time is about 1/sqrt(2R).
+"""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from adaptive_jax import baselines
+from adaptive_jax.examples import north_finding as nf
+
+R = 32
+SE = 1 / math.sqrt(2 * R)
+
+SMALL = dict(duration_s=60.0, n_heading=90, n_sigma_w=8, n_markov_sigma=6, n_markov_tau=6)
+
+
+@pytest.fixture(scope="module")
+def wiener_study():
+    cfg = nf.NorthFinding(**SMALL)
+    return cfg, nf.run_study(cfg, R, seed=3, batch=16)
+
+
+def test_exact_bound_equals_independent_wiener_bound():
+    # two independent computations of the Cramér–Rao bound: jacfwd of the library's Kalman
+    # innovations vs the scalar-filter + Woodbury implementation in baselines
+    cfg = nf.NorthFinding(duration_s=20.0)
+    ours = np.asarray(nf.heading_bound(cfg))
+    ref = np.asarray(
+        baselines.heading_bound(
+            cfg.times(), cfg.amplitude, cfg.omega, cfg.sigma_v, cfg.sigma_w, cfg.bias_sd
+        )
+    )
+    np.testing.assert_allclose(ours[50:], ref[50:], rtol=1e-8)
+
+
+def test_adaptive_accuracy_near_bound_and_calibrated(wiener_study):
+    cfg, runs = wiener_study
+    s = nf.summarise(cfg, runs)
+    t = s["time_s"]
+    for i in (int(np.searchsorted(t, 30.0)), len(t) - 1):
+        ratio = s["adaptive_rmse_deg"][i] / s["bound_deg"][i]
+        assert ratio < 1.15 + 3 * SE, (t[i], ratio)
+        calib = s["adaptive_rmse_deg"][i] / s["adaptive_rms_sd_deg"][i]
+        assert abs(calib - 1) < 3 * SE, (t[i], calib)
+    # the bound is a bound: the adaptive estimate cannot beat it by more than MC noise
+    assert s["adaptive_rmse_deg"][-1] > (1 - 3 * SE) * s["bound_deg"][-1]
+    # LSQ on [cos, sin, 1] is clearly worse under a Wiener drift (about 1.4x the bound)
+    assert s["lsq_rmse_deg"][-1] > s["adaptive_rmse_deg"][-1]
+    assert np.all(np.abs(runs["error_deg"]) <= 180.0)
+    # σ_w is learned: posterior mean within a grid spacing of the truth on average
+    sw = np.mean(runs["sigma_w_mean"][:, -1])
+    assert abs(math.log(sw / cfg.sigma_w)) < math.log(10) * 2 / (cfg.n_sigma_w - 1)
+
+
+def test_wiener_structure_identified(wiener_study):
+    cfg, runs = wiener_study
+    # over 60 s (the full 300 s study decides in >= 95 % of runs, see benchmarks/) the Wiener
+    # truth already gets the larger share of probability on average
+    p_true = runs["probabilities"][:, -1, cfg.true_index]
+    assert np.mean(p_true) > 0.5
+
+
+def test_markov_structure_identified_and_lsq_nearly_efficient():
+    cfg = nf.NorthFinding(drift="markov", **SMALL)
+    runs = nf.run_study(cfg, 16, seed=5, batch=16)
+    s = nf.summarise(cfg, runs)
+    assert s["decided_true_fraction"][-1] >= 0.9
+    # stationary drift: LSQ is nearly as good as the adaptive estimate
+    se = 1 / math.sqrt(2 * 16)
+    assert s["lsq_rmse_deg"][-1] < (1.2 + 3 * se) * s["adaptive_rmse_deg"][-1]
+
+
+@pytest.mark.parametrize("heading_deg", [-179.5, 179.5, 0.2, 359.8])
+def test_headings_near_the_wrap_point(heading_deg):
+    cfg = nf.NorthFinding(duration_s=30.0, n_heading=90, n_sigma_w=6, hypotheses="wiener")
+    K = jnp.asarray(math.radians(heading_deg))
+    model = cfg.truth_model()
+    _, ys = nf.simulate(model, {"K": K}, jax.random.PRNGKey(12), cfg.times())
+    out = nf.estimate_run(cfg, K, ys[:, 0])
+    err = np.asarray(out["error_deg"])
+    assert np.all(np.abs(err) <= 180.0)
+    assert abs(err[-1]) < 4 * float(out["sd_deg"][-1]) + 2.0
+
+
+def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
+    from adaptive_jax.cli import main
+
+    plot = tmp_path / "nf.png"
+    js = tmp_path / "nf.json"
+    rc = main(
+        ["north-finding", "--duration", "20", "--runs", "2", "--plot", str(plot),
+         "--json", str(js), "--quiet"]
+    )  # fmt: skip
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "adaptive RMSE" in out and "bound" in out
+    assert plot.stat().st_size > 10_000
+    data = json.loads(js.read_text())
+    per = data["per_step"]
+    for key in (
+        "time_s",
+        "adaptive_rmse_deg",
+        "adaptive_rms_sd_deg",
+        "lsq_rmse_deg",
+        "lsq_trend_rmse_deg",
+        "bound_deg",
+        "sigma_w_posterior_mean",
+        "true_hypothesis_probability_mean",
+        "decided_true_fraction",
+    ):
+        assert len(per[key]) == 20, key
+    assert data["settings"]["duration_s"] == 20.0
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="duration_s"):
+        nf.NorthFinding(duration_s=-1)
+    with pytest.raises(ValueError, match="drift"):
+        nf.NorthFinding(drift="pink")
+    with pytest.raises(ValueError, match="latitude"):
+        nf.NorthFinding(latitude_deg=90)
+    assert nf.NorthFinding(sigma_w=1.0).check_grid()
