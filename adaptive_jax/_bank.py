@@ -497,8 +497,14 @@ def _apply_floor(state: BankState) -> BankState:
     logp = state.log_prior_h + _log_evidence(state) + state.log_offset
     logp = logp - _safe_lse(logp)
     p = jnp.exp(logp)
-    q = jnp.maximum(p, state.floor)
-    q = q / jnp.sum(q)
+    # project onto {q >= floor, Σq = 1}: floored ones at the floor, the rest scaled down
+    # (max-then-renormalise would leave them at floor/(1 + floor), below the floor)
+    low = p < state.floor
+    for _ in range(p.shape[0]):
+        rest = jnp.sum(jnp.where(low, 0.0, p))
+        scale = (1 - jnp.sum(low) * state.floor) / jnp.where(rest > 0, rest, 1.0)
+        q = jnp.where(low, state.floor, p * scale)
+        low = low | (q < state.floor)
     shift = jnp.where(p > 0, jnp.log(q) - jnp.where(p > 0, logp, 0.0), 0.0)
     return eqx.tree_at(lambda s: s.log_offset, state, state.log_offset + shift)
 
@@ -592,16 +598,19 @@ class BankResult(eqx.Module):
 def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int):
     """Scan the record; summaries after every `save_every` steps and after the last."""
     T = ys.shape[0]
+    # the scan carries only the arrays: a model may hold callables (LinearGaussian)
+    state, static = eqx.partition(state, eqx.is_array)
 
     def step(st, inp):
         y, t, dt = inp
-        return _advance(st, y, t, dt), None
+        return eqx.filter(_advance(eqx.combine(st, static), y, t, dt), eqx.is_array), None
 
     def block(st, inp):
         st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
+        st = eqx.combine(st, static)
         summ = bank_summary(st)
         st = _observe_decision(st, summ.probabilities)
-        return st, summ
+        return eqx.filter(st, eqx.is_array), summ
 
     nblk, rem = divmod(T, save_every)
     outs = []
@@ -617,7 +626,7 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int):
         state, summ = jax.lax.scan(block, state, tail)
         outs.append(summ)
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *outs) if len(outs) > 1 else outs[0]
-    return state, summ
+    return eqx.combine(state, static), summ
 
 
 def _saved_indices(T: int, save_every: int) -> np.ndarray:
@@ -715,6 +724,9 @@ def continue_bank(
     start: int = 0,
 ) -> BankResult:
     """Feed a further record segment to a bank state (the carry is passed on)."""
+    ys, ts = as_records(ys, ts, state.plans[0].m)
+    dtype = state.log_prior_h.dtype
+    ys, ts = ys.astype(dtype), ts.astype(dtype)
     T = ys.shape[0]
     if dts is None:
         dts = jnp.concatenate([ts[:1] - state.t_prev, jnp.diff(ts)])

@@ -176,6 +176,8 @@ class Hypothesis(eqx.Module):
         if missing:
             raise ValueError(f"model parameters {sorted(missing)} have no grid axis and no value")
         extra = set(self.names) - needed
+        if extra:  # user callables (LinearGaussian) read θ directly: keep the axes they use
+            extra -= _used_by_model(model, self.names, fixed)
         if extra:
             raise ValueError(f"grid axes {sorted(extra)} are not parameters of the model")
         self.log_prior = self._prior(prior)
@@ -236,6 +238,25 @@ class Hypothesis(eqx.Module):
                     f"prior log-weights must normalise (logsumexp = 0), got logsumexp = {total:.3g}"
                 )
         return lp
+
+
+def _used_by_model(model: AbstractModel, names, fixed) -> set[str]:
+    """Grid names that any of the model's outputs depend on (empty if it cannot be traced)."""
+    probe = {**fixed, **{k: jnp.zeros(()) for k in names}}
+    t = jnp.zeros(())
+
+    def everything(th, t):
+        return (
+            model.transition(th, t, t + 1),
+            model.observation(th, t),
+            model.chi(th, t),
+            model.initial(th),
+        )
+
+    try:
+        return dependent_params(everything, probe, t)
+    except Exception:
+        return set()
 
 
 # --------------------------------------------------------------------------------------------

@@ -139,3 +139,172 @@ def random_model_arrays(rng, n, m, q=None, r=None, T=20):
     L = rng.normal(size=(n, n))
     P0 = L @ L.T + 0.1 * np.eye(n)
     return dict(Phi=Phi, Gamma=Gamma, H=H, Psi=Psi, chi=chi, x0=x0, P0=P0)
+
+
+# --------------------------------------------------------------------------------------------
+# Bank references: many nodes, each an independent loop filter; weights and eqs (5)-(8) in numpy
+
+
+def sample_model_batch(model, thetas, ts):
+    """`sample_model` for many θ at once: thetas {name: (M,)} -> list of M matrix dicts.
+
+    Calls only the model's public methods (jit + vmap over nodes and steps, for speed); the
+    per-step matrices come back as numpy arrays of shape (T, ...).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    ts_j = jnp.asarray(ts, dtype=float)
+    dts_j = jnp.asarray(time_steps(ts))
+
+    def one(theta):
+        def at(t, dt):
+            Phi, Gamma = model.transition(theta, t, dt)
+            H, Psi = model.observation(theta, t)
+            return Phi, Gamma, H, Psi, model.chi(theta, t)
+
+        Phi, Gamma, H, Psi, chi = jax.vmap(at)(ts_j, dts_j)
+        x0, P0 = model.initial(theta)
+        return dict(Phi=Phi, Gamma=Gamma, H=H, Psi=Psi, chi=chi, x0=x0, P0=P0)
+
+    thetas = {k: jnp.asarray(v, dtype=float) for k, v in thetas.items()}
+    M = next(iter(thetas.values())).shape[0]
+    out = jax.jit(jax.vmap(one))(thetas)
+    out = {k: np.asarray(v, dtype=float) for k, v in out.items()}
+    return [{k: v[j] for k, v in out.items()} for j in range(M)]
+
+
+def loop_filter_path(mats, ys):
+    """`loop_filter` that also returns the cumulative log-likelihood after every step.
+
+    Returns (cumulative log-likelihoods (T,), filtered means (T, n), filtered covs (T, n, n)).
+    """
+    ys = np.asarray(ys, dtype=float)
+    x = mats["x0"].copy()
+    P = mats["P0"].copy()
+    ll = 0.0
+    lls, means, covs = [], [], []
+    for i, y in enumerate(ys):
+        Phi, Gamma = mats["Phi"][i], mats["Gamma"][i]
+        H, Psi, chi = mats["H"][i], mats["Psi"][i], mats["chi"][i]
+        x = Phi @ x
+        P = Phi @ P @ Phi.T + Gamma @ Gamma.T
+        obs = ~np.isnan(y)
+        if obs.any():
+            Ho = H[obs]
+            Ro = (Psi @ Psi.T)[np.ix_(obs, obs)]
+            e = y[obs] - Ho @ x - chi[obs]
+            S = Ho @ P @ Ho.T + Ro
+            Si = np.linalg.inv(S)
+            K = P @ Ho.T @ Si
+            x = x + K @ e
+            P = P - K @ S @ K.T
+            P = 0.5 * (P + P.T)
+            _, logdet = np.linalg.slogdet(S)
+            ll += -0.5 * (e @ Si @ e + logdet + obs.sum() * np.log(2 * np.pi))
+        lls.append(ll)
+        means.append(x.copy())
+        covs.append(P.copy())
+    return np.array(lls), np.array(means), np.array(covs)
+
+
+def logsumexp(a, axis=None):
+    """log Σ exp a in numpy (max-shifted)."""
+    a = np.asarray(a, dtype=float)
+    top = np.max(a, axis=axis, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    out = np.log(np.sum(np.exp(a - top), axis=axis, keepdims=True)) + top
+    return np.squeeze(out, axis=axis) if axis is not None else out.reshape(())
+
+
+def product_nodes(axes):
+    """Nodes of the product grid of {name: 1-D axis} in C order: {name: (M,)}."""
+    mesh = np.meshgrid(*[np.asarray(v, dtype=float) for v in axes.values()], indexing="ij")
+    return {k: g.reshape(-1) for k, g in zip(axes, mesh, strict=True)}
+
+
+def wrap(d, period):
+    """Deviation wrapped to [-period/2, period/2)."""
+    return np.mod(d + period / 2, period) - period / 2
+
+
+def posterior_moments(w, nodes, periods=None):
+    """Eq. (7) for weights w (..., M) over nodes {name: (M,)}: means, SDs, covariance (..., d, d).
+
+    Angle parameters (periods {name: period}) get the circular mean atan2(Σ w sin, Σ w cos) and
+    deviations wrapped about it.
+    """
+    periods = periods or {}
+    means, devs = {}, []
+    for k, v in nodes.items():
+        if k in periods:
+            c = 2 * np.pi / periods[k]
+            mean = np.arctan2(w @ np.sin(c * v), w @ np.cos(c * v)) / c
+            dev = wrap(v - mean[..., None], periods[k])
+        else:
+            mean = w @ v
+            dev = v - mean[..., None]
+        means[k] = mean
+        devs.append(dev)
+    D = np.stack(devs, -1)  # (..., M, d)
+    cov = np.einsum("...m,...mi,...mj->...ij", w, D, D)
+    sds = {k: np.sqrt(cov[..., i, i]) for i, k in enumerate(nodes)}
+    return means, sds, cov
+
+
+def bank_reference(hyps, ys, ts, prior_probs=None):
+    """Brute-force bank: a Python loop of independent loop filters, one per (hypothesis, node).
+
+    hyps: list of dicts with model, nodes {name: (M,)}, log_prior (M,) (default uniform), fixed
+    {name: value}, periods {name: period}, shape (product grid shape, for marginals).
+    Returns a dict: log_evidence (T, K), probabilities (T, K), hyps: per hypothesis a dict of
+    log_weights (T, M) normalised, theta_mean / theta_sd {name: (T,)}, theta_cov (T, d, d),
+    marginals {name: (T, M_axis)} (when shape is given), x_mean (T, n), x_cov (T, n, n).
+    """
+    ys = np.asarray(ys, dtype=float)
+    if ys.ndim == 1:
+        ys = ys[:, None]
+    K = len(hyps)
+    logZs, out = [], []
+    for h in hyps:
+        nodes = {k: np.asarray(v, dtype=float) for k, v in h["nodes"].items()}
+        M = next(iter(nodes.values())).shape[0]
+        lp = h.get("log_prior")
+        lp = np.full(M, -np.log(M)) if lp is None else np.asarray(lp, dtype=float).reshape(-1)
+        thetas = {**{k: np.full(M, float(v)) for k, v in h.get("fixed", {}).items()}, **nodes}
+        runs = [loop_filter_path(mats, ys) for mats in sample_model_batch(h["model"], thetas, ts)]
+        lls = np.stack([r[0] for r in runs], -1)  # (T, M)
+        xs = np.stack([r[1] for r in runs], 1)  # (T, M, n)
+        Ps = np.stack([r[2] for r in runs], 1)  # (T, M, n, n)
+        logw = lp + lls
+        logZ = logsumexp(logw, axis=-1)
+        w = np.exp(logw - logZ[:, None])
+        means, sds, cov = posterior_moments(w, nodes, h.get("periods"))
+        x_mean = np.einsum("tm,tmi->ti", w, xs)
+        x_cov = np.einsum("tm,tmij->tij", w, Ps + xs[..., :, None] * xs[..., None, :])
+        x_cov = x_cov - x_mean[:, :, None] * x_mean[:, None, :]
+        marg = {}
+        if h.get("shape") is not None:
+            shape = tuple(h["shape"])
+            full = w.reshape((w.shape[0],) + shape)
+            for a, k in enumerate(nodes):
+                others = tuple(1 + j for j in range(len(shape)) if j != a)
+                marg[k] = full.sum(axis=others)
+        logZs.append(logZ)
+        out.append(
+            dict(
+                log_weights=logw - logZ[:, None],
+                theta_mean=means,
+                theta_sd=sds,
+                theta_cov=cov,
+                marginals=marg,
+                x_mean=x_mean,
+                x_cov=x_cov,
+            )
+        )
+    logZ = np.stack(logZs, -1)
+    pp = np.full(K, 1.0 / K) if prior_probs is None else np.asarray(prior_probs, dtype=float)
+    with np.errstate(divide="ignore"):
+        logp = np.log(pp) + logZ
+    probs = np.exp(logp - logsumexp(logp, axis=-1)[:, None])
+    return dict(log_evidence=logZ, probabilities=probs, hyps=out)

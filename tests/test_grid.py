@@ -1,0 +1,156 @@
+"""Hypotheses and grids: axis helpers, node order, prior weights (cell volumes), validation."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import reference as ref
+
+import adaptive_jax as aj
+
+P = aj.Param
+
+
+def rw_model():
+    return aj.RandomConstant(1.0) + aj.RandomWalk(P("sw")) + aj.WhiteNoise(P("sv"))
+
+
+def test_axis_helpers():
+    np.testing.assert_allclose(aj.linear_axis(0.0, 1.0, 5), [0, 0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(aj.log_axis(1.0, 100.0, 3), [1.0, 10.0, 100.0])
+    c = aj.circular_axis(4, period=360.0, offset=10.0)
+    np.testing.assert_allclose(c, [10.0, 100.0, 190.0, 280.0])
+    assert c.period == 360.0 and aj.circular_axis(3).period == pytest.approx(2 * math.pi)
+    for bad in (0, -1, 2.5):
+        with pytest.raises(ValueError, match="num"):
+            aj.linear_axis(0.0, 1.0, bad)
+    with pytest.raises(ValueError, match="lo, hi > 0"):
+        aj.log_axis(0.0, 1.0, 3)
+
+
+def test_product_nodes_in_c_order_and_explicit_nodes():
+    axes = {"sw": [0.1, 0.2, 0.3], "sv": [1.0, 2.0]}
+    h = aj.Hypothesis(rw_model(), axes)
+    assert h.shape == (3, 2) and h.num_nodes == 6
+    want = ref.product_nodes(axes)
+    for k, v in h.nodes().items():
+        np.testing.assert_array_equal(v, want[k])
+    np.testing.assert_allclose(h.log_prior, np.full(6, -math.log(6)))
+    e = aj.Hypothesis(rw_model(), aj.Nodes({"sw": [0.1, 0.2], "sv": [1.0, 3.0]}))
+    assert e.shape == (2,) and e.num_nodes == 2
+    np.testing.assert_array_equal(e.nodes()["sv"], [1.0, 3.0])
+    with pytest.raises(ValueError, match="Nodes"):
+        aj.Nodes({"sw": [0.1, 0.2], "sv": [1.0]})
+
+
+def test_callable_log_uniform_prior_on_log_axis_gives_equal_weights():
+    lo, hi, M = 0.01, 1.0, 7
+    h = aj.Hypothesis(
+        rw_model(),
+        {"sw": aj.log_axis(lo, hi, M)},
+        prior=lambda th: -jnp.log(th["sw"]),
+        fixed={"sv": 1.0},
+    )
+    lp = np.asarray(h.log_prior)
+    np.testing.assert_allclose(lp, lp[0], rtol=1e-12)
+    # pdf × geometric cell width: 1/σ · σ (e^{du/2} − e^{−du/2}) = 2 sinh(du/2) per node
+    du = math.log(hi / lo) / (M - 1)
+    np.testing.assert_allclose(lp, math.log(2 * math.sinh(du / 2)), rtol=1e-12)
+
+
+def test_callable_prior_weights_are_pdf_times_cell_volume():
+    sw = np.array([0.1, 0.2, 0.4, 0.5])  # uneven: arithmetic midpoints, end cells mirrored
+    K = aj.circular_axis(6)
+
+    def logpdf(th):
+        return -0.5 * (th["sw"] - 0.3) ** 2 + jnp.cos(th["K"])
+
+    model = aj.Harmonic(1.0, 1.0, P("K")) + aj.RandomWalk(P("sw")) + aj.WhiteNoise(0.5)
+    h = aj.Hypothesis(model, {"sw": sw, "K": K}, prior=logpdf)
+    edges = np.concatenate([[0.05], (sw[1:] + sw[:-1]) / 2, [0.55]])
+    width = np.diff(edges)[:, None] * np.full(6, 2 * math.pi / 6)[None, :]
+    nodes = ref.product_nodes({"sw": sw, "K": K})
+    want = -0.5 * (nodes["sw"] - 0.3) ** 2 + np.cos(nodes["K"]) + np.log(width.reshape(-1))
+    np.testing.assert_allclose(h.log_prior, want, rtol=1e-12)
+
+
+def test_array_prior_must_normalise():
+    axes = {"sw": [0.1, 0.2, 0.3], "sv": [1.0, 2.0]}
+    lp = np.log(np.arange(1.0, 7.0))
+    good = lp - ref.logsumexp(lp)
+    h = aj.Hypothesis(rw_model(), axes, prior=good.reshape(3, 2))  # grid shape is accepted
+    np.testing.assert_allclose(h.log_prior, good)
+    zero = np.concatenate([[-np.inf], np.log(np.full(5, 0.2))])  # a zero-weight node is fine
+    aj.Hypothesis(rw_model(), axes, prior=zero)
+    with pytest.raises(ValueError, match="normalise"):
+        aj.Hypothesis(rw_model(), axes, prior=lp)
+    with pytest.raises(ValueError, match="normalise"):
+        aj.Hypothesis(rw_model(), axes, prior=np.full(6, -np.inf))
+    with pytest.raises(ValueError, match="shape"):
+        aj.Hypothesis(rw_model(), axes, prior=good[:5])
+    with pytest.raises(ValueError, match="NaN"):
+        aj.Hypothesis(rw_model(), axes, prior=np.where(np.arange(6) == 2, np.nan, good))
+    with pytest.raises(ValueError, match="scalar"):
+        aj.Hypothesis(rw_model(), axes, prior=lambda th: jnp.zeros(2))
+
+
+def test_bad_grids_raise_value_error_naming_the_problem():
+    m = rw_model()
+    with pytest.raises(ValueError, match="at least one parameter axis"):
+        aj.Hypothesis(m, {})
+    with pytest.raises(ValueError, match="'sw'"):
+        aj.Hypothesis(m, {"sw": [], "sv": [1.0]})
+    with pytest.raises(ValueError, match="'sv'.*non-empty 1-D"):
+        aj.Hypothesis(m, {"sw": [0.1], "sv": [[1.0]]})
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="'sw' has non-finite"):
+            aj.Hypothesis(m, {"sw": [0.1, bad], "sv": [1.0]})
+    with pytest.raises(ValueError, match=r"\['sv'\] have no grid axis and no value"):
+        aj.Hypothesis(m, {"sw": [0.1]})
+    with pytest.raises(ValueError, match=r"\['bogus'\] are not parameters"):
+        aj.Hypothesis(m, {"sw": [0.1], "bogus": [1.0]}, fixed={"sv": 1.0})
+    with pytest.raises(ValueError, match=r"\['sv'\] are both on the grid and fixed"):
+        aj.Hypothesis(m, {"sw": [0.1], "sv": [1.0]}, fixed={"sv": 1.0})
+    with pytest.raises(ValueError, match="AbstractModel"):
+        aj.Hypothesis("model", {"sw": [0.1]})
+    with pytest.raises(ValueError, match="distinct"):  # a callable prior needs cells
+        aj.Hypothesis(m, {"sw": [0.1, 0.1], "sv": [1.0]}, prior=lambda th: 0.0)
+
+
+def test_fixed_values_and_circular_declaration():
+    model = aj.Harmonic(1.0, 1.0, P("K")) + aj.RandomWalk(P("sw")) + aj.WhiteNoise(0.5)
+    h = aj.Hypothesis(model, {"K": np.arange(4.0) * 90.0}, fixed={"sw": 0.1}, circular={"K": 360})
+    assert h.periods == (360.0,) and float(h.fixed["sw"]) == 0.1
+    assert aj.Hypothesis(model, {"K": aj.circular_axis(5)}, fixed={"sw": 0.1}).periods[0] == (
+        pytest.approx(2 * math.pi)
+    )
+
+
+def test_dependent_params_splits_covariance_and_signal_parameters():
+    model = aj.Harmonic(1.0, 1.0, P("K")) + aj.GaussMarkov(P("s"), P("tau")) + aj.WhiteNoise(0.5)
+    theta = {"K": 0.0, "s": 1.0, "tau": 2.0}
+    t = jnp.zeros(())
+    assert aj.dependent_params(lambda th, t: model.transition(th, t, t + 1), theta, t) == {
+        "s",
+        "tau",
+    }
+    assert aj.dependent_params(lambda th, t: model.chi(th, t), theta, t) == {"K"}
+    assert aj.dependent_params(lambda th: model.initial(th)[1], theta) == {"s"}
+
+
+def test_generic_model_callables_may_use_grid_parameters():
+    def gamma(theta, t):
+        return jnp.reshape(theta["q"], (1, 1))
+
+    model = aj.LinearGaussian(
+        Phi=jnp.eye(1),
+        Gamma=gamma,
+        H=jnp.ones((1, 1)),
+        Psi=jnp.eye(1),
+        x0=jnp.zeros(1),
+        P0=jnp.eye(1),
+    )
+    assert aj.Hypothesis(model, {"q": aj.log_axis(0.1, 1.0, 3)}).num_nodes == 3
+    with pytest.raises(ValueError, match=r"\['z'\] are not parameters"):
+        aj.Hypothesis(model, {"q": [0.1], "z": [1.0]})
