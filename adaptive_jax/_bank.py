@@ -62,6 +62,7 @@ class _Arrays(eqx.Module):
     mean_theta: dict  # name -> (Mm,)
     log_prior: Array  # (Mc, Mm)
     node_values: tuple  # per grid name: (Mc, Mm)
+    node_trig: tuple  # per grid name: (sin, cos) of the node angle for circular axes, else None
     G: Array  # (p, Mc, Mm) regression coefficients (p = 0 for "shared")
 
 
@@ -150,8 +151,14 @@ def _arrays(h: Hypothesis, plan: _Plan, structure: str, dtype) -> _Arrays:
     mean_names = [names[i] for i in plan.mean_axes]
     cov_theta = {k: full[names.index(k)][:, 0] for k in cov_names}
     mean_theta = {k: full[names.index(k)][0, :] for k in mean_names}
+    trig = tuple(
+        None
+        if period is None
+        else (jnp.sin(v * (2 * math.pi / period)), jnp.cos(v * (2 * math.pi / period)))
+        for v, period in zip(full, plan.periods, strict=True)
+    )
     arrs = _Arrays(
-        h.model, fixed, cov_theta, mean_theta, lp.astype(dtype), tuple(full), jnp.zeros(())
+        h.model, fixed, cov_theta, mean_theta, lp.astype(dtype), tuple(full), trig, jnp.zeros(())
     )
     if plan.kind == "regression":
         coef = h.model.linear_chi()[1]
@@ -266,7 +273,7 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
             xdp + kf.mv(K, e0),
             Xp + kf.mm(K, E),
             P,
-            carry.s00 + jnp.sum(e0 * Sie0, 0),
+            carry.s00 + kf.sum0(e0 * Sie0),
             carry.s0 + kf.mv(ET, Sie0),
             carry.S + kf.mm(ET, SiE),
             carry.c + logdet + nobs * kf.LOG_2PI,
@@ -275,7 +282,7 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
     chi = chi * f[:, None, None]
     xp = kf.mv(Phi[..., None], carry.x)  # (n, Mc, Mm)
     e = y0[:, None, None] - kf.mv(Hm[..., None], xp) - chi  # (m, Mc, Mm)
-    quad = jnp.sum(e * kf.mv(S_inv[..., None], e), 0)
+    quad = kf.sum0(e * kf.mv(S_inv[..., None], e))
     ll = carry.ll - 0.5 * (quad + logdet[:, None] + nobs * kf.LOG_2PI)
     top = jnp.max(jnp.where(jnp.isfinite(ll), ll, -jnp.inf))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
@@ -291,10 +298,13 @@ def _theta_any(arrs: _Arrays):
 def _node_loglik(plan: _Plan, arrs: _Arrays, carry) -> Float[Array, "Mc Mm"]:
     """Cumulative log-likelihood of every node (eq. (5) summed over the steps so far)."""
     if plan.kind == "regression":
-        G = arrs.G  # (p, Mc, Mm)
-        gs0 = jnp.sum(G * carry.s0[:, :, None], 0)
-        gSg = jnp.sum(G * kf.mv(carry.S[..., None], G), 0)
-        return -0.5 * ((carry.c + carry.s00)[:, None] - 2 * gs0 + gSg)
+        G = arrs.G  # (p, Mc, Mm); the quadratic form unrolled over the p regressors
+        acc = jnp.broadcast_to((carry.c + carry.s00)[:, None], arrs.log_prior.shape)
+        for i in range(plan.p):
+            acc = acc - 2 * G[i] * carry.s0[i][:, None]
+            for j in range(plan.p):
+                acc = acc + G[i] * G[j] * carry.S[i, j][:, None]
+        return -0.5 * acc
     return carry.ll + carry.scale
 
 
@@ -327,23 +337,29 @@ class HypothesisSummary(eqx.Module):
 
 
 def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
+    # Every reduction below is a full sum over the (Mc, Mm) node array, one per small-matrix
+    # entry: XLA:CPU fuses those well, where einsums contracting small leading axes are slow.
     logw = arrs.log_prior + _node_loglik(plan, arrs, carry)
-    logZ = _safe_lse(logw)
-    mu = jnp.exp(logw - logZ)  # (Mc, Mm), sums to 1 (0 everywhere if logZ = -inf)
+    top = jax.lax.stop_gradient(jnp.max(logw))
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    w = jnp.exp(logw - top)
+    Z = jnp.sum(w)
+    logZ = jnp.where(Z > 0, jnp.log(jnp.where(Z > 0, Z, 1.0)) + top, -jnp.inf)
+    mu = w / jnp.where(Z > 0, Z, 1.0)  # (Mc, Mm), sums to 1 (0 everywhere if logZ = -inf)
     means, sds, devs = {}, {}, []
-    for k, vals, period in zip(plan.names, arrs.node_values, plan.periods, strict=True):
+    for k, vals, trig, period in zip(
+        plan.names, arrs.node_values, arrs.node_trig, plan.periods, strict=True
+    ):
         if period is None:
             mean = jnp.sum(mu * vals)
             dev = vals - mean
         else:
-            ang = vals * (2 * math.pi / period)
-            mean = jnp.arctan2(jnp.sum(mu * jnp.sin(ang)), jnp.sum(mu * jnp.cos(ang)))
+            mean = jnp.arctan2(jnp.sum(mu * trig[0]), jnp.sum(mu * trig[1]))
             mean = mean * (period / (2 * math.pi))
             dev = _wrap(vals - mean, period)
         means[k] = mean
         devs.append(dev)
-    D = jnp.stack(devs, -1)  # (Mc, Mm, d)
-    cov = jnp.einsum("cm,cmi,cmj->ij", mu, D, D)
+    cov = _weighted_cov(mu, devs)
     for i, k in enumerate(plan.names):
         sds[k] = jnp.sqrt(jnp.maximum(cov[i, i], 0.0))
     marg = {}
@@ -354,13 +370,32 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
             others = tuple(j for j in range(len(order)) if j != pos)
             marg[plan.names[axis]] = jnp.sum(full, axis=others)
     xs, Ps = _node_means(plan, arrs, carry)
-    x_mean = jnp.einsum("cm,icm->i", mu, xs)
-    dx = xs - x_mean[:, None, None]
-    x_cov = jnp.einsum("c,ijc->ij", jnp.sum(mu, 1), Ps) + jnp.einsum("cm,icm,jcm->ij", mu, dx, dx)
+    mu_c = jnp.sum(mu, 1)
+    x_mean = jnp.stack([jnp.sum(mu * xs[i]) for i in range(plan.n)]) if plan.n else jnp.zeros(0)
+    dx = [xs[i] - x_mean[i] for i in range(plan.n)]
+    x_cov = _weighted_cov(mu, dx) + jnp.reshape(
+        jnp.stack([jnp.sum(mu_c * Ps[i, j]) for i in range(plan.n) for j in range(plan.n)])
+        if plan.n
+        else jnp.zeros(0),
+        (plan.n, plan.n),
+    )
     lw = None
     if save_nodes:
         lw = _to_grid_order(plan, logw - logZ)
     return HypothesisSummary(logZ, means, sds, cov, marg, x_mean, kf.symmetrize(x_cov), lw)
+
+
+def _weighted_cov(mu, devs):
+    """Σ μ d_i d_j over all nodes, for a list of deviation arrays shaped like μ."""
+    d = len(devs)
+    if d == 0:
+        return jnp.zeros((0, 0), mu.dtype)
+    ent = {}
+    for i in range(d):
+        wi = mu * devs[i]
+        for j in range(i, d):
+            ent[i, j] = ent[j, i] = jnp.sum(wi * devs[j])
+    return jnp.stack([jnp.stack([ent[i, j] for j in range(d)]) for i in range(d)])
 
 
 def _to_grid_order(plan: _Plan, a):

@@ -60,6 +60,16 @@ def mv(a: Array, v: Array) -> Array:
     return jnp.broadcast_to(acc, (n,) + batch)
 
 
+def sum0(a: Array) -> Array:
+    """Sum over the (small) leading axis, unrolled (XLA:CPU reduces leading axes slowly)."""
+    if a.shape[0] == 0:
+        return jnp.zeros(a.shape[1:], a.dtype)
+    acc = a[0]
+    for i in range(1, a.shape[0]):
+        acc = acc + a[i]
+    return acc
+
+
 def mT(a: Array) -> Array:
     """Transpose of the matrix axes."""
     return jnp.swapaxes(a, 0, 1)
@@ -128,7 +138,7 @@ def joseph_cov(P, K, H, R):
 
 def gaussian_loglik(e, S_inv_e, logdet, n_obs):
     """log N(e; 0, Λ) given Λ⁻¹e and log det Λ, for n_obs observed components (eq. (5))."""
-    return -0.5 * (jnp.sum(e * S_inv_e, 0) + logdet + n_obs * LOG_2PI)
+    return -0.5 * (sum0(e * S_inv_e) + logdet + n_obs * LOG_2PI)
 
 
 def update(
