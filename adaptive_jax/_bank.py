@@ -39,6 +39,7 @@ class _Plan(eqx.Module):
     """What the bank does with one hypothesis: everything here is static structure."""
 
     kind: str = eqx.field(static=True)  # "shared" | "regression"
+    linear: bool = eqx.field(static=True)  # χ = B(t) g(θ) with B free of grid parameters
     names: tuple = eqx.field(static=True)  # grid parameter names, in the hypothesis' order
     periods: tuple = eqx.field(static=True)
     cov_axes: tuple = eqx.field(static=True)  # axis indices on the covariance side
@@ -70,7 +71,28 @@ def _theta_at(arrs: _Arrays, c_theta, m_theta):
     return {**arrs.fixed, **c_theta, **m_theta}
 
 
-def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
+_ANALYSIS_CACHE: dict = {}
+
+
+def _analyse(h: Hypothesis, structure: str, dtype):
+    """Which grid parameters enter the covariance part, and whether χ is linear in them.
+
+    Depends only on the model's structure (tree structure, static fields, leaf shapes), so the
+    result is cached: a new grid or new numbers reuse it.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(h.model)
+    key = (
+        treedef,
+        tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves),
+        h.names,
+        tuple(sorted(h.fixed)),
+        structure,
+        jnp.dtype(dtype),
+    )
+    try:
+        return _ANALYSIS_CACHE[key]
+    except (KeyError, TypeError):
+        pass
     names = h.names
     scalar = jnp.zeros((), dtype)
     probe = {**{k: jnp.asarray(v, dtype) for k, v in h.fixed.items()}, **{k: scalar for k in names}}
@@ -87,15 +109,29 @@ def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
 
     cov_names = dependent_params(cov_part, probe, t, t) & set(names)
     lin = model.linear_chi()
-    regression = False
-    if structure == "auto" and lin is not None:
-        B_deps = dependent_params(lambda th, t: lin[0](th, t), probe, t) & set(names)
+    regression = linear = False
+    if structure != "general" and lin is not None:
+        # χ = B(t) g(θ) with B free of grid parameters: per node only g varies
+        linear = not (dependent_params(lambda th, t: lin[0](th, t), probe, t) & set(names))
+    if structure == "auto" and linear:
         x0_deps = dependent_params(lambda th: model.initial(th)[0], probe) & set(names)
-        regression = not B_deps and not (x0_deps - cov_names) and bool(set(names) - cov_names)
+        regression = not (x0_deps - cov_names) and bool(set(names) - cov_names)
+    p = jax.eval_shape(lambda th: lin[0](th, t), probe).shape[1] if linear else 0
+    out = (frozenset(cov_names), linear, regression, dims, p)
+    try:
+        _ANALYSIS_CACHE[key] = out
+    except TypeError:  # unhashable static field: no caching
+        pass
+    return out
+
+
+def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
+    if structure not in ("auto", "shared", "general"):
+        raise ValueError(f"structure must be 'auto', 'shared' or 'general', got {structure!r}")
+    names = h.names
+    cov_names, linear, regression, dims, p = _analyse(h, structure, dtype)
     if structure == "general":
         cov_names = set(names)
-    elif structure not in ("auto", "shared"):
-        raise ValueError(f"structure must be 'auto', 'shared' or 'general', got {structure!r}")
 
     if h.product and structure != "general":
         cov_axes = tuple(i for i, k in enumerate(names) if k in cov_names)
@@ -113,12 +149,9 @@ def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
     else:
         M = sizes[0]
         Mc, Mm = (M, 1) if cov_axes else (1, M)
-    p = 0
-    if regression:
-        B = jax.eval_shape(lambda th: lin[0](th, t), probe)
-        p = B.shape[1]
     plan = _Plan(
         kind="regression" if regression else "shared",
+        linear=linear,
         names=names,
         periods=h.periods,
         cov_axes=cov_axes,
@@ -160,7 +193,7 @@ def _arrays(h: Hypothesis, plan: _Plan, structure: str, dtype) -> _Arrays:
     arrs = _Arrays(
         h.model, fixed, cov_theta, mean_theta, lp.astype(dtype), tuple(full), trig, jnp.zeros(())
     )
-    if plan.kind == "regression":
+    if plan.linear:
         coef = h.model.linear_chi()[1]
         G = _over_nodes(arrs, lambda th: coef(th).astype(dtype))
     else:
@@ -278,7 +311,13 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
             carry.S + kf.mm(ET, SiE),
             carry.c + logdet + nobs * kf.LOG_2PI,
         )
-    chi = _over_nodes(arrs, lambda th: arrs.model.chi(th, t)).astype(dtype)  # (m, Mc, Mm)
+    if plan.linear:  # χ per node from the precomputed coefficients: p multiply-adds
+        B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)  # (m, p)
+        chi = jnp.zeros((plan.m, plan.Mc, plan.Mm), dtype)
+        for k in range(plan.p):
+            chi = chi + B[:, k, None, None] * arrs.G[k][None]
+    else:
+        chi = _over_nodes(arrs, lambda th: arrs.model.chi(th, t)).astype(dtype)  # (m, Mc, Mm)
     chi = chi * f[:, None, None]
     xp = kf.mv(Phi[..., None], carry.x)  # (n, Mc, Mm)
     e = y0[:, None, None] - kf.mv(Hm[..., None], xp) - chi  # (m, Mc, Mm)

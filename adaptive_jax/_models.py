@@ -476,15 +476,21 @@ class Polynomial(_NoState):
 
 
 def _block_diag(mats):
-    rows = sum(a.shape[0] for a in mats)
-    cols = sum(a.shape[1] for a in mats)
+    """Block-diagonal matrix, built by concatenation (fuses better than scattered updates)."""
     dtype = jnp.result_type(*mats) if mats else jnp.result_type(float)
-    out = jnp.zeros((rows, cols), dtype)
-    r = c = 0
-    for a in mats:
-        out = out.at[r : r + a.shape[0], c : c + a.shape[1]].set(a)
-        r, c = r + a.shape[0], c + a.shape[1]
-    return out
+    cols = [a.shape[1] for a in mats]
+    rows = []
+    for i, a in enumerate(mats):
+        if a.shape[0] == 0:
+            continue
+        parts = [
+            a.astype(dtype) if j == i else jnp.zeros((a.shape[0], c), dtype)
+            for j, c in enumerate(cols)
+        ]
+        rows.append(jnp.concatenate(parts, 1))
+    if not rows:
+        return jnp.zeros((0, sum(cols)), dtype)
+    return jnp.concatenate(rows, 0)
 
 
 class Sum(AbstractModel):
