@@ -83,7 +83,7 @@ def _analyse(h: Hypothesis, structure: str, dtype):
     leaves, treedef = jax.tree_util.tree_flatten(h.model)
     key = (
         treedef,
-        tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves),
+        tuple((x.shape, x.dtype) if hasattr(x, "dtype") else x for x in leaves),
         h.names,
         tuple(sorted(h.fixed)),
         structure,
