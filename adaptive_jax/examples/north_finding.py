@@ -27,7 +27,10 @@ Default Gauss–Markov truth: σ_m = 0.003 deg/s, τ = 1 s. Its short-term incre
 structures look alike over a fraction of a second, but the Markov spectrum is flat below
 1/(2πτ) ≈ 0.16 Hz while the Wiener spectrum keeps rising as 1/f²: a 300 s record holds about
 2·0.16·300 ≈ 100 independent low-frequency components that tell them apart. h2's grids are
-σ_m ∈ [3e-4, 3e-2] deg/s and τ ∈ [0.1, 10] s (12 log-spaced nodes each): τ stops at 10 s, far
+σ_m ∈ [3e-4, 3e-2] deg/s and τ ∈ [0.1, 10] s (11 log-spaced nodes each, so the default truth
+is the centre node; the (σ_m, τ) posterior collapses onto one node within seconds, and a truth
+between nodes of this coarse grid makes the computed heading SD about 20 % conservative —
+measured — which grid refinement removes): τ stops at 10 s, far
 below the record length, so h2 cannot mimic a Wiener drift (a Gauss–Markov process with τ much
 longer than the record is a random walk) and a Wiener truth is decided as well. The heading
 grid has 180 nodes (2°), several nodes per posterior SD even at the end of the record.
@@ -72,9 +75,9 @@ class NorthFinding:
     n_heading: int = 180
     n_sigma_w: int = 24
     sigma_w_range: tuple = (1e-5, 1e-3)
-    n_markov_sigma: int = 12
+    n_markov_sigma: int = 11
     markov_sigma_range: tuple = (3e-4, 3e-2)
-    n_markov_tau: int = 12
+    n_markov_tau: int = 11
     markov_tau_range: tuple = (0.1, 10.0)
     save_every_s: float = 1.0
 
@@ -243,6 +246,7 @@ def estimate_run(cfg: NorthFinding, K, ys):
         lsq_error_deg=wrap_deg((lsq.heading[idx] - K) * deg),
         lsq_trend_error_deg=wrap_deg((lsq_t.heading[idx] - K) * deg),
         lsq_sd_deg=lsq.heading_sd[idx] * deg,
+        lsq_trend_sd_deg=lsq_t.heading_sd[idx] * deg,
         sigma_w_mean=res.theta_mean[0]["sigma_w"],
         sigma_w_sd=res.theta_sd[0]["sigma_w"],
         probabilities=res.probabilities,
@@ -285,22 +289,22 @@ def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, pr
     """Monte Carlo over `runs` realisations (run r uses fold_in(PRNGKey(seed), r)).
 
     Returns a dict of numpy arrays with a leading run axis. `progress(done, total)` is called
-    after each batch of runs.
+    after each batch of runs. Runs through `adaptive_jax.monte_carlo` (batches of `batch` runs
+    sharded over the local devices); for large studies use `north_finding_mc.study` with an
+    output folder instead, which keeps only per-run final values in memory.
     """
-    if int(runs) != runs or runs < 1:
-        raise ValueError(f"runs must be a positive integer, got {runs}")
-    fn = make_batch_fn(cfg)
-    root = jax.random.PRNGKey(seed)
-    batch = max(1, min(batch, runs))
-    parts = []
-    for lo in range(0, runs, batch):
-        idx = jnp.arange(lo, lo + batch)  # constant batch shape: one compile; extras dropped
-        out = jax.device_get(fn(root, idx))
-        n = min(batch, runs - lo)
-        parts.append({k: np.asarray(v)[:n] for k, v in out.items()})
-        if progress is not None:
-            progress(lo + n, runs)
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    from .north_finding_mc import study  # the Monte Carlo engine, in memory
+
+    res = study(
+        cfg,
+        runs,
+        seed,
+        bound=False,
+        chunk=batch,
+        progress=progress if progress is not None else False,
+        keep_runs=True,
+    )
+    return res.per_run
 
 
 def summarise(cfg: NorthFinding, runs: dict, bound_rad=None) -> dict:
