@@ -32,3 +32,15 @@ from ._grid import circular_axis as circular_axis
 from ._grid import dependent_params as dependent_params
 from ._grid import linear_axis as linear_axis
 from ._grid import log_axis as log_axis
+from .montecarlo import Metrics as Metrics
+from .montecarlo import MonteCarloResult as MonteCarloResult
+from .montecarlo import Quantity as Quantity
+from .montecarlo import load_runs as load_runs
+from .montecarlo import load_study as load_study
+from .montecarlo import monte_carlo as monte_carlo
+from .identify import CANDIDATES as CANDIDATES
+from .identify import Identification as Identification
+from .identify import allan_deviation as allan_deviation
+from .identify import candidate_hypotheses as candidate_hypotheses
+from .identify import identify as identify_error_model
+from .identify import theoretical_adev as theoretical_adev

@@ -1,4 +1,5 @@
-"""Command line: `adaptive-jax north-finding` (the main job) and `adaptive-jax demo`."""
+"""Command line: `adaptive-jax north-finding` (the main job), `adaptive-jax demo`, and the
+Monte Carlo studies `adaptive-jax montecarlo north-finding` / `adaptive-jax report`."""
 
 from __future__ import annotations
 
@@ -181,6 +182,145 @@ def demo(args) -> int:
     return 0
 
 
+def _montecarlo_parser(sub):
+    p = sub.add_parser(
+        "montecarlo",
+        help="large Monte Carlo accuracy studies, chunked and resumable, into a folder",
+    )
+    msub = p.add_subparsers(dest="problem", required=True)
+    q = msub.add_parser(
+        "north-finding",
+        help="the north-finding example: adaptive bank vs LSQ over many runs",
+        description="Monte Carlo study of the north-finding example. Runs go in chunks "
+        "through one compiled function, sharded over all local devices; each finished chunk "
+        "is written to --out, so an interrupted study continues with --resume. Reduce and "
+        "plot with `adaptive-jax report DIR`.",
+    )
+    q.add_argument("--runs", type=int, required=True, help="number of Monte Carlo runs")
+    q.add_argument("--out", required=True, help="study folder (created; must be new or empty)")
+    q.add_argument("--duration", type=float, default=300.0, help="record length, s (300)")
+    q.add_argument("--omega-deg", type=float, default=36.0, help="rotation rate, deg/s (36)")
+    q.add_argument("--latitude", type=float, default=60.0, help="latitude, deg (60)")
+    q.add_argument("--sigma-w", type=float, default=1e-4, help="Wiener drift SD per sample, deg/s")
+    q.add_argument("--drift", choices=("wiener", "markov"), default="wiener", help="true drift")
+    q.add_argument("--hypotheses", choices=("both", "wiener"), default="both")
+    q.add_argument("--seed", type=int, default=0, help="run r uses fold_in(PRNGKey(seed), r)")
+    q.add_argument("--float32", action="store_true", help="single precision throughout")
+    q.add_argument("--chunk", type=int, default=32, help="runs per chunk / compiled batch (32)")
+    q.add_argument("--resume", action="store_true", help="continue the study in --out")
+    q.add_argument("--quiet", action="store_true", help="no progress line")
+    q.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() first (several hosts; also "
+        "ADAPTIVE_JAX_DISTRIBUTED=1); --out must be a shared folder",
+    )
+    r = sub.add_parser(
+        "report",
+        help="reduce a Monte Carlo study folder to accuracy curves (figure, JSON)",
+        description="Accuracy curves of a study written by `adaptive-jax montecarlo`: RMSE "
+        "and RMS computed SD over time per estimator, the bound, calibration with its Monte "
+        "Carlo interval, hypothesis probabilities and decisions over time.",
+    )
+    r.add_argument("dir", help="study folder")
+    r.add_argument("--plot", default=None, help="figure path (PNG, PDF, ...)")
+    r.add_argument("--json", default=None, help="summary JSON path")
+
+
+def montecarlo(args) -> int:
+    import os
+
+    if args.distributed or os.environ.get("ADAPTIVE_JAX_DISTRIBUTED", "") not in ("", "0"):
+        import jax
+
+        jax.distributed.initialize()
+    _enable_precision(args.float32)
+    from ._progress import Progress
+    from .examples import north_finding as nf
+    from .examples import north_finding_mc as nfm
+
+    if args.runs < 1:
+        raise SystemExit(f"error: --runs must be >= 1, got {args.runs}")
+    if args.chunk < 1:
+        raise SystemExit(f"error: --chunk must be >= 1, got {args.chunk}")
+    try:
+        cfg = nf.NorthFinding(
+            duration_s=args.duration,
+            omega_deg_s=args.omega_deg,
+            latitude_deg=args.latitude,
+            sigma_w=args.sigma_w,
+            drift=args.drift,
+            hypotheses=args.hypotheses,
+        )
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from err
+    for w in cfg.check_grid():
+        print(
+            f"warning: {w}; the estimate can only be as good as the nearest node", file=sys.stderr
+        )
+    t0 = time.perf_counter()
+    try:
+        res = nfm.study(
+            cfg,
+            args.runs,
+            args.seed,
+            chunk=args.chunk,
+            out=args.out,
+            resume=args.resume,
+            progress=Progress("runs", quiet=args.quiet),
+        )
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from err
+    wall = time.perf_counter() - t0
+    q = res.quantities["adaptive"]
+    print(
+        f"{args.runs} runs in {args.out} ({wall:.1f} s this session); at {res.times[-1]:g} s: "
+        f"adaptive RMSE {q['rmse'][-1]:.3g} deg, RMS SD {q['rms_sd'][-1]:.3g} deg, "
+        f"LSQ RMSE {res.quantities['lsq']['rmse'][-1]:.3g} deg"
+    )
+    print(f"report: adaptive-jax report {args.out} --plot study.png --json study.json")
+    return 0
+
+
+def report(args) -> int:
+    import numpy as np
+
+    from .montecarlo import load_study
+
+    try:
+        res = load_study(args.dir)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from err
+    summary = res.summary()
+    t = res.times
+    names = list(res.quantities)
+    print(f"{args.dir}: {res.runs} runs; settings hash {res.hash[:12]}")
+    if t is not None and len(t):
+        rows = sorted({int(np.searchsorted(t, 60.0 - 1e-9)), len(t) - 1} & set(range(len(t))))
+        print(f"{'t':>7} {'quantity':>10} {'RMSE':>10} {'RMS SD':>10} {'ratio':>6} {'NEES':>6}")
+        for i in rows:
+            for n in names:
+                s = res.quantities[n]
+                print(
+                    f"{t[i]:7.4g} {n:>10} {s['rmse'][i]:10.3g} "
+                    f"{_fmt(float(s['rms_sd'][i]) if 'rms_sd' in s else None, '10.3g'):>10} "
+                    f"{_fmt(float(s['ratio'][i]) if 'ratio' in s else None, '6.2f'):>6} "
+                    f"{_fmt(float(s['nees'][i]) if 'nees' in s else None, '6.2f'):>6}"
+                )
+    if res.decision_time:
+        print("decisions:", json.dumps(summary["decision_time"]))
+    if args.plot:
+        from .plotting import montecarlo_figure
+
+        montecarlo_figure(args.plot, summary)
+        print(f"figure written to {args.plot}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(summary, fh, indent=1)
+        print(f"summary written to {args.json}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="adaptive-jax",
@@ -190,11 +330,21 @@ def main(argv=None) -> int:
     _north_finding_parser(sub)
     d = sub.add_parser("demo", help="simulate the gyro model and run one Kalman filter")
     d.add_argument("--seed", type=int, default=0)
+    _montecarlo_parser(sub)
+    from .identify import add_identify_parser
+
+    add_identify_parser(sub)
     args = parser.parse_args(argv)
+    if args.command == "identify":
+        return args.handler(args)
     if args.command == "north-finding":
         return north_finding(args)
     if args.command == "demo":
         return demo(args)
+    if args.command == "montecarlo":
+        return montecarlo(args)
+    if args.command == "report":
+        return report(args)
     parser.print_help()
     return 0
 

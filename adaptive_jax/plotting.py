@@ -55,3 +55,74 @@ def north_finding_figure(path, realisation: dict, summary: dict, title: str = ""
         fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _arr(x):
+    return np.array([np.nan if v is None else v for v in x], dtype=float) if x is not None else None
+
+
+def montecarlo_figure(path, summary: dict, title: str = ""):
+    """Accuracy curves of a Monte Carlo study from `MonteCarloResult.summary()`: per unit, RMSE
+    (solid) and RMS computed SD (dashed) of every estimator over time with the stored bounds;
+    calibration RMSE / RMS SD with its Monte Carlo interval; mean hypothesis probabilities
+    (solid) and the fraction of runs decided for each hypothesis (dashed)."""
+    plt = _pyplot()
+    t = _arr(summary["time"])
+    quantities = summary["quantities"]
+    units = summary["metrics"]["quantities"]
+    groups: dict[str, list] = {}
+    for name in quantities:
+        groups.setdefault(units[name].get("unit", ""), []).append(name)
+    calibrated = [n for n in quantities if "ratio" in quantities[n]]
+    hyps = summary.get("hypotheses") or []
+    has_h = summary.get("probability_mean") is not None and bool(hyps)
+    npanel = len(groups) + bool(calibrated) + has_h
+    fig, axes = plt.subplots(
+        1, max(npanel, 1), figsize=(5.2 * max(npanel, 1), 4.6), constrained_layout=True
+    )
+    axes = np.atleast_1d(axes)
+    bounds = (summary.get("extra") or {}).get("bounds", {})
+    blabel = (summary.get("extra") or {}).get("bound_label", "bound")
+    colors = {n: f"C{i}" for i, n in enumerate(quantities)}
+    xl = "t, s" if summary["metrics"].get("dt") is not None else "saved step"
+    a = 0
+    for unit, names in groups.items():
+        ax = axes[a]
+        a += 1
+        for n in names:
+            s = quantities[n]
+            ax.semilogy(t, _arr(s["rmse"]), color=colors[n], label=f"{n} RMSE")
+            if "rms_sd" in s:
+                ax.semilogy(t, _arr(s["rms_sd"]), "--", color=colors[n], label=f"{n} RMS SD")
+            if n in bounds:
+                ax.semilogy(t, _arr(bounds[n]), color="k", lw=1, label=f"{blabel} ({n})")
+        ax.set(xlabel=xl, ylabel=unit, title=f"accuracy over {summary['runs']} runs")
+        ax.legend(fontsize=7, loc="upper right")
+    if calibrated:
+        ax = axes[a]
+        a += 1
+        for n in calibrated:
+            s = quantities[n]
+            ax.plot(t, _arr(s["ratio"]), color=colors[n], label=n)
+            ax.fill_between(t, _arr(s["ratio_lo"]), _arr(s["ratio_hi"]), color=colors[n], alpha=0.2)
+        ax.axhline(1.0, color="k", lw=0.7)
+        ax.set_ylim(0, 3)
+        ax.set(xlabel=xl, ylabel="RMSE / RMS SD", title="calibration (95 % MC interval)")
+        ax.legend(fontsize=7, loc="upper right")
+    if has_h:
+        ax = axes[a]
+        pm = np.array(summary["probability_mean"], dtype=float)
+        dec = summary.get("decided_fraction")
+        for k, h in enumerate(hyps):
+            ax.plot(t, pm[:, k], color=f"C{k}", label=f"P({h}) mean")
+            if dec is not None:
+                ax.plot(
+                    t, np.array(dec, dtype=float)[:, k], "--", color=f"C{k}", label=f"decided {h}"
+                )
+        ax.set_ylim(-0.02, 1.02)
+        ax.set(xlabel=xl, ylabel="probability / fraction of runs", title="hypotheses")
+        ax.legend(fontsize=7, loc="center right")
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

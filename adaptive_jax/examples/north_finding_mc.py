@@ -1,0 +1,85 @@
+"""North finding as a Monte Carlo study (`adaptive_jax.monte_carlo`, DESIGN.md §8).
+
+One run = `north_finding.simulate_run` (uniform random true heading) + `estimate_run` (the
+adaptive bank and both LSQ baselines) at a `NorthFinding` config. Quantities:
+
+- adaptive: heading error (wrapped to (−180, 180] deg) and the bank's computed SD;
+- lsq, lsq_trend: least squares on [cos, sin, 1] and [cos, sin, 1, t], errors and formal SDs;
+- sigma_w (Wiener truth only): posterior mean of σ_w − true σ_w and its posterior SD, deg/s.
+
+The exact Cramér–Rao bound of the heading (`heading_bound`, deg, at the saved steps) is stored
+in study.json as extra["bounds"]["adaptive"] when the study is created.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..montecarlo import Metrics, Quantity, monte_carlo
+from . import north_finding as nf
+
+
+def run_fn(cfg: nf.NorthFinding):
+    """key -> per-run outputs of `estimate_run`, plus heading_true (rad) and sigma_w_error."""
+
+    def one(key):
+        K, _, ys = nf.simulate_run(cfg, key)
+        out = nf.estimate_run(cfg, K, ys)
+        out["heading_true"] = K
+        if cfg.drift == "wiener":
+            out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
+        return out
+
+    return one
+
+
+def saved_steps(cfg: nf.NorthFinding) -> np.ndarray:
+    """0-based step indices of the saved steps."""
+    return np.round(nf.saved_times(cfg) / cfg.dt_s).astype(int) - 1
+
+
+def metrics(cfg: nf.NorthFinding) -> Metrics:
+    q = {
+        "adaptive": Quantity("error_deg", "sd_deg", "deg"),
+        "lsq": Quantity("lsq_error_deg", "lsq_sd_deg", "deg"),
+        "lsq_trend": Quantity("lsq_trend_error_deg", "lsq_trend_sd_deg", "deg"),
+    }
+    if cfg.drift == "wiener":
+        q["sigma_w"] = Quantity("sigma_w_error", "sigma_w_sd", "deg/s")
+    return Metrics(
+        quantities=q,
+        probabilities="probabilities",
+        decision="decision",
+        decision_step="decision_step",
+        hypotheses=cfg.hypothesis_names,
+        true_hypothesis=cfg.true_index,
+        saved_steps=tuple(saved_steps(cfg).tolist()),
+        dt=cfg.dt_s,
+    )
+
+
+def settings(cfg: nf.NorthFinding, seed: int) -> dict:
+    return {"problem": "north-finding", "config": dataclasses.asdict(cfg), "seed": int(seed)}
+
+
+def bound_extra(cfg: nf.NorthFinding) -> dict:
+    b = np.degrees(np.asarray(nf.heading_bound(cfg)))[saved_steps(cfg)]
+    return {"bounds": {"adaptive": b.tolist()}, "bound_label": "Cramér–Rao bound"}
+
+
+def study(cfg: nf.NorthFinding, runs: int, seed: int = 0, *, bound: bool = True, **kwargs):
+    """`monte_carlo` of the north-finding problem; kwargs go to `monte_carlo` (chunk, out,
+    resume, progress, devices, keep_runs, on_chunk). Run r uses fold_in(PRNGKey(seed), r)."""
+    import jax
+
+    return monte_carlo(
+        run_fn(cfg),
+        runs,
+        jax.random.PRNGKey(seed),
+        metrics=metrics(cfg),
+        settings=settings(cfg, seed),
+        extra=(lambda: bound_extra(cfg)) if bound else None,
+        **kwargs,
+    )

@@ -1,0 +1,96 @@
+"""Monte Carlo throughput: the north-finding study (default settings, 300 s records) through
+`adaptive_jax.monte_carlo` with an output folder, as `adaptive-jax montecarlo north-finding`.
+
+Target (issue 5): 1000 runs × 300 s in under 5 minutes on this 2-core machine.
+
+Reports compile + first chunk apart from the steady state: the first chunk's wall time minus
+the steady per-chunk time ≈ compile; runs/s over the chunks after the first; the whole
+study's wall time (including the Cramér–Rao bound computed when the study is created, and the
+final reduction) and an extrapolation to 1000 runs = compile + 1000 / (steady runs/s).
+
+    python benchmarks/montecarlo_speed.py --runs 200          # ~3-4 min here
+    python benchmarks/montecarlo_speed.py --runs 1000 --chunk 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from adaptive_jax.examples import north_finding as nf  # noqa: E402
+from adaptive_jax.examples import north_finding_mc as nfm  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=200)
+    ap.add_argument("--chunk", type=int, default=32)
+    ap.add_argument("--duration", type=float, default=300.0)
+    ap.add_argument("--out", default=None, help="study folder (default: a temporary one)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    cfg = nf.NorthFinding(duration_s=args.duration)
+    tmp = None
+    out = args.out
+    if out is None:
+        tmp = tempfile.mkdtemp(prefix="mc_speed_")
+        out = os.path.join(tmp, "study")
+    stamps = []
+
+    t0 = time.perf_counter()
+    try:
+        res = nfm.study(
+            cfg,
+            args.runs,
+            0,
+            chunk=args.chunk,
+            out=out,
+            on_chunk=lambda i: stamps.append(time.perf_counter()),
+        )
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    total = time.perf_counter() - t0
+    first = stamps[0] - t0
+    nch = len(stamps)
+    if nch > 1:
+        # full chunks after the first (the last may be partial)
+        steady_runs = min(args.chunk * (nch - 1), args.runs - args.chunk)
+        steady = steady_runs / (stamps[-1] - stamps[0])
+    else:
+        steady = args.runs / first
+    compile_s = max(first - args.chunk / steady, 0.0)
+    extrap = compile_s + 1000 / steady
+    info = {
+        "machine": f"{platform.machine()} {os.cpu_count()} cores",
+        "jax": jax.__version__,
+        "devices": len(jax.local_devices()),
+        "runs": args.runs,
+        "chunk": args.chunk,
+        "duration_s": args.duration,
+        "total_s": total,
+        "first_chunk_s": first,
+        "compile_estimate_s": compile_s,
+        "steady_runs_per_s": steady,
+        "extrapolated_1000_runs_s": extrap,
+        "adaptive_rmse_end_deg": float(res.quantities["adaptive"]["rmse"][-1]),
+        "bound_end_deg": res.extra["bounds"]["adaptive"][-1],
+    }
+    for k, v in info.items():
+        print(f"{k:>26}: {v:.4g}" if isinstance(v, float) else f"{k:>26}: {v}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(info, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
