@@ -38,3 +38,9 @@ from .montecarlo import Quantity as Quantity
 from .montecarlo import load_runs as load_runs
 from .montecarlo import load_study as load_study
 from .montecarlo import monte_carlo as monte_carlo
+from .identify import CANDIDATES as CANDIDATES
+from .identify import Identification as Identification
+from .identify import allan_deviation as allan_deviation
+from .identify import candidate_hypotheses as candidate_hypotheses
+from .identify import identify as identify_error_model
+from .identify import theoretical_adev as theoretical_adev

@@ -1,0 +1,789 @@
+"""Sensor error model identification: which error structure, which parameters (static gyro).
+
+The measurements are the sensor's own errors (a static gyro: rate output minus nothing); each
+hypothesis is a candidate error structure built from the shaping-filter components, and the bank
+gives the posterior probability of each structure and the posterior of its parameters.
+
+Components and their parameters (per-sample quantities at the rate `f` the bank runs at):
+
+- ``B``   random constant (turn-on bias): `RandomConstant`, diffuse prior N(0, s_b²) with
+  s_b = 10 (|mean| + SD) of the record (shared by every structure, so it cancels in the
+  probabilities); reported as the posterior mean of its state.
+- ``WN``  white rate noise (angle random walk): `WhiteNoise(sigma_wn)`, σ = per-sample SD.
+  ARW N = σ/√f  [deg/√s] = 60 σ/√f [deg/√h].
+- ``RW``  Wiener rate (rate random walk): `RandomWalk(sigma_rw)`, σ_w = per-sample increment SD.
+  RRW K = σ_w √f [deg/s/√s] = 3600·60 σ_w √f [deg/h/√h].
+- ``GM``  first-order Gauss–Markov (bias-instability surrogate): `GaussMarkov(sigma_gm, tau_gm)`,
+  stationary SD σ_gm [deg/s] (×3600 → deg/h), correlation time τ [s]. ``2GM`` adds a second one
+  (`sigma_gm2`, `tau_gm2`, τ₂ > τ₁): two GMs spread over a decade approximate a flicker floor.
+- ``Q``   quantisation (LSB q): a fixed white component of variance q²/12 per raw sample (valid
+  when the noise SD is well above q, checked); with it the grid parameter `sigma_wn` is the
+  sensor's own white noise, without it the quantisation is inside `sigma_wn`. For a rate
+  output, quantisation is white rate noise: it adds to the τ^-1/2 (ARW) part of the Allan
+  deviation, not a τ^-1 term.
+
+Structures are '+'-joined names (``"WN+B+GM+RW"``); `CANDIDATES` is the usual set.
+
+Averaging/decimation by N (block means, `decimate`): the bank then runs at f/N. In physical
+units (ARW, RRW, σ_gm, τ) the model is the same; per sample at the new rate (exact discrete
+forms of the Allan variance, see `decimated_theta`): σ_wn² → σ_wn²/N − σ_w²(N²−1)/(6N)
+(the block means smooth the walk's within-block part: a negative white term), σ_w → σ_w √N,
+GM σ and τ unchanged
+(the block mean of a GM process is a GM process with the same τ up to O(N dt/τ), so candidate
+τ grids start at ≥ 20 samples of the decimated rate), quantisation variance q²/(12N).
+
+Grid extents of `candidate_hypotheses` (n samples at rate f, record T = n/f, σ̂ the white-noise
+SD read from the Allan variance at 1 and 2 samples, N̂ = σ̂/√f):
+
+- σ_wn: σ̂ · exp(±w), w = max(4/√n, 0.02), `n_wn` (7) log-spaced nodes;
+- σ_w (RW): from the Allan-variance crossover τₓ with the white noise, K²τₓ/3 = N̂²/τₓ,
+  τₓ ∈ [T/1000, T/10], `n_rw` (5) nodes;
+- GM: τ ∈ [20/f, T/20], `n_tau` (4) nodes; σ_gm from the ratio r of the GM's Allan deviation
+  at τ to the white noise's there, r ∈ [1, 10], `n_ratio` (3) nodes (explicit node list:
+  uniform prior = log-uniform in τ and r);
+- 2GM: τ₁ on the lower, τ₂ on the upper half of that τ range (3 nodes each), r on 2 nodes.
+
+A structure whose grid cannot be built (record too short for its τ range) is left out, with a
+note. Node priors are uniform on these (log-)grids, structures equally probable a priori.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ._grid import Hypothesis, Nodes
+from ._models import GaussMarkov, Param, RandomConstant, RandomWalk, WhiteNoise
+
+CANDIDATES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM")
+COMPONENTS = ("WN", "B", "RW", "GM", "2GM")
+DEG_S_TO_DEG_H = 3600.0
+SQRT_S_PER_SQRT_H = 60.0  # 1/√s = 60/√h
+_GM_ADEV_AT_TAU = math.sqrt(2 * (1 - 0.5 * (3 - 4 * math.exp(-1) + math.exp(-2))))  # ≈ 0.580
+
+
+# --------------------------------------------------------------------------------------------
+# Units
+
+
+def arw_from_sigma(sigma_wn, rate_hz):
+    """White per-sample SD σ [deg/s] at `rate_hz` → ARW [deg/√h] (= 60 σ/√f)."""
+    return np.asarray(sigma_wn) / np.sqrt(rate_hz) * SQRT_S_PER_SQRT_H
+
+
+def sigma_from_arw(arw_deg_sqrt_h, rate_hz):
+    """ARW [deg/√h] → white per-sample SD [deg/s] at `rate_hz`."""
+    return np.asarray(arw_deg_sqrt_h) / SQRT_S_PER_SQRT_H * np.sqrt(rate_hz)
+
+
+def rrw_from_sigma(sigma_rw, rate_hz):
+    """Random-walk per-sample increment SD σ_w [deg/s] → RRW [deg/h/√h] (= 216000 σ_w √f)."""
+    return np.asarray(sigma_rw) * np.sqrt(rate_hz) * DEG_S_TO_DEG_H * SQRT_S_PER_SQRT_H
+
+
+def sigma_from_rrw(rrw_deg_h_sqrt_h, rate_hz):
+    """RRW [deg/h/√h] → random-walk per-sample increment SD [deg/s] at `rate_hz`."""
+    return np.asarray(rrw_deg_h_sqrt_h) / (DEG_S_TO_DEG_H * SQRT_S_PER_SQRT_H) / np.sqrt(rate_hz)
+
+
+def quantisation_variance(q):
+    """Variance of uniform rounding error with step q: q²/12."""
+    return q * q / 12.0
+
+
+def to_physical(theta: dict, rate_hz: float) -> dict:
+    """Per-sample parameters at `rate_hz` → the usual units (keys gain their unit suffix)."""
+    out = {}
+    for k, v in theta.items():
+        if k == "sigma_wn":
+            out["arw_deg_sqrt_h"] = float(arw_from_sigma(v, rate_hz))
+        elif k == "sigma_rw":
+            out["rrw_deg_h_sqrt_h"] = float(rrw_from_sigma(v, rate_hz))
+        elif k.startswith("sigma_gm"):
+            out[k + "_deg_h"] = float(v) * DEG_S_TO_DEG_H
+        elif k.startswith("tau_gm"):
+            out[k + "_s"] = float(v)
+        else:
+            out[k] = float(v)
+    return out
+
+
+def decimated_theta(theta: dict, n: int) -> dict:
+    """Per-sample parameters at rate f → at f/n after averaging blocks of n (exact in Allan
+    variance for WN and RW; GM unchanged, accurate to O(n dt/τ))."""
+    out = dict(theta)
+    s_rw = float(theta.get("sigma_rw", 0.0))
+    if "sigma_wn" in theta:
+        out["sigma_wn"] = math.sqrt(
+            max(theta["sigma_wn"] ** 2 / n - s_rw**2 * (n * n - 1) / (6 * n), 0.0)
+        )
+    if "sigma_rw" in theta:
+        out["sigma_rw"] = s_rw * math.sqrt(n)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Data preparation
+
+
+def decimate(y, n: int) -> np.ndarray:
+    """Means of consecutive blocks of `n` samples (NaN-aware: mean of the finite samples of a
+    block, NaN when a block has none); a trailing partial block is dropped."""
+    y = np.asarray(y, dtype=float)
+    if int(n) != n or n < 1:
+        raise ValueError(f"decimation factor must be a positive integer, got {n}")
+    n = int(n)
+    if n == 1:
+        return y.copy()
+    k = y.shape[0] // n
+    blocks = y[: k * n].reshape(k, n)
+    good = np.isfinite(blocks)
+    cnt = good.sum(1)
+    s = np.where(good, blocks, 0.0).sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0, s / np.maximum(cnt, 1), np.nan)
+
+
+def load_record(path, key: str = "gyro", column: int | None = 0) -> np.ndarray:
+    """One column of an array in an .npz (or .npy) file, as float64. Clear errors for a missing
+    file/key, a column out of range, a record without finite values."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"data file {str(path)!r} does not exist")
+    try:
+        obj = np.load(path, allow_pickle=False)
+    except Exception as err:
+        raise ValueError(f"cannot read {str(path)!r} as .npz/.npy: {err}") from err
+    if isinstance(obj, np.lib.npyio.NpzFile):
+        with obj:
+            if key not in obj.files:
+                raise ValueError(f"{str(path)!r} has no array {key!r}; it holds {obj.files}")
+            arr = np.asarray(obj[key])
+    else:
+        arr = np.asarray(obj)
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"array {key!r} is not numeric (dtype {arr.dtype})")
+    arr = arr.astype(float)
+    if arr.ndim == 2:
+        if column is None:
+            column = 0
+        if not -arr.shape[1] <= column < arr.shape[1]:
+            raise ValueError(
+                f"column {column} is out of range: {key!r} has shape {arr.shape} "
+                f"(columns 0..{arr.shape[1] - 1})"
+            )
+        arr = arr[:, column]
+    elif arr.ndim != 1:
+        raise ValueError(f"array {key!r} must be 1-D or 2-D, got shape {arr.shape}")
+    if not np.any(np.isfinite(arr)):
+        raise ValueError(f"array {key!r} has no finite values")
+    return arr
+
+
+def data_folder() -> Path | None:
+    """The ADIS16405 folder: $ADAPTIVE_JAX_DATA, else ../shared/data/adis16405 from the repo
+    root; None when absent."""
+    env = os.environ.get("ADAPTIVE_JAX_DATA")
+    cands = [Path(env)] if env else []
+    root = Path(__file__).resolve().parent.parent
+    cands.append(root.parent / "shared" / "data" / "adis16405")
+    for c in cands:
+        if c.is_dir() and any(c.glob("imu*_gyro.npz")):
+            return c
+    return None
+
+
+# --------------------------------------------------------------------------------------------
+# Allan deviation
+
+
+def default_taus(n: int, rate_hz: float, per_decade: int = 8) -> np.ndarray:
+    """Log-spaced averaging times from 1 sample to n/3 samples (distinct sample counts)."""
+    top = max(1, n // 3)
+    m = np.unique(np.round(np.geomspace(1, top, max(2, int(per_decade * math.log10(top) + 1)))))
+    return m.astype(int) / rate_hz
+
+
+def allan_deviation(y, rate_hz: float, taus=None):
+    """Overlapping Allan deviation of rate samples y at `rate_hz` (cumulative-sum based, O(n)
+    per τ). Windows containing NaN are left out (missing samples). τ is rounded to whole
+    samples. Returns (taus, adev, n_terms); adev is NaN where fewer than one term exists."""
+    y = np.asarray(y, dtype=float)
+    n = y.shape[0]
+    if taus is None:
+        taus = default_taus(n, rate_hz)
+    m = np.maximum(1, np.round(np.asarray(taus, dtype=float) * rate_hz).astype(np.int64))
+    m = np.unique(m)
+    bad = ~np.isfinite(y)
+    x = np.concatenate([[0.0], np.cumsum(np.where(bad, 0.0, y))])  # integrated rate × f
+    c = np.concatenate([[0], np.cumsum(bad)])
+    adev = np.full(m.shape, np.nan)
+    terms = np.zeros(m.shape, dtype=np.int64)
+    for i, mi in enumerate(m):
+        if 2 * mi > n:
+            continue
+        d = x[2 * mi :] - 2 * x[mi:-mi] + x[: -2 * mi]
+        ok = (c[2 * mi :] - c[: -2 * mi]) == 0
+        k = int(ok.sum())
+        terms[i] = k
+        if k:
+            adev[i] = math.sqrt(float(np.sum(d[ok] ** 2)) / (2.0 * mi * mi * k))
+    return m / rate_hz, adev, terms
+
+
+def _gm_avar(sigma, tau, rate_hz, m):
+    """Exact Allan variance of a sampled stationary GM (AR(1)) process at m samples."""
+    phi = math.exp(-1.0 / (rate_hz * tau))
+    out = np.empty(m.shape)
+    for i, mi in enumerate(m):
+        mi = int(mi)
+        if mi <= 2000:  # direct sum over the autocovariance (no cancellation)
+            k = np.arange(1, 2 * mi)
+            a = np.where(k <= mi, 2 * mi - 3 * k, -(2 * mi - k)).astype(float)
+            r = phi**k
+            out[i] = (2 * mi + 2 * np.sum(a * r)) / (2.0 * mi * mi)
+        else:
+            om = -math.expm1(-1.0 / (rate_hz * tau))  # 1 − φ
+            pm = -math.expm1(-mi / (rate_hz * tau))  # 1 − φ^m
+            var_mean = (mi * (1 + phi) / om - 2 * phi * pm / om**2) / mi**2
+            cov = phi * pm**2 / om**2 / mi**2
+            out[i] = var_mean - cov
+    return sigma**2 * out
+
+
+def theoretical_adev(structure: str, theta: dict, rate_hz: float, taus, quantisation=0.0):
+    """Allan deviation of a composed model at `taus` (whole samples at `rate_hz`), exact for
+    the sampled processes: WN σ²/m, RW σ_w²(2m²+1)/(6m), GM from its autocovariance, bias 0,
+    quantisation q²/(12m); components add in variance. theta holds per-sample parameters."""
+    comps = _parse(structure)
+    m = np.maximum(1, np.round(np.asarray(taus, dtype=float) * rate_hz)).astype(np.int64)
+    mf = m.astype(float)
+    avar = np.zeros(m.shape)
+    if "WN" in comps:
+        avar += theta["sigma_wn"] ** 2 / mf
+    if quantisation:
+        avar += quantisation_variance(quantisation) / mf
+    if "RW" in comps:
+        avar += theta["sigma_rw"] ** 2 * (2 * mf * mf + 1) / (6 * mf)
+    if "GM" in comps or "2GM" in comps:
+        avar += _gm_avar(theta["sigma_gm"], theta["tau_gm"], rate_hz, m)
+    if "2GM" in comps:
+        avar += _gm_avar(theta["sigma_gm2"], theta["tau_gm2"], rate_hz, m)
+    return np.sqrt(avar)
+
+
+# --------------------------------------------------------------------------------------------
+# Hypotheses
+
+
+def _parse(structure: str) -> tuple:
+    parts = tuple(p.strip().upper() for p in structure.split("+") if p.strip())
+    bad = [p for p in parts if p not in COMPONENTS]
+    if bad or not parts:
+        raise ValueError(
+            f"unknown component(s) {bad} in structure {structure!r}; components are "
+            f"{list(COMPONENTS)} joined by '+'"
+        )
+    if len(set(parts)) != len(parts):
+        raise ValueError(f"structure {structure!r} repeats a component")
+    if "GM" in parts and "2GM" in parts:
+        raise ValueError("use '2GM' alone for two Gauss-Markov terms")
+    return parts
+
+
+def structure_params(structure: str) -> tuple:
+    """Grid parameter names of a structure, in order."""
+    comps = _parse(structure)
+    names = []
+    if "WN" in comps:
+        names.append("sigma_wn")
+    if "RW" in comps:
+        names.append("sigma_rw")
+    if "GM" in comps or "2GM" in comps:
+        names += ["sigma_gm", "tau_gm"]
+    if "2GM" in comps:
+        names += ["sigma_gm2", "tau_gm2"]
+    return tuple(names)
+
+
+def error_model(structure: str, bias_sigma: float = 1.0, quantisation_sd: float = 0.0):
+    """The shaping filter of a structure. State order: bias, random walk, GM(s)."""
+    comps = _parse(structure)
+    parts = []
+    if "B" in comps:
+        parts.append(RandomConstant(bias_sigma))
+    if "RW" in comps:
+        parts.append(RandomWalk(Param("sigma_rw")))
+    if "GM" in comps or "2GM" in comps:
+        parts.append(GaussMarkov(Param("sigma_gm"), Param("tau_gm")))
+    if "2GM" in comps:
+        parts.append(GaussMarkov(Param("sigma_gm2"), Param("tau_gm2")))
+    if "WN" in comps:
+        parts.append(WhiteNoise(Param("sigma_wn")))
+    if quantisation_sd > 0:
+        parts.append(WhiteNoise(quantisation_sd))
+    model = parts[0]
+    for p in parts[1:]:
+        model = model + p
+    return model
+
+
+def white_sd_estimate(y) -> float:
+    """White-noise SD from the Allan variance at 1 and 2 samples, removing a term linear in
+    the averaging time (slow components): σ̂² = (4 A(1) − 2 A(2))/3 (A(1) if that is ≤ 0)."""
+    _, ad, _ = allan_deviation(y, 1.0, [1.0, 2.0])
+    a1, a2 = ad[0] ** 2, ad[1] ** 2
+    est = (4 * a1 - 2 * a2) / 3
+    return math.sqrt(est if est > 0 else a1)
+
+
+@dataclasses.dataclass
+class GridSpec:
+    """Extents of the candidate grids (see the module docstring)."""
+
+    n_wn: int = 7
+    wn_halfwidth: float | None = None  # log half-width; default max(4/√n, 0.02)
+    n_rw: int = 5
+    rw_crossover: tuple = (1e-3, 0.1)  # crossover τ as fractions of the record length
+    n_tau: int = 4
+    tau_range: tuple = (20.0, 0.05)  # (samples, fraction of the record)
+    n_ratio: int = 3
+    ratio_range: tuple = (1.0, 10.0)
+    n_tau2: int = 3
+    n_ratio2: int = 2
+
+
+def _gm_nodes(taus, ratios, n_hat):
+    """σ_gm for each (τ, r): the GM's Allan deviation at τ is r × the white noise's (N̂/√τ)."""
+    T, R = np.meshgrid(taus, ratios, indexing="ij")
+    S = R * n_hat / np.sqrt(T) / _GM_ADEV_AT_TAU
+    return S.reshape(-1), T.reshape(-1)
+
+
+def candidate_hypotheses(
+    data,
+    rate_hz: float,
+    structures: Sequence[str] = CANDIDATES,
+    *,
+    quantisation: float | None = None,
+    grid: GridSpec | None = None,
+    notes: list | None = None,
+) -> list[Hypothesis]:
+    """The candidate error structures with log-spaced grids from the data's scale and rate.
+
+    `data`: the record the bank will see (already decimated), NaN = missing. `quantisation`:
+    LSB of the (decimated) record's white quantisation, given as its per-sample SD² =
+    q²/12 (pass q; for a record decimated by N pass q/√N). Structures whose grid cannot be
+    built are left out, with a line in `notes`.
+    """
+    g = grid or GridSpec()
+    y = np.asarray(data, dtype=float)
+    fin = y[np.isfinite(y)]
+    n = int(fin.size)
+    if n < 10:
+        raise ValueError(f"record too short: {n} finite samples (need at least 10)")
+    f = float(rate_hz)
+    T = y.shape[0] / f
+    sd = float(np.std(fin))
+    bias_sigma = 10.0 * (abs(float(np.mean(fin))) + sd) + 1e-12
+    s_hat = white_sd_estimate(y)
+    q_sd = 0.0
+    if quantisation:
+        q_var = quantisation_variance(quantisation)
+        if s_hat**2 <= 4 * q_var:
+            raise ValueError(
+                f"quantisation step {quantisation:g} is not small against the white noise SD "
+                f"{s_hat:.3g}: rounding error is then not white; leave --quantisation out"
+            )
+        q_sd = math.sqrt(q_var)
+        s_hat = math.sqrt(s_hat**2 - q_var)
+    n_hat = s_hat / math.sqrt(f)  # ARW, deg/√s
+    w = g.wn_halfwidth if g.wn_halfwidth is not None else max(4 / math.sqrt(n), 0.02)
+    wn_axis = s_hat * np.exp(np.linspace(-w, w, g.n_wn))
+    t_lo, t_hi = g.tau_range[0] / f, g.tau_range[1] * T
+    lo_x, hi_x = g.rw_crossover
+    # K = √3 N̂ / τx  (deg/s/√s) → per-sample σ_w = K / √f
+    rw_axis = np.geomspace(
+        math.sqrt(3) * n_hat / (hi_x * T), math.sqrt(3) * n_hat / (lo_x * T), g.n_rw
+    ) / math.sqrt(f)
+    notes = notes if notes is not None else []
+    hyps = []
+    for s in structures:
+        comps = _parse(s)
+        grid_axes: dict = {}
+        if "WN" in comps:
+            grid_axes["sigma_wn"] = wn_axis
+        if "RW" in comps:
+            grid_axes["sigma_rw"] = rw_axis
+        if "GM" in comps or "2GM" in comps:
+            if not t_hi > 2 * t_lo:
+                notes.append(
+                    f"{s} left out: record of {T:.4g} s too short for its τ range "
+                    f"[{t_lo:.3g} s, {t_hi:.3g} s]"
+                )
+                continue
+            ratios = np.geomspace(*g.ratio_range, g.n_ratio)
+            if "2GM" in comps:
+                cut = math.sqrt(t_lo * t_hi)
+                r2 = np.geomspace(*g.ratio_range, g.n_ratio2)
+                s1, t1 = _gm_nodes(np.geomspace(t_lo, cut, g.n_tau2), r2, n_hat)
+                s2, t2 = _gm_nodes(np.geomspace(cut * 1.5, t_hi, g.n_tau2), r2, n_hat)
+                i1, i2 = np.meshgrid(np.arange(s1.size), np.arange(s2.size), indexing="ij")
+                i1, i2 = i1.reshape(-1), i2.reshape(-1)
+                gm = {"sigma_gm": s1[i1], "tau_gm": t1[i1], "sigma_gm2": s2[i2], "tau_gm2": t2[i2]}
+            else:
+                sg, tg = _gm_nodes(np.geomspace(t_lo, t_hi, g.n_tau), ratios, n_hat)
+                gm = {"sigma_gm": sg, "tau_gm": tg}
+            grid_axes.update(gm)
+        hyps.append(_hypothesis(s, grid_axes, bias_sigma, q_sd))
+    if not hyps:
+        raise ValueError("no candidate structure can be built for this record; " + "; ".join(notes))
+    if len(hyps) == 1 and len(structures) > 1:
+        notes.append(f"only {hyps[0].name} could be built: its probability is 1 by construction")
+    return hyps
+
+
+def _hypothesis(structure, axes: dict, bias_sigma, q_sd) -> Hypothesis:
+    """Product of the per-component node lists as one explicit node list (uniform prior)."""
+    names = structure_params(structure)
+    groups = []  # tuples of names that vary together
+    seen = set()
+    for k in names:
+        if k in seen:
+            continue
+        if k.startswith(("sigma_gm", "tau_gm")):
+            grp = tuple(x for x in names if x.startswith(("sigma_gm", "tau_gm")))
+        else:
+            grp = (k,)
+        seen.update(grp)
+        groups.append(grp)
+    sizes = [len(axes[grp[0]]) for grp in groups]
+    idx = np.meshgrid(*[np.arange(s) for s in sizes], indexing="ij")
+    values = {}
+    for grp, ii in zip(groups, idx, strict=True):
+        for k in grp:
+            values[k] = np.asarray(axes[k])[ii.reshape(-1)]
+    model = error_model(structure, bias_sigma, q_sd)
+    return Hypothesis(model, Nodes({k: values[k] for k in names}), name=structure)
+
+
+# --------------------------------------------------------------------------------------------
+# Identification
+
+
+@dataclasses.dataclass
+class Identification:
+    """Result of `identify` (all arrays numpy). Per-sample parameters refer to `rate_hz` (the
+    rate after decimation); `physical` holds them in the usual units."""
+
+    structures: list
+    rate_hz: float
+    raw_rate_hz: float
+    decimate: int
+    n_samples: int
+    n_missing: int
+    time_s: np.ndarray  # (S,) time of the saved steps from the record start
+    probabilities: np.ndarray  # (S, K)
+    decided: str | None
+    decided_time_s: float | None
+    best: str
+    theta: dict  # per structure: {name: mean} at the end (per sample, rate_hz)
+    theta_sd: dict
+    physical: dict  # per structure: {name: mean}, {name_sd: sd} in the usual units
+    bias: dict  # per structure: posterior mean and SD of the bias state, deg/s
+    quantisation_sd: float
+    notes: list
+
+    def message(self) -> str:
+        if self.decided is not None:
+            return (
+                f"decided: {self.decided} (probability > threshold) at t = "
+                f"{self.decided_time_s:.4g} s of {self.time_s[-1]:.4g} s"
+            )
+        return (
+            f"no decision: no structure reached the threshold within the record "
+            f"({self.time_s[-1]:.4g} s); most probable {self.best} with probability "
+            f"{self.probabilities[-1, self.structures.index(self.best)]:.3f}"
+        )
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["time_s"] = self.time_s.tolist()
+        d["probabilities"] = {
+            s: self.probabilities[:, k].tolist() for k, s in enumerate(self.structures)
+        }
+        d["final_probabilities"] = {
+            s: float(self.probabilities[-1, k]) for k, s in enumerate(self.structures)
+        }
+        d["message"] = self.message()
+        return d
+
+
+def identify(
+    data,
+    rate_hz: float,
+    structures: Sequence[str] = CANDIDATES,
+    *,
+    decimate_by: int = 1,
+    quantisation: float | None = None,
+    threshold: float = 0.99,
+    grid: GridSpec | None = None,
+    n_saves: int = 200,
+    chunk_size: int | None = None,
+    hypotheses: Sequence[Hypothesis] | None = None,
+) -> Identification:
+    """Run the bank of candidate error structures over a static record.
+
+    data: (n,) rate samples at `rate_hz` (NaN = missing); averaged in blocks of `decimate_by`
+    first. `quantisation`: the raw LSB (its q²/12 enters as a fixed white term, scaled 1/N by
+    the averaging). About `n_saves` summaries are kept; long records go through the bank in
+    time chunks of `chunk_size` steps (default: 50 saves' worth, a multiple of save_every).
+    """
+    import jax.numpy as jnp
+
+    from ._bank import run_bank
+
+    y_raw = np.asarray(data, dtype=float)
+    if y_raw.ndim != 1:
+        raise ValueError(f"data must be 1-D, got shape {y_raw.shape}")
+    y = decimate(y_raw, decimate_by)
+    f = float(rate_hz) / decimate_by
+    n = y.shape[0]
+    n_missing = int(np.sum(~np.isfinite(y)))
+    notes: list = []
+    if n - n_missing < 10:
+        raise ValueError(
+            f"record too short: {n - n_missing} finite samples after decimation by "
+            f"{decimate_by} (need at least 10)"
+        )
+    q = quantisation / math.sqrt(decimate_by) if quantisation else None
+    hyps = list(hypotheses) if hypotheses is not None else None
+    if hyps is None:
+        hyps = candidate_hypotheses(y, f, structures, quantisation=q, grid=grid, notes=notes)
+    names = [h.name for h in hyps]
+    save_every = max(1, n // max(1, n_saves))
+    if chunk_size is None:
+        chunk_size = save_every * 50
+    chunk_size = max(save_every, chunk_size // save_every * save_every)
+    ts = jnp.arange(1, n + 1) / f
+    res = run_bank(
+        hyps, jnp.asarray(y), ts, save_every=save_every, threshold=threshold, chunk_size=chunk_size
+    )
+    probs = np.asarray(res.probabilities)
+    saved = np.asarray(res.saved_steps)
+    dec = int(res.decision)
+    theta, theta_sd, phys, bias = {}, {}, {}, {}
+    for s in names:
+        r = res[s]
+        theta[s] = {k: float(v[-1]) for k, v in r["theta_mean"].items()}
+        theta_sd[s] = {k: float(v[-1]) for k, v in r["theta_sd"].items()}
+        p = to_physical(theta[s], f)
+        psd = {k + "_sd": v for k, v in to_physical(theta_sd[s], f).items()}
+        phys[s] = {**p, **psd}
+        xm, xc = np.asarray(r["x_mean"][-1]), np.asarray(r["x_cov"][-1])
+        bias[s] = (
+            {"bias_deg_s": float(xm[0]), "bias_sd_deg_s": float(math.sqrt(max(xc[0, 0], 0)))}
+            if "B" in _parse(s)
+            else {}
+        )
+    best = names[int(np.argmax(probs[-1]))]
+    return Identification(
+        structures=names,
+        rate_hz=f,
+        raw_rate_hz=float(rate_hz),
+        decimate=int(decimate_by),
+        n_samples=n,
+        n_missing=n_missing,
+        time_s=(saved + 1) / f,
+        probabilities=probs,
+        decided=names[dec] if dec >= 0 else None,
+        decided_time_s=float((int(res.decision_step) + 1) / f) if dec >= 0 else None,
+        best=best,
+        theta=theta,
+        theta_sd=theta_sd,
+        physical=phys,
+        bias=bias,
+        quantisation_sd=math.sqrt(quantisation_variance(q)) if q else 0.0,
+        notes=notes,
+    )
+
+
+def raw_theta(ident: Identification, structure: str | None = None) -> dict:
+    """The identified per-sample parameters converted back to the raw (undecimated) rate
+    (inverse of `decimated_theta`)."""
+    s = structure or ident.decided or ident.best
+    th = dict(ident.theta[s])
+    n = ident.decimate
+    if n == 1:
+        return th
+    s_rw = th.get("sigma_rw", 0.0) / math.sqrt(n)
+    if "sigma_rw" in th:
+        th["sigma_rw"] = s_rw
+    if "sigma_wn" in th:
+        th["sigma_wn"] = math.sqrt(n * th["sigma_wn"] ** 2 + s_rw**2 * (n * n - 1) / 6)
+    return th
+
+
+def model_adev(ident: Identification, taus, structure: str | None = None):
+    """Allan deviation implied by an identified structure (default: decided, else best) at
+    `taus`, evaluated exactly at the raw rate (so τ may go below one decimated sample)."""
+    s = structure or ident.decided or ident.best
+    q = ident.quantisation_sd * math.sqrt(12 * ident.decimate) if ident.quantisation_sd else 0.0
+    return theoretical_adev(s, raw_theta(ident, s), ident.raw_rate_hz, taus, quantisation=q)
+
+
+# --------------------------------------------------------------------------------------------
+# Figure and CLI
+
+
+def identification_figure(path, ident: Identification, taus, adev, title: str = ""):
+    """Left: structure probabilities over time. Right: the data's Allan deviation with the
+    identified model's (and its components') overlaid."""
+    from .plotting import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), constrained_layout=True)
+    ax = axes[0]
+    for k, s in enumerate(ident.structures):
+        ax.plot(ident.time_s, ident.probabilities[:, k], label=s)
+    if ident.decided_time_s is not None:
+        ax.axvline(ident.decided_time_s, color="0.5", ls=":", lw=1)
+    ax.set(xscale="log", ylim=(-0.02, 1.02), xlabel="t, s", ylabel="posterior probability")
+    ax.set_title("structure probabilities")
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    ok = np.isfinite(adev)
+    ax.loglog(taus[ok], adev[ok], "k.", ms=4, label="data (overlapping ADEV)")
+    s = ident.decided or ident.best
+    tt = taus
+    ax.loglog(tt, model_adev(ident, tt), "C3-", lw=1.5, label=f"model {s}")
+    th = raw_theta(ident, s)
+    for comp in _parse(s):
+        if comp == "B":
+            continue
+        part = {"WN": "WN", "RW": "RW", "GM": "GM", "2GM": "2GM"}[comp]
+        sub = dict(th)
+        if comp == "2GM":
+            sub = {"sigma_gm": th["sigma_gm2"], "tau_gm": th["tau_gm2"]}
+            part = "GM"
+        ax.loglog(
+            tt, theoretical_adev(part, sub, ident.raw_rate_hz, tt), "--", lw=0.8, label=f"  {comp}"
+        )
+    ax.set(xlabel="τ, s", ylabel="Allan deviation, deg/s", title=title or "Allan deviation")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def add_identify_parser(subparsers):
+    """Register `adaptive-jax identify` on an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "identify",
+        help="identify a static sensor's error model (structure probabilities, parameters)",
+        description="Run the bank of candidate error structures (" + ", ".join(CANDIDATES) + ") "
+        "over a static record; report structure probabilities over time, the decision and its "
+        "time, parameters with SDs (ARW deg/√h, RRW deg/h/√h, GM σ deg/h, τ s), and a figure.",
+    )
+    p.add_argument("--data", required=True, help=".npz (or .npy) file")
+    p.add_argument("--key", default="gyro", help="array name in the .npz (gyro)")
+    p.add_argument("--column", type=int, default=0, help="column of a 2-D array (0)")
+    p.add_argument("--rate", type=float, required=True, help="sample rate, Hz")
+    p.add_argument("--decimate", type=int, default=1, help="average blocks of N samples (1)")
+    p.add_argument(
+        "--hypotheses", nargs="+", default=list(CANDIDATES), help="structures, e.g. WN+B+GM"
+    )
+    p.add_argument("--max-samples", type=int, default=None, help="use the first N raw samples")
+    p.add_argument("--quantisation", type=float, default=None, help="LSB, same unit as data")
+    p.add_argument("--threshold", type=float, default=0.99, help="decision threshold (0.99)")
+    p.add_argument("--json", default=None, help="summary JSON path")
+    p.add_argument("--plot", default=None, help="figure path")
+    p.set_defaults(handler=identify_command)
+    return p
+
+
+def identify_command(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        y = load_record(args.data, args.key, args.column)
+        if args.max_samples is not None:
+            if args.max_samples < 1:
+                raise ValueError(f"--max-samples must be >= 1, got {args.max_samples}")
+            y = y[: args.max_samples]
+        if not args.rate > 0:
+            raise ValueError(f"--rate must be > 0, got {args.rate}")
+        t0 = time.perf_counter()
+        ident = identify(
+            y,
+            args.rate,
+            args.hypotheses,
+            decimate_by=args.decimate,
+            quantisation=args.quantisation,
+            threshold=args.threshold,
+        )
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from err
+    wall = time.perf_counter() - t0
+    print(
+        f"{args.data}[{args.key}][:, {args.column}]: {ident.n_samples} samples at "
+        f"{ident.rate_hz:g} Hz (decimated by {ident.decimate}), {ident.n_missing} missing"
+    )
+    for note in ident.notes:
+        print(f"note: {note}")
+    print(f"{'structure':>12} {'P(end)':>8}  parameters (usual units, ± SD)")
+    for k, s in enumerate(ident.structures):
+        ph = ident.physical[s]
+        txt = ", ".join(f"{a} {ph[a]:.4g} ± {ph[a + '_sd']:.2g}" for a in ph if a + "_sd" in ph)
+        print(f"{s:>12} {ident.probabilities[-1, k]:8.4f}  {txt}")
+    print(ident.message())
+    taus, adev, _ = allan_deviation(y, args.rate)
+    s = ident.decided or ident.best
+    sel = np.isfinite(adev)
+    mad = model_adev(ident, taus[sel])
+    i1 = int(np.argmin(np.abs(taus - 1.0)))
+    arw_adev = adev[i1] * SQRT_S_PER_SQRT_H
+    if "arw_deg_sqrt_h" in ident.physical[s]:
+        print(
+            f"ARW {ident.physical[s]['arw_deg_sqrt_h']:.4g} deg/√h; Allan deviation at "
+            f"τ = {taus[i1]:.3g} s reads {arw_adev:.4g} deg/√h"
+        )
+    print(f"(wall time {wall:.1f} s)")
+    if args.json:
+        out = ident.to_dict()
+        out["settings"] = {k: v for k, v in vars(args).items() if k != "handler"}
+        out["wall_time_s"] = wall
+        out["adev"] = {
+            "tau_s": taus.tolist(),
+            "data": [None if not np.isfinite(v) else float(v) for v in adev],
+            "model_tau_s": taus[sel].tolist(),
+            "model": mad.tolist(),
+        }
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+        print(f"summary written to {args.json}")
+    if args.plot:
+        identification_figure(args.plot, ident, taus, adev, title=f"{Path(args.data).name}")
+        print(f"figure written to {args.plot}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="adaptive-jax")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_identify_parser(sub)
+    args = parser.parse_args(argv)
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

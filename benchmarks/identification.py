@@ -1,0 +1,161 @@
+"""Sensor error identification study (issue 7): simulated structures and the ADIS16405 data.
+
+    python benchmarks/identification.py --part sim --runs 20 --length 10000
+    python benchmarks/identification.py --part real --decimate 100
+
+Simulated: each structure of the candidate set as truth at 1 Hz (parameters below, inside the
+grids), `--runs` records of `--length` samples; the grids are built once per truth from run 0's
+record (`candidate_hypotheses`) and shared by all its runs (one compiled, vmapped bank). Reports
+the fraction of runs whose true structure has probability > 0.99 at the end and at earlier
+times, and per parameter RMSE / RMS computed SD (in the decided-true runs).
+Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import adaptive_jax as aj  # noqa: E402
+from adaptive_jax import identify as idn  # noqa: E402
+
+RATE = 1.0
+S_WN = 0.04  # deg/s per sample at 1 Hz: ARW 2.4 deg/√h
+TRUTH = {
+    "WN+B": {"sigma_wn": S_WN},
+    "WN+B+RW": {"sigma_wn": S_WN, "sigma_rw": 6.9e-4},
+    "WN+B+GM": {"sigma_wn": S_WN, "sigma_gm": 0.0276, "tau_gm": 100.0},
+    "WN+B+GM+RW": {"sigma_wn": S_WN, "sigma_rw": 6.9e-4, "sigma_gm": 0.0276, "tau_gm": 100.0},
+    "WN+B+2GM": {
+        "sigma_wn": S_WN,
+        "sigma_gm": 0.0378,
+        "tau_gm": 30.0,
+        "sigma_gm2": 0.012,
+        "tau_gm2": 300.0,
+    },
+}
+
+
+def simulated(runs, length, seed=0, save_every=100):
+    ts = jnp.arange(1, length + 1) / RATE
+    out = {}
+    for s, th in TRUTH.items():
+        model = idn.error_model(s, bias_sigma=0.5)
+        keys = jax.random.split(jax.random.PRNGKey(seed + list(TRUTH).index(s)), runs)
+        ys = jax.vmap(lambda k, m=model, th=th: aj.simulate(m, th, k, ts)[1][:, 0])(keys)
+        hyps = idn.candidate_hypotheses(np.asarray(ys[0]), RATE)
+        names = [h.name for h in hyps]
+        k_true = names.index(s)
+
+        @eqx.filter_jit
+        def run(ys, hyps=hyps, k_true=k_true):
+            def one(y):
+                r = aj.run_bank(hyps, y, ts, save_every=save_every)
+                return r.probabilities, r.theta_mean[k_true], r.theta_sd[k_true]
+
+            return jax.lax.map(one, ys)
+
+        t0 = time.perf_counter()
+        probs, mean, sd = run(ys)
+        probs = np.asarray(probs)
+        wall = time.perf_counter() - t0
+        t = (np.arange(save_every - 1, length, save_every) + 1) / RATE
+        correct = probs[:, :, k_true] > 0.99  # (R, S)
+        ok = correct[:, -1]
+        calib = {}
+        for k in th:
+            err = np.asarray(mean[k])[:, -1] - th[k]
+            sdv = np.asarray(sd[k])[:, -1]
+            calib[k] = {
+                "truth": th[k],
+                "rmse": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
+                "rms_sd": float(np.sqrt(np.mean(sdv[ok] ** 2))) if ok.any() else None,
+            }
+            if ok.any() and calib[k]["rms_sd"] > 0:
+                calib[k]["ratio"] = calib[k]["rmse"] / calib[k]["rms_sd"]
+        out[s] = {
+            "fraction_correct_end": float(ok.mean()),
+            "fraction_correct_vs_time": {
+                f"{tt:g}": float(correct[:, i].mean())
+                for i, tt in enumerate(t)
+                if (i + 1) % max(1, len(t) // 10) == 0
+            },
+            "mean_final_probabilities": dict(
+                zip(names, probs[:, -1].mean(0).tolist(), strict=True)
+            ),
+            "calibration": calib,
+            "wall_s": wall,
+        }
+        print(s, json.dumps(out[s]), flush=True)
+    return out
+
+
+def real(decimate, files=range(1, 7), axes=range(3)):
+    folder = idn.data_folder()
+    if folder is None:
+        print(
+            "real part skipped: data folder absent (../shared/data/adis16405 or $ADAPTIVE_JAX_DATA)"
+        )
+        return {}
+    taus = np.geomspace(0.1, 300, 25)
+    out = {}
+    for i in files:
+        g = np.load(folder / f"imu{i}_gyro.npz")["gyro"]
+        for c in axes:
+            y = g[:, c]
+            t0 = time.perf_counter()
+            r = idn.identify(y, 100.0, decimate_by=decimate, quantisation=0.05)
+            wall = time.perf_counter() - t0
+            _, ad, _ = idn.allan_deviation(y, 100.0, taus)
+            ma = idn.model_adev(r, taus)
+            s = r.decided or r.best
+            # ARW incl. quantisation (the white part the Allan deviation sees)
+            arw_tot = float(np.sqrt(r.theta[s]["sigma_wn"] ** 2 + r.quantisation_sd**2))
+            arw_tot = float(idn.arw_from_sigma(arw_tot, r.rate_hz))
+            _, ad1, _ = idn.allan_deviation(y, 100.0, [1.0])
+            row = {
+                "structure": s,
+                "decided": r.decided,
+                "decided_time_s": r.decided_time_s,
+                "p_end": float(r.probabilities[-1, r.structures.index(s)]),
+                "arw_deg_sqrt_h": r.physical[s]["arw_deg_sqrt_h"],
+                "arw_total_deg_sqrt_h": arw_tot,
+                "adev_1s_deg_sqrt_h": float(ad1[0] * 60),
+                "arw_vs_adev1s": arw_tot / float(ad1[0] * 60) - 1,
+                "max_adev_rel_err": float(np.max(np.abs(ma / ad - 1))),
+                "physical": r.physical[s],
+                "wall_s": wall,
+            }
+            out[f"imu{i}-{'xyz'[c]}"] = row
+            print(f"imu{i}-{'xyz'[c]}", json.dumps(row), flush=True)
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--part", choices=("sim", "real", "both"), default="both")
+    p.add_argument("--runs", type=int, default=100)
+    p.add_argument("--length", type=int, default=10000)
+    p.add_argument("--decimate", type=int, default=100)
+    p.add_argument("--json", default=None)
+    a = p.parse_args()
+    res = {}
+    if a.part in ("sim", "both"):
+        res["simulated"] = simulated(a.runs, a.length)
+    if a.part in ("real", "both"):
+        res["real"] = real(a.decimate)
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(res, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

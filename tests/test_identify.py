@@ -1,0 +1,216 @@
+"""Sensor error identification: units, Allan deviation, decimation, identification, bad input."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import adaptive_jax as aj
+from adaptive_jax import cli
+from adaptive_jax import identify as idn
+
+
+def test_unit_conversions():
+    # WN: σ = 0.4 deg/s per sample at 100 Hz → N = 0.04 deg/√s = 2.4 deg/√h
+    assert idn.arw_from_sigma(0.4, 100.0) == pytest.approx(2.4)
+    assert idn.sigma_from_arw(2.4, 100.0) == pytest.approx(0.4)
+    # RW: σ_w = 1e-5 deg/s per sample at 100 Hz → K = 1e-4 deg/s/√s = 21.6 deg/h/√h
+    assert idn.rrw_from_sigma(1e-5, 100.0) == pytest.approx(1e-4 * 3600 * 60)
+    assert idn.sigma_from_rrw(21.6, 100.0) == pytest.approx(1e-5)
+    # Allan-deviation readings: ADEV(1 s) = N for white noise, ADEV(3 s) = K for a walk
+    n_adev = idn.theoretical_adev("WN", {"sigma_wn": 0.4}, 100.0, [1.0])[0]
+    assert n_adev * 60 == pytest.approx(2.4)
+    k_adev = idn.theoretical_adev("RW", {"sigma_rw": 1e-5}, 100.0, [3.0])[0]
+    assert k_adev * 3600 * 60 == pytest.approx(21.6, rel=1e-4)
+    ph = idn.to_physical({"sigma_wn": 0.4, "sigma_gm": 0.01, "tau_gm": 50.0}, 100.0)
+    assert ph == pytest.approx({"arw_deg_sqrt_h": 2.4, "sigma_gm_deg_h": 36.0, "tau_gm_s": 50.0})
+    assert idn.quantisation_variance(0.05) == pytest.approx(0.05**2 / 12)
+
+
+def _adev_bruteforce(y, m):
+    x = np.concatenate([[0.0], np.cumsum(y)])
+    terms = [(x[i + 2 * m] - 2 * x[i + m] + x[i]) ** 2 for i in range(len(x) - 2 * m)]
+    return math.sqrt(np.mean(terms) / (2 * m * m))
+
+
+def test_adev_definition_and_missing():
+    rng = np.random.default_rng(1)
+    y = rng.normal(size=300) + 0.3
+    taus, ad, n = idn.allan_deviation(y, 10.0, [0.1, 0.5, 2.0])
+    for tau, a in zip(taus, ad, strict=True):
+        assert a == pytest.approx(_adev_bruteforce(y, int(round(tau * 10))), rel=1e-12)
+    y[100] = np.nan
+    _, ad2, n2 = idn.allan_deviation(y, 10.0, [0.1])
+    assert np.isfinite(ad2[0]) and n2[0] == n[0] - 2
+
+
+def test_adev_against_allantools():
+    at = pytest.importorskip("allantools")
+    rng = np.random.default_rng(2)
+    y = rng.normal(size=5000) + np.cumsum(rng.normal(scale=0.01, size=5000))
+    taus, ad, _ = idn.allan_deviation(y, 10.0)
+    t2, ad2, _, _ = at.oadev(y, rate=10.0, data_type="freq", taus=taus)
+    np.testing.assert_allclose(t2, taus)
+    np.testing.assert_allclose(ad, ad2, rtol=1e-10)
+
+
+def test_theoretical_adev_closed_forms_and_gm_limits():
+    m = np.array([1, 2, 10, 100, 3000, 10000])
+    th = {"sigma_wn": 0.3, "sigma_rw": 1e-3, "sigma_gm": 0.1, "tau_gm": 20.0}
+    f = 10.0
+    np.testing.assert_allclose(idn.theoretical_adev("WN", th, f, m / f) ** 2, 0.09 / m)
+    np.testing.assert_allclose(
+        idn.theoretical_adev("RW", th, f, m / f) ** 2, 1e-6 * (2 * m * m + 1) / (6 * m)
+    )
+    # GM: continuous formula for τ ≫ dt; both branches (direct sum / closed form) agree
+    tau = m / f
+    x = tau / 20.0
+    cont = 2 * 0.01 * 20.0 / tau * (1 - (3 - 4 * np.exp(-x) + np.exp(-2 * x)) / (2 * x))
+    gm = idn.theoretical_adev("GM", th, f, tau) ** 2
+    np.testing.assert_allclose(gm[2:], cont[2:], rtol=2e-2)
+    a = idn._gm_avar(0.1, 20.0, f, np.array([2000]))
+    b = idn._gm_avar(0.1, 20.0, f, np.array([2001]))
+    assert a[0] == pytest.approx(b[0], rel=2e-3)
+    # bias contributes nothing; sums add in variance
+    tot = idn.theoretical_adev("WN+B+GM+RW", th, f, tau) ** 2
+    parts = sum(idn.theoretical_adev(s, th, f, tau) ** 2 for s in ("WN", "RW", "GM"))
+    np.testing.assert_allclose(tot, parts)
+
+
+def test_theoretical_adev_matches_simulation():
+    """Mean Allan variance over simulated records = the model's, within Monte Carlo error."""
+    th = {"sigma_wn": 0.2, "sigma_rw": 2e-3, "sigma_gm": 0.05, "tau_gm": 5.0}
+    f, n, R = 10.0, 20000, 24
+    model = idn.error_model("WN+B+GM+RW", bias_sigma=1.0)
+    ts = jnp.arange(1, n + 1) / f
+    keys = jax.random.split(jax.random.PRNGKey(3), R)
+    ys = np.asarray(jax.vmap(lambda k: aj.simulate(model, th, k, ts)[1][:, 0])(keys))
+    taus = np.array([0.1, 0.5, 2.0, 10.0, 50.0, 200.0])
+    av = np.array([idn.allan_deviation(y, f, taus)[1] ** 2 for y in ys])
+    mean, se = av.mean(0), av.std(0, ddof=1) / math.sqrt(R)
+    theory = idn.theoretical_adev("WN+B+GM+RW", th, f, taus) ** 2
+    assert np.all(np.abs(mean - theory) < 4 * se + 1e-12), (mean / theory, se / theory)
+
+
+def test_decimated_theta_consistent():
+    th = {"sigma_wn": 0.3, "sigma_rw": 1e-3, "sigma_gm": 0.05, "tau_gm": 200.0}
+    f, N = 100.0, 10
+    d = idn.decimated_theta(th, N)
+    tau = np.array([0.1, 1.0, 10.0, 100.0, 1000.0])
+    raw = idn.theoretical_adev("WN+RW", th, f, tau)
+    dec = idn.theoretical_adev("WN+RW", d, f / N, tau)
+    np.testing.assert_allclose(dec, raw, rtol=1e-12)  # exact for WN + RW
+    tau = tau[1:]  # GM: O(N dt / τ), from a few decimated samples on
+    raw = idn.theoretical_adev("GM", th, f, tau)
+    dec = idn.theoretical_adev("GM", d, f / N, tau)
+    np.testing.assert_allclose(dec, raw, rtol=2e-2)
+    # block means
+    y = np.arange(12.0)
+    y[1] = np.nan
+    np.testing.assert_allclose(idn.decimate(y, 4), [(0 + 2 + 3) / 3, 5.5, 9.5])
+
+
+def _simulate(structure, th, f, n, seed):
+    model = idn.error_model(structure, bias_sigma=0.5)
+    ts = jnp.arange(1, n + 1) / f
+    return np.asarray(aj.simulate(model, th, jax.random.PRNGKey(seed), ts)[1][:, 0])
+
+
+@pytest.mark.parametrize(
+    "truth,th",
+    [
+        ("WN+B", {"sigma_wn": 0.04}),
+        ("WN+B+GM", {"sigma_wn": 0.04, "sigma_gm": 0.03, "tau_gm": 60.0}),
+    ],
+)
+def test_identifies_structure_short_record(truth, th):
+    y = _simulate(truth, th, 1.0, 5000, seed=4)
+    r = idn.identify(y, 1.0, ["WN+B", "WN+B+RW", "WN+B+GM"], n_saves=30)
+    assert r.best == truth, r.probabilities[-1]
+    assert r.probabilities[-1, r.structures.index(truth)] > 0.9
+    est, sd = r.theta[truth]["sigma_wn"], r.theta_sd[truth]["sigma_wn"]
+    assert abs(est - 0.04) < 3 * sd + 0.01 * 0.04
+    assert r.physical[truth]["arw_deg_sqrt_h"] == pytest.approx(60 * est)
+    assert r.bias[truth]["bias_sd_deg_s"] > 0
+
+
+def test_decimation_gives_same_physical_parameters():
+    th = {"sigma_wn": 0.3, "sigma_rw": 3e-4}
+    y = _simulate("WN+B+RW", th, 10.0, 20000, seed=5)
+    g = idn.GridSpec(n_wn=11, n_rw=13, wn_halfwidth=0.1)
+    a = idn.identify(y, 10.0, ["WN+B+RW"], grid=g, n_saves=10).physical["WN+B+RW"]
+    b = idn.identify(y, 10.0, ["WN+B+RW"], grid=g, decimate_by=10, n_saves=10)
+    b = b.physical["WN+B+RW"]
+    for k in ("arw_deg_sqrt_h", "rrw_deg_h_sqrt_h"):
+        sd = math.hypot(a[k + "_sd"], b[k + "_sd"])
+        assert abs(a[k] - b[k]) < 3 * sd + 0.03 * a[k], (k, a, b)
+    truth = idn.to_physical(th, 10.0)
+    assert a["arw_deg_sqrt_h"] == pytest.approx(truth["arw_deg_sqrt_h"], rel=0.03)
+    assert a["rrw_deg_h_sqrt_h"] == pytest.approx(truth["rrw_deg_h_sqrt_h"], rel=0.6)
+
+
+# ------------------------------------------------------------------------------------------
+# Bad input and the CLI
+
+
+@pytest.fixture
+def npz(tmp_path):
+    y = _simulate("WN+B+GM", {"sigma_wn": 0.04, "sigma_gm": 0.03, "tau_gm": 40.0}, 1.0, 3000, 6)
+    y = np.stack([y, y], 1)
+    y[100:110, 0] = np.nan
+    path = tmp_path / "rec.npz"
+    np.savez(path, gyro=y)
+    return path
+
+
+def test_bad_inputs(npz, tmp_path):
+    with pytest.raises(ValueError, match="has no array 'acc'"):
+        idn.load_record(npz, "acc")
+    with pytest.raises(ValueError, match="column 5 is out of range"):
+        idn.load_record(npz, "gyro", 5)
+    with pytest.raises(ValueError, match="does not exist"):
+        idn.load_record(tmp_path / "nope.npz")
+    with pytest.raises(ValueError, match="record too short"):
+        idn.identify(np.ones(5), 1.0)
+    with pytest.raises(ValueError, match="unknown component"):
+        idn.identify(np.random.default_rng(0).normal(size=100), 1.0, ["WN+FOO"])
+    with pytest.raises(ValueError, match="not small against"):
+        idn.candidate_hypotheses(np.random.default_rng(0).normal(size=100), 1.0, quantisation=3.0)
+    for argv, msg in [
+        (["--key", "acc"], "no array 'acc'"),
+        (["--column", "2"], "out of range"),
+        (["--max-samples", "5"], "record too short"),
+    ]:
+        with pytest.raises(SystemExit, match=msg):
+            cli.main(["identify", "--data", str(npz), "--rate", "1", *argv])
+
+
+def test_cli_nan_record_and_short_record(npz, tmp_path, capsys):
+    js, fig = tmp_path / "out.json", tmp_path / "out.png"
+    argv = ["identify", "--data", str(npz), "--rate", "1", "--hypotheses", "WN+B", "WN+B+GM"]
+    assert cli.main([*argv, "--json", str(js), "--plot", str(fig)]) == 0
+    out = json.loads(js.read_text())
+    assert out["n_missing"] == 10
+    assert set(out["final_probabilities"]) == {"WN+B", "WN+B+GM"}
+    assert "arw_deg_sqrt_h" in out["physical"]["WN+B"] and fig.stat().st_size > 0
+    assert all(np.isfinite(v) for v in out["final_probabilities"].values())
+    capsys.readouterr()
+    # too short for any decision: said, not crashed (and GM left out, with a note)
+    assert cli.main([*argv, "WN+B+RW", "--max-samples", "40"]) == 0
+    text = capsys.readouterr().out
+    assert "no decision" in text and "WN+B+GM left out" in text
+
+
+def test_real_data_small():
+    folder = idn.data_folder()
+    if folder is None:
+        pytest.skip("ADIS16405 data absent (../shared/data/adis16405 or $ADAPTIVE_JAX_DATA)")
+    y = np.load(folder / "imu1_gyro.npz")["gyro"][:100000, 0]
+    r = idn.identify(y, 100.0, ["WN+B", "WN+B+GM"], decimate_by=100, quantisation=0.05)
+    s = r.best
+    _, ad1, _ = idn.allan_deviation(y, 100.0, [1.0])
+    white = math.hypot(r.theta[s]["sigma_wn"], r.quantisation_sd)
+    assert idn.arw_from_sigma(white, r.rate_hz) == pytest.approx(60 * ad1[0], rel=0.15)
