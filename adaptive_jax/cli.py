@@ -49,16 +49,10 @@ def _fmt(v, spec=".2f"):
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def north_finding(args) -> int:
-    _enable_precision(args.float32)
-    import jax
-    import numpy as np
-
-    from ._progress import Progress
+def _north_finding_config(args):
+    """The NorthFinding settings named on the command line (warns when the truth is off-grid)."""
     from .examples import north_finding as nf
 
-    if args.runs < 1:
-        raise SystemExit("error: --runs must be >= 1")
     try:
         cfg = nf.NorthFinding(
             duration_s=args.duration,
@@ -74,6 +68,20 @@ def north_finding(args) -> int:
         print(
             f"warning: {w}; the estimate can only be as good as the nearest node", file=sys.stderr
         )
+    return cfg
+
+
+def north_finding(args) -> int:
+    _enable_precision(args.float32)
+    import jax
+    import numpy as np
+
+    from ._progress import Progress
+    from .examples import north_finding as nf
+
+    if args.runs < 1:
+        raise SystemExit("error: --runs must be >= 1")
+    cfg = _north_finding_config(args)
     t0 = time.perf_counter()
     runs = nf.run_study(
         cfg, args.runs, args.seed, batch=min(8, args.runs), progress=Progress(quiet=args.quiet)
@@ -236,28 +244,13 @@ def montecarlo(args) -> int:
         jax.distributed.initialize()
     _enable_precision(args.float32)
     from ._progress import Progress
-    from .examples import north_finding as nf
     from .examples import north_finding_mc as nfm
 
     if args.runs < 1:
         raise SystemExit(f"error: --runs must be >= 1, got {args.runs}")
     if args.chunk < 1:
         raise SystemExit(f"error: --chunk must be >= 1, got {args.chunk}")
-    try:
-        cfg = nf.NorthFinding(
-            duration_s=args.duration,
-            omega_deg_s=args.omega_deg,
-            latitude_deg=args.latitude,
-            sigma_w=args.sigma_w,
-            drift=args.drift,
-            hypotheses=args.hypotheses,
-        )
-    except ValueError as err:
-        raise SystemExit(f"error: {err}") from err
-    for w in cfg.check_grid():
-        print(
-            f"warning: {w}; the estimate can only be as good as the nearest node", file=sys.stderr
-        )
+    cfg = _north_finding_config(args)
     t0 = time.perf_counter()
     try:
         res = nfm.study(
