@@ -5,6 +5,8 @@ The whole public API, layer by layer (data flows from the top of this list to th
 
 __version__ = "0.1.0"
 
+# isort: off  (grouped by layer, in data-flow order)
+
 # models: shaping filters as pure-function pytrees (eqs (2)-(3))
 from ._models import AbstractModel as AbstractModel
 from ._models import GaussMarkov as GaussMarkov
@@ -19,42 +21,43 @@ from ._models import Sum as Sum
 from ._models import WhiteNoise as WhiteNoise
 
 # one filter: Kalman recursion and simulation
-from ._filter import FilterResult as FilterResult  # isort: skip
-from ._filter import kalman_filter as kalman_filter  # isort: skip
-from ._filter import simulate as simulate  # isort: skip
+from ._filter import FilterResult as FilterResult
+from ._filter import kalman_filter as kalman_filter
+from ._filter import simulate as simulate
 
 # hypotheses and grids (eq. (4))
-from ._grid import CircularNodes as CircularNodes  # isort: skip
-from ._grid import Hypothesis as Hypothesis  # isort: skip
-from ._grid import Nodes as Nodes  # isort: skip
-from ._grid import circular_axis as circular_axis  # isort: skip
-from ._grid import dependent_params as dependent_params  # isort: skip
-from ._grid import linear_axis as linear_axis  # isort: skip
-from ._grid import log_axis as log_axis  # isort: skip
+from ._grid import CircularNodes as CircularNodes
+from ._grid import Hypothesis as Hypothesis
+from ._grid import Nodes as Nodes
+from ._grid import circular_axis as circular_axis
+from ._grid import dependent_params as dependent_params
+from ._grid import linear_axis as linear_axis
+from ._grid import log_axis as log_axis
 
 # the bank (eqs (5)-(8)): batch and streaming
-from ._bank import BankResult as BankResult  # isort: skip
-from ._bank import BankState as BankState  # isort: skip
-from ._bank import BankSummary as BankSummary  # isort: skip
-from ._bank import HypothesisSummary as HypothesisSummary  # isort: skip
-from ._bank import bank_init as bank_init  # isort: skip
-from ._bank import bank_summary as bank_summary  # isort: skip
-from ._bank import bank_update as bank_update  # isort: skip
-from ._bank import continue_bank as continue_bank  # isort: skip
-from ._bank import run_bank as run_bank  # isort: skip
+from ._bank import BankResult as BankResult
+from ._bank import BankState as BankState
+from ._bank import BankSummary as BankSummary
+from ._bank import HypothesisSummary as HypothesisSummary
+from ._bank import bank_init as bank_init
+from ._bank import bank_summary as bank_summary
+from ._bank import bank_update as bank_update
+from ._bank import continue_bank as continue_bank
+from ._bank import run_bank as run_bank
 
 # Monte Carlo studies
-from .montecarlo import Metrics as Metrics  # isort: skip
-from .montecarlo import MonteCarloResult as MonteCarloResult  # isort: skip
-from .montecarlo import Quantity as Quantity  # isort: skip
-from .montecarlo import load_runs as load_runs  # isort: skip
-from .montecarlo import load_study as load_study  # isort: skip
-from .montecarlo import monte_carlo as monte_carlo  # isort: skip
+from .montecarlo import Metrics as Metrics
+from .montecarlo import MonteCarloResult as MonteCarloResult
+from .montecarlo import Quantity as Quantity
+from .montecarlo import load_runs as load_runs
+from .montecarlo import load_study as load_study
+from .montecarlo import monte_carlo as monte_carlo
 
 # sensor error identification and Allan deviation
-from .identify import CANDIDATES as CANDIDATES  # isort: skip
-from .identify import Identification as Identification  # isort: skip
-from .identify import allan_deviation as allan_deviation  # isort: skip
-from .identify import candidate_hypotheses as candidate_hypotheses  # isort: skip
-from .identify import identify as identify_error_model  # isort: skip  # noqa: F401
-from .identify import theoretical_adev as theoretical_adev  # isort: skip
+from .identify import CANDIDATES as CANDIDATES
+from .identify import Identification as Identification
+from .identify import allan_deviation as allan_deviation
+from .identify import candidate_hypotheses as candidate_hypotheses
+from .identify import identify as identify_error_model  # noqa: F401
+from .identify import theoretical_adev as theoretical_adev
+# isort: on
