@@ -5,7 +5,8 @@ The whole public API, layer by layer (data flows from the top of this list to th
 
 __version__ = "0.1.0"
 
-# isort: off  (grouped by layer, in data-flow order)
+# grouped by layer, in data-flow order
+# isort: off
 
 # models: shaping filters as pure-function pytrees (eqs (2)-(3))
 from ._models import AbstractModel as AbstractModel
