@@ -1,0 +1,914 @@
+"""Gradient-based grid refinement (DESIGN.md §5): put the θ-nodes where the posterior is.
+
+A fixed grid over a wide prior range collapses onto one node once the posterior of a scale
+parameter narrows below the node spacing: the estimate is biased by up to half a spacing, the
+reported SD is too small and the log-evidence is a poor quadrature. `refine` replaces the grid of
+each hypothesis by one laid over its Laplace approximation:
+
+1. a coarse pass (`run_bank(..., save_nodes=True)`) gives the node log-weights; the best node of
+   each hypothesis is the starting point, and the coarse posterior is checked for several
+   well-separated local maxima of non-negligible weight (then the coarse grid is kept);
+2. optimistix (BFGS by default) maximises log p(θ_c | Y) over the *covariance* parameters θ_c
+   (those entering Φ, Γ, H, Ψ or P0) in an unconstrained parametrisation u (u = log θ for
+   positive axes, the angle itself for circular axes, θ otherwise), including the Jacobian, so
+   the mode and the Hessian are those of the density of u. The optimisation runs in whitened
+   coordinates u = u0 + A z, A from the Hessian at the start, so BFGS sees a unit-curvature
+   problem whatever the scale of θ;
+3. the Laplace covariance C = (−∇²_u log p)⁻¹ at the mode gives a new grid on ±`width` SDs
+   (regular nodes) or Gauss–Hermite nodes in z, u = u* + L z (L Lᵀ = C: rotated onto the
+   posterior axes when the hypothesis has no mean axes, axis-aligned with the marginal SDs
+   otherwise);
+4. the new hypothesis' node weights are prior pdf × quadrature weight × |dθ/du|, i.e. the cell
+   volume of each node in the original parameter space, so re-running the bank gives the
+   posterior and a log-evidence that is a quadrature of ∫ L(θ) p(θ) dθ over the refined region.
+
+Mean axes. Parameters that enter only χ and x0 (e.g. a heading K in a `Harmonic`) are not
+refined: their axes are kept node for node. The objective for θ_c is the log of the marginal
+over the mean grid, log Σ_j p(θ_c, m_j) vol_j L(θ_c, m_j), which the bank computes exactly for all
+mean nodes at once (the regression path: one Riccati recursion per θ_c) and which is smooth in
+θ_c. The refined hypothesis is the product of the refined covariance axes and the untouched
+mean axes, so the bank still marginalises over the mean parameters exactly on their grid.
+
+Prior density. The new weights need the prior *density* at off-grid points. Pass it with
+`priors=[log_pdf, ...]` (θ -> log pdf, the same callables `Hypothesis(prior=...)` takes); for a
+hypothesis without one, the density implied by its grid is used: log weight − log cell volume,
+interpolated linearly in u between the covariance nodes (extrapolated into the outer half-cells),
+−inf beyond the outer cell edges (the coarse grid's cells are the prior's support) and
+normalised to unit mass there. A uniform prior over a `log_axis` so implies the log-uniform
+density on its cells. Angle covariance axes and explicit node lists need `priors=`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._bank import BankResult, bank_init, run_bank
+from ._grid import Hypothesis, Nodes, _log_cell_volume
+
+__all__ = [
+    "HypothesisRefinement",
+    "RefineReport",
+    "refine",
+    "refine_schedule",
+    "run_refined",
+]
+
+_RESULT_NAMES = (
+    "successful",
+    "max_steps_reached",
+    "nonlinear_max_steps_reached",
+    "nonlinear_divergence",
+    "nonfinite",
+    "singular",
+    "breakdown",
+    "stagnation",
+    "conlim",
+    "nonfinite_input",
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+
+
+@dataclasses.dataclass(frozen=True)
+class HypothesisRefinement:
+    """What `refine` did with one hypothesis (angles in radians, u = unconstrained coordinates).
+
+    status: "refined", or why the coarse grid was kept: "multimodal" (several well-separated
+    coarse local maxima of non-negligible weight, listed in `modes`), "not_converged" (the
+    optimiser stopped without success, or the Newton decrement at its end exceeds the
+    tolerance), "hessian_not_pd" (−∇² log p not positive definite at the optimum),
+    "nonfinite", "too_wide" (an angle's Laplace region spans more than a period),
+    "no_covariance_axes" (only mean axes: nothing to refine), "no_prior_pdf" (an explicit node
+    list needs `priors=`).
+    """
+
+    name: str
+    status: str
+    message: str
+    cov_names: tuple
+    mean_names: tuple
+    transforms: dict  # cov name -> "log" | "angle" | "identity"
+    start_theta: dict | None  # best coarse node
+    map_theta: dict | None  # θ(u*), u* the mode of the density of u
+    map_u: np.ndarray | None
+    laplace_cov_u: np.ndarray | None  # (d, d) in u
+    laplace_cov: np.ndarray | None  # (d, d) in θ (delta method)
+    laplace_sd: dict | None  # sqrt diag of laplace_cov
+    log_target: float | None  # log p(θ_c | Y) + const at the mode (unnormalised, in u)
+    result: str | None  # optimistix RESULTS name
+    steps: int | None
+    newton_decrement: float | None  # √(gᵀ H⁻¹ g) at the end, in posterior SDs
+    hessian_pd: bool | None
+    multimodal: bool
+    modes: tuple  # coarse local maxima: ({name: value}, weight relative to the top)
+    at_edge: bool  # the best coarse node lies on the edge of its grid
+    num_nodes: int  # nodes of the returned hypothesis
+    log_pdf: Any  # the prior density used (pass on to a later refinement)
+
+    @property
+    def refined(self) -> bool:
+        return self.status == "refined"
+
+    @property
+    def converged(self) -> bool:
+        return self.result == "successful" and self.status not in ("not_converged", "nonfinite")
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineReport:
+    """Per-hypothesis `HypothesisRefinement`s (index or look up by name) and the record length."""
+
+    entries: tuple
+    record_length: int
+
+    def __getitem__(self, key) -> HypothesisRefinement:
+        if isinstance(key, str):
+            for e in self.entries:
+                if e.name == key:
+                    return e
+            raise KeyError(f"no hypothesis {key!r}; have {[e.name for e in self.entries]}")
+        return self.entries[key]
+
+    def __len__(self):
+        return len(self.entries)
+
+    def __iter__(self):
+        return iter(self.entries)
+
+    @property
+    def all_refined(self) -> bool:
+        return all(e.refined for e in self.entries)
+
+    @property
+    def priors(self) -> list:
+        """The prior densities used, in hypothesis order (for `refine(..., priors=...)`)."""
+        return [e.log_pdf for e in self.entries]
+
+    def __str__(self) -> str:
+        lines = [f"refinement on {self.record_length} measurements:"]
+        for e in self.entries:
+            head = f"  {e.name}: {e.status}"
+            if e.map_theta is not None:
+                th = ", ".join(
+                    f"{k}={e.map_theta[k]:.6g}±{e.laplace_sd[k]:.3g}"
+                    if e.laplace_sd
+                    else f"{k}={e.map_theta[k]:.6g}"
+                    for k in e.cov_names
+                )
+                head += f" ({th}; {e.result}, {e.steps} steps, {e.num_nodes} nodes)"
+            if e.message:
+                head += f" — {e.message}"
+            lines.append(head)
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# Parametrisation
+
+
+def _to_u(kind, theta):
+    return jnp.log(theta) if kind == "log" else theta
+
+
+def _from_u(kind, u):
+    return jnp.exp(u) if kind == "log" else u
+
+
+def _log_jac(kinds, u):
+    """log |dθ/du| summed over the axes."""
+    return sum((u[i] for i, k in enumerate(kinds) if k == "log"), jnp.zeros((), u.dtype))
+
+
+def _transform_of(values, period) -> str:
+    if period is not None:
+        return "angle"
+    return "log" if np.all(np.asarray(values) > 0) else "identity"
+
+
+# --------------------------------------------------------------------------------------------
+# Prior densities
+
+
+class _GridDensity(eqx.Module):
+    """The prior density implied by a product grid (log weight − log cell volume), linear in u
+    between the covariance nodes, exact at the mean nodes, −inf beyond the outer cell edges."""
+
+    u_nodes: tuple  # per cov axis (M_a,) in u, ascending
+    u_lo: tuple  # outer cell edges in u
+    u_hi: tuple
+    mean_nodes: tuple  # per mean axis (M_a,)
+    table: jax.Array  # log density, shape (cov sizes..., mean sizes...)
+    order: tuple  # per cov axis: argsort used to make it ascending
+    cov_names: tuple = eqx.field(static=True)
+    kinds: tuple = eqx.field(static=True)
+    mean_names: tuple = eqx.field(static=True)
+    mean_periods: tuple = eqx.field(static=True)
+
+    def __call__(self, theta):
+        tab = self.table
+        inside = jnp.asarray(True)
+        # mean axes: index of the (exactly matching) node
+        idx_mean = []
+        for name, nodes, period in zip(
+            self.mean_names, self.mean_nodes, self.mean_periods, strict=True
+        ):
+            diff = theta[name] - nodes
+            if period is not None:
+                diff = diff - period * jnp.round(diff / period)
+            idx_mean.append(jnp.argmin(jnp.abs(diff)))
+        # cov axes: multilinear interpolation in u
+        corners = [(jnp.ones((), tab.dtype), ())]
+        for name, kind, un, lo, hi, order in zip(
+            self.cov_names, self.kinds, self.u_nodes, self.u_lo, self.u_hi, self.order, strict=True
+        ):
+            u = _to_u(kind, theta[name])
+            inside = inside & (u >= lo) & (u <= hi)
+            uc = jnp.clip(u, lo, hi)  # linear extrapolation into the outer half-cells
+            if un.shape[0] == 1:
+                pairs = [(order[0], jnp.ones((), tab.dtype))]
+            else:
+                j = jnp.clip(jnp.searchsorted(un, uc, side="right") - 1, 0, un.shape[0] - 2)
+                f = (uc - un[j]) / (un[j + 1] - un[j])
+                pairs = [(order[j], 1 - f), (order[j + 1], f)]
+            corners = [(w * fw, ix + (k,)) for w, ix in corners for k, fw in pairs]
+        # linear in u of the log density (exact for a log-uniform prior on a log axis)
+        out = jnp.zeros((), tab.dtype)
+        for w, ix in corners:
+            v = tab[tuple(ix) + tuple(idx_mean)]
+            fin = jnp.isfinite(v)
+            out = out + jnp.where(fin, w * jnp.where(fin, v, 0.0), 0.0)
+            inside = inside & (fin | (w == 0))
+        return jnp.where(inside, out, -jnp.inf)
+
+
+def _grid_density(h: Hypothesis, cov_axes, mean_axes) -> _GridDensity:
+    """The density implied by a product grid's prior weights (see `_GridDensity`)."""
+    vols = [
+        _log_cell_volume(np.asarray(v), p) for v, p in zip(h.axis_values, h.periods, strict=True)
+    ]
+    logw = np.asarray(h.log_prior, dtype=float).reshape(h.shape)
+    for a, lv in enumerate(vols):
+        logw = logw - lv.reshape([-1 if i == a else 1 for i in range(len(vols))])
+    table = np.transpose(logw, tuple(cov_axes) + tuple(mean_axes))
+    u_nodes, u_lo, u_hi, orders, kinds = [], [], [], [], []
+    for a in cov_axes:
+        x = np.asarray(h.axis_values[a], dtype=float)
+        kind = _transform_of(x, h.periods[a])
+        if kind == "angle":
+            raise ValueError("grid-implied density over an angle covariance axis: pass priors=")
+        order = np.argsort(x)
+        xs = x[order]
+        lo, hi = _cell_edges(xs)
+        u = np.log(xs) if kind == "log" else xs
+        u_nodes.append(jnp.asarray(u))
+        u_lo.append(float(np.log(lo) if kind == "log" else lo))
+        u_hi.append(float(np.log(hi) if kind == "log" else hi))
+        orders.append(jnp.asarray(order))
+        kinds.append(kind)
+    dens = _GridDensity(
+        tuple(u_nodes),
+        tuple(u_lo),
+        tuple(u_hi),
+        tuple(jnp.asarray(h.axis_values[a]) for a in mean_axes),
+        jnp.asarray(table),
+        tuple(orders),
+        tuple(h.names[a] for a in cov_axes),
+        tuple(kinds),
+        tuple(h.names[a] for a in mean_axes),
+        tuple(h.periods[a] for a in mean_axes),
+    )
+    # normalise: the log-linear interpolation integrates to slightly more or less than the
+    # grid's total weight (e.g. du / (2 sinh(du/2)) on a log axis); a midpoint rule in u over
+    # the support fixes the constant
+    d = len(cov_axes)
+    n = {1: 4000, 2: 400}.get(d, 60)
+    fine = [lo + (np.arange(n) + 0.5) * (hi - lo) / n for lo, hi in zip(u_lo, u_hi, strict=True)]
+    mesh = [m.reshape(-1) for m in np.meshgrid(*fine, indexing="ij")]
+    logdu = sum(math.log((hi - lo) / n) for lo, hi in zip(u_lo, u_hi, strict=True))
+    grids = np.meshgrid(*[np.asarray(h.axis_values[a]) for a in mean_axes], indexing="ij")
+    mean_nodes = {
+        h.names[a]: jnp.asarray(g.reshape(-1)) for a, g in zip(mean_axes, grids, strict=True)
+    }
+    mean_vols = [_log_cell_volume(np.asarray(h.axis_values[a]), h.periods[a]) for a in mean_axes]
+    mean_lv = (
+        sum(m.reshape(-1) for m in np.meshgrid(*mean_vols, indexing="ij"))
+        if mean_vols
+        else np.zeros(1)
+    )
+    th_c = {
+        name: np.exp(v) if kind == "log" else v
+        for name, kind, v in zip(dens.cov_names, kinds, mesh, strict=True)
+    }
+    jac = sum(
+        (v for kind, v in zip(kinds, mesh, strict=True) if kind == "log"), np.zeros(mesh[0].shape)
+    )
+    M = mean_lv.shape[0]
+
+    def at(th_c):
+        th = {**{k: jnp.full((M,), v) for k, v in th_c.items()}, **mean_nodes}
+        return jax.scipy.special.logsumexp(jax.vmap(dens)(th) + mean_lv)
+
+    vals = jax.jit(lambda th: jax.lax.map(at, th, batch_size=256))(
+        {k: jnp.asarray(v) for k, v in th_c.items()}
+    )
+    total = float(jax.scipy.special.logsumexp(np.asarray(vals) + jac)) + logdu
+    return eqx.tree_at(lambda g: g.table, dens, dens.table - total)
+
+
+def _cell_edges(xs):
+    """Outer cell edges of sorted nodes, as `_grid._log_cell_volume` lays the cells."""
+    if xs.size == 1:
+        return xs[0] - 0.5, xs[0] + 0.5
+    ratios = xs[1:] / xs[:-1] if np.all(xs > 0) else None
+    if ratios is not None and np.allclose(ratios, ratios[0], rtol=1e-9):
+        r = math.sqrt(ratios[0])
+        return xs[0] / r, xs[-1] * r
+    return xs[0] - (xs[1] - xs[0]) / 2, xs[-1] + (xs[-1] - xs[-2]) / 2
+
+
+class _QuadraturePrior(eqx.Module):
+    """Prior callable for a refined hypothesis: log pdf(θ) + log quadrature weight of the node
+    (in θ space) − the log cell volume `Hypothesis` multiplies in (looked up by nearest node)."""
+
+    log_pdf: Any
+    u_table: jax.Array  # (Mc, d) refined covariance nodes in u
+    correction: jax.Array  # (Mc,)
+    cov_names: tuple = eqx.field(static=True)
+    kinds: tuple = eqx.field(static=True)
+
+    def __call__(self, theta):
+        u = jnp.stack([_to_u(k, theta[n]) for n, k in zip(self.cov_names, self.kinds, strict=True)])
+        j = jnp.argmin(jnp.sum((self.u_table - u) ** 2, axis=1))
+        return jnp.asarray(self.log_pdf(theta)) + self.correction[j]
+
+
+# --------------------------------------------------------------------------------------------
+# The objective and its optimisation
+
+
+class _Problem(eqx.Module):
+    """log p(θ_c | Y) + const as a function of u, marginalised over the mean grid by the bank."""
+
+    model: Any
+    fixed: dict
+    mean_values: tuple  # per mean axis
+    mean_logvol: jax.Array  # (Mm,) log cell volumes of the mean nodes (C order)
+    log_pdf: Any
+    names: tuple = eqx.field(static=True)  # all grid names, in the hypothesis' order
+    cov_names: tuple = eqx.field(static=True)
+    mean_names: tuple = eqx.field(static=True)
+    mean_periods: tuple = eqx.field(static=True)
+    kinds: tuple = eqx.field(static=True)
+    structure: str = eqx.field(static=True)
+
+    def theta_c(self, u):
+        return {
+            n: _from_u(k, u[i])
+            for i, (n, k) in enumerate(zip(self.cov_names, self.kinds, strict=True))
+        }
+
+    def log_target(self, u, ys, ts):
+        tc = self.theta_c(u)
+        mean = dict(zip(self.mean_names, self.mean_values, strict=True))
+        axes = {n: (tc[n][None] if n in tc else mean[n]) for n in self.names}
+        circ = {
+            n: p for n, p in zip(self.mean_names, self.mean_periods, strict=True) if p is not None
+        }
+        h1 = Hypothesis(self.model, axes, fixed=self.fixed, circular=circ)
+        T = ys.shape[0]
+        r = run_bank([h1], ys, ts, save_every=T, save_nodes=True, structure=self.structure)
+        Mm = self.mean_logvol.shape[0]
+        ll = r.log_weights[0][-1] + r.log_evidence[-1, 0] + math.log(Mm)
+        nodes = h1.nodes()
+        lp = jax.vmap(lambda th: jnp.asarray(self.log_pdf({**self.fixed, **th})))(nodes)
+        total = lp + self.mean_logvol + ll
+        top = jax.lax.stop_gradient(jnp.max(total))
+        top = jnp.where(jnp.isfinite(top), top, 0.0)
+        lse = jnp.log(jnp.sum(jnp.exp(total - top))) + top
+        return lse + _log_jac(self.kinds, u)
+
+
+def _fwd_value_grad(fn):
+    """(value, gradient) of a scalar fn of a small vector by forward mode (d JVPs): much cheaper
+    to compile through the bank's scan than reverse mode."""
+
+    def with_aux(u):
+        v = fn(u)
+        return v, v
+
+    return lambda u: jax.jacfwd(with_aux, has_aux=True)(u)[::-1]
+
+
+def _fwd_grad_fn(fn):
+    """fn with a custom VJP whose backward pass is the forward-mode gradient (for optimistix)."""
+
+    @jax.custom_vjp
+    def f(u):
+        return fn(u)
+
+    def f_fwd(u):
+        v, g = _fwd_value_grad(fn)(u)
+        return v, g
+
+    def f_bwd(g, ct):
+        return (ct * g,)
+
+    f.defvjp(f_fwd, f_bwd)
+    return f
+
+
+@eqx.filter_jit
+def _derivatives(problem: _Problem, u, ys, ts):
+    """−log p, its gradient and Hessian at u (forward over forward mode)."""
+
+    def neg(u):
+        return -problem.log_target(u, ys, ts)
+
+    def grad_and_value(u):
+        v, g = _fwd_value_grad(neg)(u)
+        return g, (v, g)
+
+    H, (v, g) = jax.jacfwd(grad_and_value, has_aux=True)(u)
+    return v, g, 0.5 * (H + H.T)
+
+
+@eqx.filter_jit
+def _minimise(problem: _Problem, u0, A, g0, ys, ts, solver, max_steps):
+    """Minimise −log p(u0 + A z) + g0 over z from z = 0; returns u, result code, steps."""
+    neg = _fwd_grad_fn(lambda u: -problem.log_target(u, ys, ts))
+
+    def f(z, args):
+        return neg(u0 + A @ z) + g0
+
+    sol = optx.minimise(f, solver, jnp.zeros_like(u0), max_steps=max_steps, throw=False)
+    codes = jnp.stack([sol.result == getattr(optx.RESULTS, n) for n in _result_names()])
+    return u0 + A @ sol.value, jnp.argmax(codes), sol.stats["num_steps"]
+
+
+def _fit(problem: _Problem, u0, fallback_scale, ys, ts, solver, max_steps):
+    """Whiten with the Hessian at the start, minimise, and evaluate the Hessian at the end."""
+    v0, _, H0 = jax.device_get(_derivatives(problem, u0, ys, ts))
+    H0 = np.asarray(H0, dtype=float)
+    if np.all(np.isfinite(H0)) and np.isfinite(v0):
+        w, V = np.linalg.eigh(H0)
+        w = np.abs(w)
+        w = np.maximum(w, 1e-8 * np.max(w) + 1e-300)
+        A = V / np.sqrt(w)[None, :]
+    else:
+        A = np.diag(np.asarray(fallback_scale, dtype=float))
+    g0 = -float(v0) if np.isfinite(v0) else 0.0
+    u, code, steps = _minimise(
+        problem, u0, jnp.asarray(A), jnp.asarray(g0), ys, ts, solver, max_steps
+    )
+    v, g, H = jax.device_get(_derivatives(problem, u, ys, ts))
+    return dict(u=u, value=-v, grad=g, hessian=H, code=code, steps=steps)
+
+
+def _result_names():
+    return tuple(n for n in _RESULT_NAMES if hasattr(optx.RESULTS, n))
+
+
+# --------------------------------------------------------------------------------------------
+# Coarse-grid analysis
+
+
+def _local_maxima(logp: np.ndarray, periodic: Sequence[bool]):
+    """Flat indices of strict local maxima over the full 3^d neighbourhood."""
+    d = logp.ndim
+    is_max = np.ones(logp.shape, bool)
+    for shift in np.ndindex(*(3,) * d):
+        off = tuple(s - 1 for s in shift)
+        if not any(off):
+            continue
+        nb = logp
+        valid = np.ones(logp.shape, bool)
+        for ax, o in enumerate(off):
+            if o == 0:
+                continue
+            nb = np.roll(nb, -o, axis=ax)
+            if not periodic[ax]:
+                v = np.ones(logp.shape[ax], bool)
+                if o > 0:
+                    v[-o:] = False
+                else:
+                    v[:-o] = False
+                valid &= v.reshape([-1 if i == ax else 1 for i in range(d)])
+        is_max &= ~valid | (logp > nb)
+    return np.flatnonzero(is_max & np.isfinite(logp))
+
+
+# --------------------------------------------------------------------------------------------
+# New nodes
+
+
+def _median_step(values, kind) -> float:
+    x = np.sort(np.asarray(values, dtype=float))
+    if x.size < 2:
+        return 1.0
+    u = np.log(x) if kind == "log" else x
+    return float(np.median(np.diff(u)))
+
+
+def _rule_nodes(rule: str, num: int, width: float):
+    """1-D nodes z and log weights for ∫ f(z) dz with f ≈ standard normal × smooth."""
+    if num == 1:
+        return np.zeros(1), np.array([0.5 * math.log(2 * math.pi)])  # Laplace
+    if rule == "gauss-hermite":
+        x, w = np.polynomial.hermite.hermgauss(num)
+        return math.sqrt(2) * x, np.log(w) + x**2 + 0.5 * math.log(2)
+    if rule == "regular":
+        z = np.linspace(-width, width, num)
+        return z, np.full(num, math.log(2 * width / (num - 1)))
+    raise ValueError(f"rule must be 'regular' or 'gauss-hermite', got {rule!r}")
+
+
+def _counts(num_nodes, cov_names):
+    if isinstance(num_nodes, dict):
+        missing = set(cov_names) - set(num_nodes)
+        if missing:
+            raise ValueError(f"num_nodes has no entry for {sorted(missing)}")
+        counts = [num_nodes[n] for n in cov_names]
+    else:
+        counts = [num_nodes] * len(cov_names)
+    for c in counts:
+        if int(c) != c or c < 1:
+            raise ValueError(f"num_nodes must be positive integers, got {num_nodes}")
+    return [int(c) for c in counts]
+
+
+# --------------------------------------------------------------------------------------------
+# The public API
+
+
+def refine(
+    hypotheses: Sequence[Hypothesis] | Hypothesis,
+    ys,
+    ts,
+    *,
+    num_nodes: int | dict = 7,
+    width: float = 4.0,
+    rule: str = "gauss-hermite",
+    rotate: bool = True,
+    priors: Sequence[Callable | None] | None = None,
+    solver: optx.AbstractMinimiser | None = None,
+    max_steps: int = 100,
+    newton_tol: float = 1e-3,
+    mode_threshold: float = 1e-3,
+    structure: str = "auto",
+    coarse: BankResult | None = None,
+) -> tuple[list[Hypothesis], RefineReport]:
+    """Refine each hypothesis' grid over its covariance parameters onto its Laplace region.
+
+    Arguments:
+        hypotheses: the current (coarse) hypotheses.
+        ys, ts: the record the posterior is conditioned on (as for `run_bank`).
+        num_nodes: nodes per refined covariance axis (int, or {name: int}).
+        width: half-width of the regular rule in Laplace SDs (ignored by Gauss–Hermite).
+        rule: "gauss-hermite" (default; exact for Gaussian × polynomial posteriors in u) or
+            "regular" (equally spaced in u over ±width SDs, equal weights).
+        rotate: without mean axes and with d ≥ 2 covariance parameters, lay the grid along the
+            Laplace covariance's principal axes (an explicit `Nodes` list); otherwise a product
+            grid over the marginal SDs.
+        priors: per hypothesis, a callable θ -> log prior pdf (θ holds fixed and grid
+            parameters), or None for the density implied by its grid (module docstring).
+        solver: an optimistix minimiser (default `optx.BFGS(rtol=1e-7, atol=1e-7)`), run in
+            whitened coordinates (the Hessian at the start is the identity there).
+        max_steps: optimiser step limit; newton_tol: largest accepted Newton decrement
+            √(gᵀH⁻¹g) at the optimum, in posterior SDs.
+        mode_threshold: a secondary coarse local maximum counts as a mode when its weight is at
+            least this fraction of the top node's (then the coarse grid is kept).
+        structure: passed to `run_bank`.
+        coarse: a `run_bank(hypotheses, ys, ts, save_nodes=True)` result to reuse for step 1.
+
+    Returns (hypotheses, report): a refined hypothesis where the refinement succeeded and the
+    input hypothesis (unchanged) where it did not, with the reason in the report. Hypotheses
+    keep their names; pass the same `prior_probs` to `run_bank`.
+    """
+    hyps = [hypotheses] if isinstance(hypotheses, Hypothesis) else list(hypotheses)
+    if priors is None:
+        priors = [None] * len(hyps)
+    priors = list(priors)
+    if len(priors) != len(hyps):
+        raise ValueError(
+            f"priors must have one entry per hypothesis ({len(hyps)}), got {len(priors)}"
+        )
+    if not width > 0:
+        raise ValueError(f"width must be > 0, got {width}")
+    if rule not in ("regular", "gauss-hermite"):
+        raise ValueError(f"rule must be 'regular' or 'gauss-hermite', got {rule!r}")
+    solver = optx.BFGS(rtol=1e-7, atol=1e-7) if solver is None else solver
+    ys_a = jnp.asarray(ys)
+    ts_a = jnp.asarray(ts)
+    T = ts_a.shape[0]
+    if coarse is None:
+        coarse = run_bank(hyps, ys_a, ts_a, save_every=T, save_nodes=True, structure=structure)
+    elif coarse.log_weights[0] is None:
+        raise ValueError("coarse must come from run_bank(..., save_nodes=True)")
+    state = bank_init(hyps, structure=structure)
+    out_h, entries = [], []
+    for k, h in enumerate(hyps):
+        plan = state.plans[k]
+        logw = np.asarray(coarse.log_weights[k][-1], dtype=float)
+        nh, entry = _refine_one(
+            h, plan, logw, priors[k], ys_a, ts_a,
+            num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
+            max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
+            structure=structure,
+        )  # fmt: skip
+        out_h.append(nh)
+        entries.append(entry)
+    return out_h, RefineReport(tuple(entries), int(T))
+
+
+def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotate, solver,
+                max_steps, newton_tol, mode_threshold, structure):  # fmt: skip
+    names = h.names
+    cov_axes, mean_axes = plan.cov_axes, plan.mean_axes
+    if not h.product and mean_axes:
+        cov_axes, mean_axes = (), mean_axes
+    cov_names = tuple(names[a] for a in cov_axes)
+    mean_names = tuple(names[a] for a in mean_axes)
+    kinds = tuple(_transform_of(h.axis_values[a], h.periods[a]) for a in cov_axes)
+    base = dict(
+        name=plan.label, cov_names=cov_names, mean_names=mean_names,
+        transforms=dict(zip(cov_names, kinds, strict=True)), start_theta=None, map_theta=None,
+        map_u=None, laplace_cov_u=None, laplace_cov=None, laplace_sd=None, log_target=None,
+        result=None, steps=None, newton_decrement=None, hessian_pd=None, multimodal=False,
+        modes=(), at_edge=False, num_nodes=h.num_nodes, log_pdf=log_pdf, message="",
+    )  # fmt: skip
+
+    def keep(status, message, **kw):
+        return h, HypothesisRefinement(**{**base, **kw, "status": status, "message": message})
+
+    if not cov_axes:
+        return keep("no_covariance_axes", "only mean axes: the bank handles them exactly")
+    if log_pdf is None:
+        if not h.product:
+            return keep("no_prior_pdf", "an explicit node list needs priors= (a log pdf)")
+        if any(k == "angle" for k in kinds):
+            return keep("no_prior_pdf", "an angle covariance axis needs priors= (a log pdf)")
+        log_pdf = _grid_density(h, cov_axes, mean_axes)
+        base["log_pdf"] = log_pdf
+    nodes = {k: np.asarray(v) for k, v in h.nodes().items()}
+
+    # 1. coarse posterior over the covariance nodes: start, modes, edges
+    if h.product:
+        full = np.transpose(logw.reshape(h.shape), tuple(cov_axes) + tuple(mean_axes))
+        csize = tuple(h.shape[a] for a in cov_axes)
+        cov_lp = full.reshape(csize + (-1,))
+        top = np.max(cov_lp)
+        with np.errstate(divide="ignore"):
+            cov_lp = np.log(np.sum(np.exp(cov_lp - top), axis=-1)) + top
+        best = np.unravel_index(int(np.argmax(cov_lp)), csize)
+        start = {
+            n: float(np.asarray(h.axis_values[a])[i])
+            for n, a, i in zip(cov_names, cov_axes, best, strict=True)
+        }
+        periodic = [h.periods[a] is not None for a in cov_axes]
+        at_edge = any(
+            (not periodic[j]) and csize[j] > 1 and best[j] in (0, csize[j] - 1)
+            for j in range(len(csize))
+        )
+        maxima = _local_maxima(cov_lp, periodic)
+        modes = []
+        for f in maxima:
+            rel = float(np.exp(cov_lp.reshape(-1)[f] - np.max(cov_lp)))
+            if rel >= mode_threshold:
+                ix = np.unravel_index(int(f), csize)
+                th = {
+                    n: float(np.asarray(h.axis_values[a])[i])
+                    for n, a, i in zip(cov_names, cov_axes, ix, strict=True)
+                }
+                modes.append((th, rel))
+        modes.sort(key=lambda m: -m[1])
+        spacing = np.array(
+            [_median_step(h.axis_values[a], k) for a, k in zip(cov_axes, kinds, strict=True)]
+        )
+    else:
+        j = int(np.argmax(logw))
+        start = {n: float(nodes[n][j]) for n in cov_names}
+        at_edge, modes = False, [(start, 1.0)]
+        spacing = np.ones(len(cov_names))
+    base.update(start_theta=start, at_edge=at_edge, modes=tuple(modes), multimodal=len(modes) > 1)
+    if len(modes) > 1:
+        return keep(
+            "multimodal",
+            f"{len(modes)} separated coarse local maxima with weight ≥ {mode_threshold:g} of the "
+            "top: coarse grid kept",
+        )
+
+    # 2. optimise in u
+    mean_vols = [_log_cell_volume(np.asarray(h.axis_values[a]), h.periods[a]) for a in mean_axes]
+    if mean_vols:
+        mesh = np.meshgrid(*mean_vols, indexing="ij")
+        mean_logvol = np.sum([m.reshape(-1) for m in mesh], axis=0)
+    else:
+        mean_logvol = np.zeros(1)
+    problem = _Problem(
+        h.model,
+        dict(h.fixed),
+        tuple(h.axis_values[a] for a in mean_axes),
+        jnp.asarray(mean_logvol),
+        log_pdf,
+        names,
+        cov_names,
+        mean_names,
+        tuple(h.periods[a] for a in mean_axes),
+        kinds,
+        structure,
+    )
+    u0 = jnp.asarray(
+        [float(_to_u(k, jnp.asarray(start[n]))) for n, k in zip(cov_names, kinds, strict=True)]
+    )
+    fit = jax.device_get(_fit(problem, u0, spacing, ys, ts, solver, int(max_steps)))
+    u = np.asarray(fit["u"], dtype=float)
+    H = np.asarray(fit["hessian"], dtype=float)
+    grad = np.asarray(fit["grad"], dtype=float)
+    result = _result_names()[int(fit["code"])]
+    steps = int(fit["steps"])
+    theta_map = {
+        n: float(_from_u(k, u[i])) for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
+    }
+    base.update(
+        map_theta=theta_map, map_u=u, result=result, steps=steps, log_target=float(fit["value"])
+    )
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(H)) and np.all(np.isfinite(grad))):
+        return keep("nonfinite", "non-finite objective, gradient or Hessian at the optimum")
+    eig = np.linalg.eigvalsh(H)
+    # curvature below 1e-8 (a Laplace SD in u above 1e4) counts as flat, not as a mode
+    pd = bool(eig[0] > 1e-8 * max(abs(eig[-1]), 1.0))
+    base["hessian_pd"] = pd
+    if not pd:
+        dec = float(np.linalg.norm(grad))
+        base["newton_decrement"] = dec
+        return keep("hessian_not_pd", f"−∇² log p has eigenvalues {eig}: coarse grid kept")
+    C = np.linalg.inv(H)
+    C = 0.5 * (C + C.T)
+    dec = float(math.sqrt(max(grad @ C @ grad, 0.0)))
+    J = np.diag([math.exp(u[i]) if k == "log" else 1.0 for i, k in enumerate(kinds)])
+    Ct = J @ C @ J
+    base.update(
+        newton_decrement=dec,
+        laplace_cov_u=C,
+        laplace_cov=Ct,
+        laplace_sd={n: float(math.sqrt(Ct[i, i])) for i, n in enumerate(cov_names)},
+    )
+    if result != "successful" or dec > newton_tol:
+        return keep(
+            "not_converged",
+            f"optimiser: {result} after {steps} steps, Newton decrement {dec:.3g} SD",
+        )
+    for i, (a, k) in enumerate(zip(cov_axes, kinds, strict=True)):
+        if k == "angle" and 2 * width * math.sqrt(C[i, i]) > h.periods[a]:
+            return keep("too_wide", f"the Laplace region of {names[a]} spans more than a period")
+
+    # 3. new nodes in u, quadrature weights in u
+    counts = _counts(num_nodes, cov_names)
+    rules = [_rule_nodes(rule, c, width) for c in counts]
+    d = len(cov_names)
+    rotated = rotate and d >= 2 and not mean_axes
+    if rotated:
+        wv, V = np.linalg.eigh(C)
+        L = V * np.sqrt(wv)[None, :]
+        Z = np.stack(np.meshgrid(*[r[0] for r in rules], indexing="ij"), -1).reshape(-1, d)
+        logq = sum(
+            np.meshgrid(*[r[1] for r in rules], indexing="ij")[i].reshape(-1) for i in range(d)
+        ) + float(np.sum(np.log(np.sqrt(wv))))
+        U = u[None, :] + Z @ L.T
+    else:
+        sd_u = np.sqrt(np.diag(C))
+        axes_u = [u[i] + sd_u[i] * rules[i][0] for i in range(d)]
+        mesh = np.meshgrid(*axes_u, indexing="ij")
+        U = np.stack([m.reshape(-1) for m in mesh], -1)
+    logs = [i for i, k in enumerate(kinds) if k == "log"]
+    if not np.all(np.isfinite(U)) or (logs and np.max(np.abs(U[:, logs])) > 700):
+        return keep("too_wide", "the Laplace region overflows the parametrisation")
+    if not rotated:
+        logq = sum(
+            np.meshgrid(*[rules[i][1] + math.log(sd_u[i]) for i in range(d)], indexing="ij")[
+                i
+            ].reshape(-1)
+            for i in range(d)
+        )
+        axes_theta = [np.asarray(_from_u(k, jnp.asarray(axes_u[i]))) for i, k in enumerate(kinds)]
+        vols = [_log_cell_volume(ax, None) for ax in axes_theta]
+        vol_hyp = sum(np.meshgrid(*vols, indexing="ij")[i].reshape(-1) for i in range(d))
+    else:
+        vol_hyp = np.zeros(U.shape[0])
+    logjac = (
+        np.sum([U[:, i] for i, k in enumerate(kinds) if k == "log"], axis=0)
+        if "log" in kinds
+        else np.zeros(U.shape[0])
+    )
+    correction = logq + logjac - vol_hyp
+    qprior = _QuadraturePrior(log_pdf, jnp.asarray(U), jnp.asarray(correction), cov_names, kinds)
+    theta_nodes = {
+        n: np.asarray(_from_u(k, jnp.asarray(U[:, i])))
+        for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
+    }
+    circ = {names[a]: h.periods[a] for a in mean_axes if h.periods[a] is not None}
+    if rotated:
+        grid = Nodes(theta_nodes)
+    else:
+        grid = {}
+        for a, n in enumerate(names):
+            if n in cov_names:
+                i = cov_names.index(n)
+                grid[n] = np.asarray(_from_u(kinds[i], jnp.asarray(axes_u[i])))
+            else:
+                grid[n] = np.asarray(h.axis_values[a])
+    new = Hypothesis(h.model, grid, prior=qprior, name=h.name, fixed=dict(h.fixed), circular=circ)
+    if not np.any(np.isfinite(np.asarray(new.log_prior))):
+        return keep("nonfinite", "every refined node lies outside the prior's support")
+    base["num_nodes"] = new.num_nodes
+    entry = HypothesisRefinement(**{**base, "status": "refined", "message": ""})
+    return new, entry
+
+
+def _lengths(T: int, refine_at) -> list[int]:
+    if refine_at is None:
+        return [T]
+    if isinstance(refine_at, str):
+        if refine_at != "doubling":
+            raise ValueError(
+                f"refine_at must be 'doubling', None or a list of lengths, got {refine_at!r}"
+            )
+        out = [T]
+        while out[-1] // 2 >= max(16, T // 16):
+            out.append(out[-1] // 2)
+        return sorted(out)
+    out = sorted({int(n) for n in refine_at})
+    if not out or out[0] < 1 or out[-1] > T:
+        raise ValueError(f"refinement lengths must lie in [1, {T}], got {refine_at}")
+    return out
+
+
+def refine_schedule(
+    hypotheses: Sequence[Hypothesis],
+    ys,
+    ts,
+    *,
+    refine_at: Sequence[int] | str = "doubling",
+    priors: Sequence[Callable | None] | None = None,
+    pad: bool = True,
+    **refine_kwargs,
+) -> tuple[list[Hypothesis], list[RefineReport]]:
+    """Refine repeatedly on growing prefixes of the record (for long records).
+
+    refine_at: record lengths (numbers of measurements) at which to refine, or "doubling" for
+    T/16, T/8, …, T (lengths ≥ 16). Each refinement starts from the previous one's grid (its
+    best node) with the original prior densities, so the posterior is followed as it narrows
+    and the coarse grid only needs to be good enough for the first, shortest prefix.
+    With `pad` (default) a prefix of length L is the whole record with the measurements after
+    L set missing (NaN): the same likelihood of the prefix, one compilation for every length.
+    Returns the final hypotheses and one report per refinement.
+    """
+    ys = jnp.asarray(ys)
+    ts = jnp.asarray(ts)
+    hyps = [hypotheses] if isinstance(hypotheses, Hypothesis) else list(hypotheses)
+    reports = []
+    T = ts.shape[0]
+    for L in _lengths(T, refine_at):
+        if pad:
+            keep = (jnp.arange(T) < L).reshape((T,) + (1,) * (ys.ndim - 1))
+            y_L, t_L = jnp.where(keep, ys, jnp.nan), ts
+        else:
+            y_L, t_L = ys[:L], ts[:L]
+        hyps, rep = refine(hyps, y_L, t_L, priors=priors, **refine_kwargs)
+        rep = dataclasses.replace(rep, record_length=int(L))
+        priors = rep.priors
+        reports.append(rep)
+    return hyps, reports
+
+
+def run_refined(
+    hypotheses: Sequence[Hypothesis],
+    ys,
+    ts,
+    *,
+    refine_at: Sequence[int] | str | None = None,
+    priors: Sequence[Callable | None] | None = None,
+    refine_kwargs: dict | None = None,
+    **run_bank_kwargs,
+) -> tuple[BankResult, list[RefineReport]]:
+    """One call: refine (once on the whole record, or at `refine_at`), then `run_bank` over the
+    whole record on the refined hypotheses. Returns (BankResult, reports).
+
+    `run_bank_kwargs` go to the final run (and `structure` also to the refinement).
+    """
+    kw = dict(refine_kwargs or {})
+    if "structure" in run_bank_kwargs:
+        kw.setdefault("structure", run_bank_kwargs["structure"])
+    hyps, reports = refine_schedule(hypotheses, ys, ts, refine_at=refine_at, priors=priors, **kw)
+    return run_bank(hyps, ys, ts, **run_bank_kwargs), reports

@@ -1,0 +1,320 @@
+"""Grid refinement (adaptive_jax.refine) against brute-force quadratures of the exact posterior.
+
+References: the dense joint Gaussian likelihood of the whole record (tests/reference.py, numpy),
+integrated against a normalised prior pdf on a fine midpoint grid. Refined grids of M nodes must
+match its posterior mean, SD and log-evidence better than fixed grids of 10·M nodes.
+"""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import reference as ref
+
+import adaptive_jax as aj
+from adaptive_jax.refine import refine, refine_schedule, run_refined
+
+P = aj.Param
+
+
+def log_midpoints(lo, hi, num):
+    du = math.log(hi / lo) / num
+    return np.exp(math.log(lo) + (np.arange(num) + 0.5) * du)
+
+
+def log_uniform(name, lo, hi):
+    L = math.log(hi / lo)
+
+    def prior(th):
+        x = th[name]
+        return jnp.where((x >= lo) & (x <= hi), -jnp.log(x) - math.log(L), -jnp.inf)
+
+    return prior
+
+
+def bank_moments(hyps, ys, ts, names):
+    r = aj.run_bank(hyps, ys, ts, save_every=len(ts))
+    return float(r.log_evidence[-1, 0]), {
+        k: (float(r.theta_mean[0][k][-1]), float(r.theta_sd[0][k][-1])) for k in names
+    }
+
+
+def errors(got, exact):
+    z, mom = got
+    z0, mom0 = exact
+    out = [abs(z - z0)]
+    for k, (m0, s0) in mom0.items():
+        out += [abs(mom[k][0] - m0) / s0, abs(mom[k][1] - s0) / s0]
+    return np.array(out)
+
+
+# --------------------------------------------------------------------------------------------
+# 1-D: random constant + white noise of unknown SD σ
+
+
+LO1, HI1 = 0.01, 100.0
+PRIOR1 = log_uniform("sigma", LO1, HI1)
+
+
+@pytest.fixture(scope="module")
+def problem_1d():
+    model = aj.RandomConstant(1.0) + aj.WhiteNoise(P("sigma"))
+    T = 400
+    rng = np.random.default_rng(11)
+    ts = np.arange(T, dtype=float)
+    ys = 0.7 + 0.8 * rng.normal(size=T)
+    # Σ_y(σ) = Σ_0 + σ² I with Σ_0 from the state part (σ enters Ψ only)
+    mats = ref.sample_model_batch(model, {"sigma": np.array([0.0, 0.77])}, ts)
+    _, _, my, S0 = ref.joint_moments(mats[0])
+    lam, V = np.linalg.eigh(S0)
+    z = V.T @ (ys - my)
+
+    def dense(sig):
+        v = lam[None, :] + sig[:, None] ** 2
+        return -0.5 * (np.sum(z**2 / v, 1) + np.sum(np.log(v), 1) + T * math.log(2 * math.pi))
+
+    assert dense(np.array([0.77]))[0] == pytest.approx(ref.dense_loglik(mats[1], ys), rel=1e-12)
+    N = 40000
+    sig = log_midpoints(LO1, HI1, N)
+    logw = dense(sig) - math.log(N)  # midpoint rule in log σ, where the prior is uniform
+    logZ = float(ref.logsumexp(logw))
+    w = np.exp(logw - logZ)
+    mean = w @ sig
+    exact = (logZ, {"sigma": (mean, math.sqrt(w @ (sig - mean) ** 2))})
+    return model, ys, ts, exact
+
+
+@pytest.mark.parametrize("rule", ["gauss-hermite", "regular"])
+def test_1d_refined_beats_ten_times_finer_fixed_grid(problem_1d, rule):
+    model, ys, ts, exact = problem_1d
+    M = 5 if rule == "gauss-hermite" else 9
+    coarse = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, M)}, prior=PRIOR1)
+    fixed = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, 10 * M)}, prior=PRIOR1)
+    hyps, rep = refine([coarse], ys, ts, num_nodes=M, rule=rule, priors=[PRIOR1])
+    e = rep[0]
+    assert e.status == "refined" and e.converged and e.hessian_pd, rep
+    assert hyps[0].num_nodes == M and e.steps >= 1
+    assert e.map_theta["sigma"] == pytest.approx(exact[1]["sigma"][0], rel=0.01)
+    err_ref = errors(bank_moments(hyps, ys, ts, ["sigma"]), exact)
+    err_fix = errors(bank_moments([fixed], ys, ts, ["sigma"]), exact)
+    assert np.all(err_ref < err_fix), (err_ref, err_fix)
+    tol = 1e-3 if rule == "gauss-hermite" else 2e-2
+    assert np.all(err_ref < tol), err_ref
+
+
+# --------------------------------------------------------------------------------------------
+# 2-D: Gauss–Markov (σ, τ) + white noise
+
+
+SV = 0.3
+SLO, SHI, TLO, THI = 0.05, 5.0, 0.3, 30.0
+
+
+def prior2(th):
+    ok = (th["s"] >= SLO) & (th["s"] <= SHI) & (th["tau"] >= TLO) & (th["tau"] <= THI)
+    lp = (
+        -jnp.log(th["s"]) - jnp.log(th["tau"]) - math.log(math.log(SHI / SLO) * math.log(THI / TLO))
+    )
+    return jnp.where(ok, lp, -jnp.inf)
+
+
+def gm_loglik(S, TAU, ys):
+    """Scalar Kalman filter of Gauss–Markov(s, τ) + white noise, vectorised over nodes (numpy,
+    independent of the library's kernels): log-likelihood of the record at every (s, τ)."""
+    phi = np.exp(-1.0 / TAU)
+    x = np.zeros(np.broadcast(S, TAU).shape)
+    P = S**2 + 0 * x
+    Q = S**2 * (1 - phi**2)
+    ll = 0.0
+    for y in ys:
+        x = phi * x
+        P = phi**2 * P + Q
+        Sv = P + SV**2
+        e = y - x
+        ll = ll - 0.5 * (e**2 / Sv + np.log(Sv) + math.log(2 * math.pi))
+        K = P / Sv
+        x = x + K * e
+        P = (1 - K) * P
+    return ll
+
+
+@pytest.fixture(scope="module")
+def problem_2d():
+    model = aj.GaussMarkov(P("s"), P("tau")) + aj.WhiteNoise(SV)
+    T = 1000
+    rng = np.random.default_rng(5)
+    ts = np.arange(T, dtype=float)
+    x, xs = 0.8 * rng.normal(), []
+    for _ in range(T):  # s = 0.8, τ = 4
+        x = math.exp(-1 / 4) * x + 0.8 * math.sqrt(1 - math.exp(-1 / 2)) * rng.normal()
+        xs.append(x)
+    ys = np.array(xs) + SV * rng.normal(size=T)
+    # the vectorised filter against the dense joint Gaussian (short prefix) and the loop filter
+    m = ref.sample_model_batch(model, {"s": np.array([0.77]), "tau": np.array([4.4])}, ts)[0]
+    short = {
+        k: (v[:60] if isinstance(v, list | np.ndarray) and len(v) == T else v) for k, v in m.items()
+    }
+    assert gm_loglik(np.array(0.77), np.array(4.4), ys[:60]) == pytest.approx(
+        ref.dense_loglik(short, ys[:60]), rel=1e-10
+    )
+    assert gm_loglik(np.array(0.77), np.array(4.4), ys) == pytest.approx(
+        ref.loop_filter(m, ys[:, None])[0], rel=1e-10
+    )
+
+    # midpoint rule in (log s, log τ) (the prior is uniform there): a pilot pass over the whole
+    # prior box, then a fine one over the sub-box holding all the mass (e^-40 cut)
+    def midpoint(slo, shi, tlo, thi, n):
+        S, TAU = log_midpoints(slo, shi, n), log_midpoints(tlo, thi, n)
+        cell = math.log(shi / slo) * math.log(thi / tlo) / n**2
+        L = math.log(SHI / SLO) * math.log(THI / TLO)
+        return S, TAU, gm_loglik(S[:, None], TAU[None, :], ys) + math.log(cell / L)
+
+    S, TAU, lw = midpoint(SLO, SHI, TLO, THI, 100)
+    keep = lw > lw.max() - 40
+    si, ti = np.flatnonzero(keep.any(1)), np.flatnonzero(keep.any(0))
+    r_s, r_t = (SHI / SLO) ** (1 / 200), (THI / TLO) ** (1 / 200)
+    box = (S[si[0]] / r_s, S[si[-1]] * r_s, TAU[ti[0]] / r_t, TAU[ti[-1]] * r_t)
+    S, TAU, lw = midpoint(*box, 400)
+    logZ = float(ref.logsumexp(lw))
+    w = np.exp(lw - logZ)
+    mom = {}
+    for name, grid in (("s", S[:, None]), ("tau", TAU[None, :])):
+        mean = float(np.sum(w * grid))
+        mom[name] = (mean, math.sqrt(np.sum(w * (grid - mean) ** 2)))
+    return model, ys, ts, (logZ, mom)
+
+
+def test_2d_refined_beats_ten_times_finer_fixed_grid(problem_2d):
+    model, ys, ts, exact = problem_2d
+    M = 5  # per axis: 25 refined nodes against 16 x 16 = 256 fixed ones
+    axes = {"s": log_midpoints(SLO, SHI, M), "tau": log_midpoints(TLO, THI, M)}
+    coarse = aj.Hypothesis(model, axes, prior=prior2)
+    fine = {"s": log_midpoints(SLO, SHI, 16), "tau": log_midpoints(TLO, THI, 16)}
+    fixed = aj.Hypothesis(model, fine, prior=prior2)
+    hyps, rep = refine([coarse], ys, ts, num_nodes=M, priors=[prior2])
+    e = rep[0]
+    assert e.status == "refined" and e.converged, rep
+    assert isinstance(hyps[0].axis_values, tuple) and not hyps[0].product  # rotated nodes
+    assert hyps[0].num_nodes == M * M
+    err_ref = errors(bank_moments(hyps, ys, ts, ["s", "tau"]), exact)
+    err_fix = errors(bank_moments([fixed], ys, ts, ["s", "tau"]), exact)
+    assert np.all(err_ref < err_fix), (err_ref, err_fix)
+    assert np.all(err_ref < 0.02), err_ref
+    # Laplace SDs are close to the exact posterior SDs
+    for k in ("s", "tau"):
+        assert e.laplace_sd[k] == pytest.approx(exact[1][k][1], rel=0.15)
+
+
+# --------------------------------------------------------------------------------------------
+# Failure modes are reported and the coarse grid kept
+
+
+def test_bimodal_posterior_keeps_the_coarse_grid_and_says_so(problem_1d):
+    model, ys, ts, _ = problem_1d
+
+    def bimodal(th):  # two narrow log-normal bumps at σ = 0.3 and 3; the data barely inform
+        u = jnp.log(th["sigma"])
+        a = -0.5 * ((u - math.log(0.3)) / 0.1) ** 2
+        b = -0.5 * ((u - math.log(3.0)) / 0.1) ** 2
+        return jnp.logaddexp(a, b) - u
+
+    h = aj.Hypothesis(model, {"sigma": aj.log_axis(0.1, 10.0, 21)}, prior=bimodal)
+    hyps, rep = refine([h], ys[:2], ts[:2], num_nodes=5, priors=[bimodal])
+    e = rep[0]
+    assert e.status == "multimodal" and e.multimodal and len(e.modes) == 2, rep
+    assert hyps[0] is h
+    peaks = sorted(m[0]["sigma"] for m in e.modes)
+    assert peaks[0] == pytest.approx(0.3, rel=0.3) and peaks[1] == pytest.approx(3.0, rel=0.3)
+    assert "multimodal" in str(rep)
+
+
+def test_non_convergence_and_flat_posterior_are_flagged(problem_1d):
+    model, ys, ts, _ = problem_1d
+    h = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, 5)}, prior=PRIOR1)
+    hyps, rep = refine([h], ys, ts, priors=[PRIOR1], max_steps=1)
+    e = rep[0]
+    assert e.status == "not_converged" and not e.converged and e.result != "successful", rep
+    assert hyps[0] is h
+    # no data: the posterior in u = log σ is the flat prior; Hessian 0, not positive definite
+    flat = np.full_like(ys, np.nan)
+    hyps, rep = refine([h], flat, ts, priors=[PRIOR1])
+    assert rep[0].status == "hessian_not_pd" and rep[0].hessian_pd is False, rep
+    assert hyps[0] is h
+
+
+# --------------------------------------------------------------------------------------------
+# Mean axes (regression path) are kept as they are
+
+
+@pytest.fixture(scope="module")
+def harmonic_problem():
+    omega = 0.3
+    model = aj.Harmonic(1.0, omega, P("K")) + aj.RandomWalk(0.05) + aj.WhiteNoise(P("sigma"))
+    T = 300
+    ts = np.arange(1, T + 1, dtype=float)
+    rng = np.random.default_rng(2)
+    walk = np.cumsum(0.05 * rng.normal(size=T))
+    ys = np.cos(omega * ts + 1.0) + walk + 0.4 * rng.normal(size=T)
+    return model, ys, ts
+
+
+def test_mean_axis_is_left_untouched_and_marginalised_exactly(harmonic_problem):
+    model, ys, ts = harmonic_problem
+    K = aj.circular_axis(36)
+    coarse = aj.Hypothesis(model, {"K": K, "sigma": aj.log_axis(0.01, 10.0, 6)})
+    assert aj.bank_init([coarse]).plans[0].kind == "regression"
+    hyps, rep = refine([coarse], ys, ts, num_nodes=7)
+    e = rep[0]
+    assert e.status == "refined" and e.cov_names == ("sigma",) and e.mean_names == ("K",), rep
+    new = hyps[0]
+    assert new.names == ("K", "sigma") and new.shape == (36, 7)
+    np.testing.assert_array_equal(np.asarray(new.axis_values[0]), np.asarray(K))
+    assert new.periods[0] == pytest.approx(2 * math.pi)
+    assert aj.bank_init(hyps).plans[0].kind == "regression"
+    # reference: the same K axis with a very fine σ axis over the same (grid-implied) prior,
+    # log-uniform on the coarse grid's cells [0.01/√r, 10·√r]
+    r = (10.0 / 0.01) ** (1 / 5)
+    lo, hi = 0.01 / math.sqrt(r), 10.0 * math.sqrt(r)
+    prior = log_uniform("sigma", lo, hi)
+
+    def pr_k(th):
+        return prior(th) - math.log(2 * math.pi)
+
+    fine = aj.Hypothesis(model, {"K": K, "sigma": log_midpoints(lo, hi, 1500)}, prior=pr_k)
+    names = ["K", "sigma"]
+    z0, m0 = bank_moments([fine], ys, ts, names)
+    z1, m1 = bank_moments(hyps, ys, ts, names)
+    assert z1 == pytest.approx(z0, abs=1e-3)
+    for k in names:
+        assert m1[k][0] == pytest.approx(m0[k][0], abs=0.01 * m0[k][1])
+        assert m1[k][1] == pytest.approx(m0[k][1], rel=0.01)
+
+
+def test_schedule_and_one_call_mode(harmonic_problem):
+    model, ys, ts = harmonic_problem
+    coarse = aj.Hypothesis(
+        model, {"K": aj.circular_axis(36), "sigma": aj.log_axis(0.01, 10.0, 6)}, name="h"
+    )
+    hyps, reps = refine_schedule([coarse], ys, ts, refine_at=[75, 150, 300], num_nodes=7)
+    assert [r.record_length for r in reps] == [75, 150, 300]
+    assert all(r.all_refined for r in reps), [str(r) for r in reps]
+    sd = [r["h"].laplace_sd["sigma"] for r in reps]
+    assert sd[0] > sd[1] > sd[2]  # the posterior narrows as the record grows
+    res, reps2 = run_refined(
+        [coarse], ys, ts, refine_at=[75, 150, 300], refine_kwargs={"num_nodes": 7}
+    )
+    direct = aj.run_bank(hyps, ys, ts)
+    np.testing.assert_allclose(res.log_evidence, direct.log_evidence, rtol=1e-12)
+    assert res.names == ("h",) and len(reps2) == 3
+
+
+def test_bad_arguments_raise_value_error(problem_1d):
+    model, ys, ts, _ = problem_1d
+    h = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, 5)})
+    with pytest.raises(ValueError, match="rule"):
+        refine([h], ys, ts, rule="simpson")
+    with pytest.raises(ValueError, match="priors"):
+        refine([h], ys, ts, priors=[None, None])
+    with pytest.raises(ValueError, match="width"):
+        refine([h], ys, ts, width=0.0)
