@@ -85,9 +85,10 @@ class HypothesisRefinement:
     """What `refine` did with one hypothesis (angles in radians, u = unconstrained coordinates).
 
     status: "refined", or why the coarse grid was kept: "multimodal" (several well-separated
-    coarse local maxima of non-negligible weight, listed in `modes`), "not_converged" (the
-    optimiser stopped without success, or the Newton decrement at its end exceeds the
-    tolerance), "hessian_not_pd" (−∇² log p not positive definite at the optimum),
+    coarse local maxima of non-negligible weight, listed in `modes`, from which the optimiser
+    reaches distinct optima; maxima that lead to one optimum are noted in `message`),
+    "not_converged" (the optimiser stopped without success, or the Newton decrement at its
+    end exceeds the tolerance), "hessian_not_pd" (−∇² log p not positive definite at the optimum),
     "nonfinite", "too_wide" (an angle's Laplace region spans more than a period),
     "no_covariance_axes" (only mean axes: nothing to refine), "no_prior_pdf" (an explicit node
     list needs `priors=`).
@@ -512,6 +513,19 @@ def _local_maxima(logp: np.ndarray, periodic: Sequence[bool]):
 # New nodes
 
 
+def _same_optimum(fits, tol: float = 0.1) -> bool:
+    """All fits ended within `tol` Laplace SDs (Mahalanobis, first fit's Hessian) of the first."""
+    u0 = np.asarray(fits[0]["u"], dtype=float)
+    H = np.asarray(fits[0]["hessian"], dtype=float)
+    if not (np.all(np.isfinite(H)) and np.all(np.isfinite(u0))):
+        return False
+    for f in fits[1:]:
+        du = np.asarray(f["u"], dtype=float) - u0
+        if not (np.all(np.isfinite(du)) and abs(du @ H @ du) < tol**2):
+            return False
+    return True
+
+
 def _median_step(values, kind) -> float:
     x = np.sort(np.asarray(values, dtype=float))
     if x.size < 2:
@@ -586,8 +600,9 @@ def refine(
             whitened coordinates (the Hessian at the start is the identity there).
         max_steps: optimiser step limit; newton_tol: largest accepted Newton decrement
             √(gᵀH⁻¹g) at the optimum, in posterior SDs.
-        mode_threshold: a secondary coarse local maximum counts as a mode when its weight is at
-            least this fraction of the top node's (then the coarse grid is kept).
+        mode_threshold: a secondary coarse local maximum counts when its weight is at least
+            this fraction of the top node's; the optimiser then also starts from it (up to 3
+            more starts), and distinct optima mean several modes: the coarse grid is kept.
         structure: passed to `run_bank`.
         coarse: a `run_bank(hypotheses, ys, ts, save_nodes=True)` result to reuse for step 1.
 
@@ -701,12 +716,6 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         at_edge, modes = False, [(start, 1.0)]
         spacing = np.ones(len(cov_names))
     base.update(start_theta=start, at_edge=at_edge, modes=tuple(modes), multimodal=len(modes) > 1)
-    if len(modes) > 1:
-        return keep(
-            "multimodal",
-            f"{len(modes)} separated coarse local maxima with weight ≥ {mode_threshold:g} of the "
-            "top: coarse grid kept",
-        )
 
     # 2. optimise in u
     mean_vols = [_log_cell_volume(np.asarray(h.axis_values[a]), h.periods[a]) for a in mean_axes]
@@ -732,6 +741,25 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         [float(_to_u(k, jnp.asarray(start[n]))) for n, k in zip(cov_names, kinds, strict=True)]
     )
     fit = jax.device_get(_fit(problem, u0, spacing, ys, ts, solver, int(max_steps)))
+    if len(modes) > 1:
+        # several coarse local maxima: optimise from each; distinct optima = several modes
+        # (coarse grids alias a curved ridge into separate maxima that share one optimum)
+        optima = [fit]
+        for th, _ in modes[1:4]:
+            v0 = jnp.asarray(
+                [float(_to_u(k, jnp.asarray(th[n]))) for n, k in zip(cov_names, kinds, strict=True)]
+            )
+            optima.append(
+                jax.device_get(_fit(problem, v0, spacing, ys, ts, solver, int(max_steps)))
+            )
+        if not _same_optimum(optima):
+            return keep(
+                "multimodal",
+                f"{len(modes)} separated coarse local maxima with weight ≥ {mode_threshold:g} of "
+                "the top lead to distinct optima: coarse grid kept",
+            )
+        base["multimodal"] = False
+        base["message"] = f"{len(modes)} coarse local maxima, one optimum"
     u = np.asarray(fit["u"], dtype=float)
     H = np.asarray(fit["hessian"], dtype=float)
     grad = np.asarray(fit["grad"], dtype=float)
@@ -832,7 +860,7 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     if not np.any(np.isfinite(np.asarray(new.log_prior))):
         return keep("nonfinite", "every refined node lies outside the prior's support")
     base["num_nodes"] = new.num_nodes
-    entry = HypothesisRefinement(**{**base, "status": "refined", "message": ""})
+    entry = HypothesisRefinement(**{**base, "status": "refined"})
     return new, entry
 
 
