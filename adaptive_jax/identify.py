@@ -33,16 +33,29 @@ GM σ and τ unchanged
 τ grids start at ≥ 20 samples of the decimated rate), quantisation variance q²/(12N).
 
 Grid extents of `candidate_hypotheses` (n samples at rate f, record T = n/f, σ̂ the white-noise
-SD read from the Allan variance at 1 and 2 samples, N̂ = σ̂/√f):
+SD read from the Allan variance at 1 and 2 samples). Nested structures (WN+B inside all,
+RW inside GM+RW, GM inside 2GM) make the evidence for a smaller true structure converge only to
+1/(1 + f), f the prior mass of the bigger structure's nodes that the record cannot tell from
+it; so every amplitude grid starts at the record's *detectability limit*: the smallest
+amplitude whose spectrum is `kl_min` (10) nats from the white noise alone, the white noise
+free to take any of its nodes (Whittle divergence Σ_k (r − 1 − log r), r the spectral ratio,
+over the record's Fourier frequencies 2πk/n, k ≥ 1 — k = 0 is the bias's). 10 nats keeps the
+lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-ratio SD ≈ √(2·KL)).
 
 - σ_wn: σ̂ · exp(±w), w = max(4/√n, 0.02), `n_wn` (7) log-spaced nodes;
-- σ_w (RW): from the Allan-variance crossover τₓ with the white noise, K²τₓ/3 = N̂²/τₓ,
-  τₓ ∈ [T/1000, T/10], `n_rw` (5) nodes;
-- GM: τ ∈ [20/f, T/20], `n_tau` (4) nodes; σ_gm from the ratio r of the GM's Allan deviation
-  at τ to the white noise's there, r ∈ [1, 10], `n_ratio` (3) nodes (explicit node list:
-  uniform prior = log-uniform in τ and r);
-- 2GM: τ₁ on the lower, τ₂ on the upper half of that τ range (3 nodes each), r on 2 nodes.
+- σ_w (RW): from the detectability limit up ×`rw_span` (40), `n_rw` (5) log-spaced nodes
+  (at 1 Hz, n = 10⁴: RW's Allan deviation at T/3 is then ≈ 10× the white noise's there);
+- GM: τ ∈ [20/f, T/50] (a GM with τ < 20 samples is white to the bank; τ > T/50 puts the
+  spectrum's knee below the 8th Fourier frequency, where a GM and a random walk look alike),
+  log-spaced at ≤ ×2 (`n_tau` default); per τ node σ_gm from its detectability limit up
+  ×`gm_span` (6), `n_ratio` (3) nodes (explicit node list: uniform prior = log-uniform);
+- 2GM: τ₁ < τ₂ pairs from the same τ nodes with τ₂/τ₁ ≥ `tau2_min_ratio` (3.5), each GM's σ
+  on the same per-τ σ nodes as GM (`n_ratio2` = 3), so a single-GM truth on a GM node has no
+  closer 2GM node than its own detectability limit.
 
+With these limits a grid sized for a record of T is sized for T: at a fraction of the record
+the lowest nodes are not yet detectable and the nesting shows again (the study reports
+probability vs time). Records shorter than 40 samples have no τ range (GM, 2GM left out).
 A structure whose grid cannot be built (record too short for its τ range) is left out, with a
 note. Node priors are uniform on these (log-)grids, structures equally probable a priori.
 """
@@ -348,25 +361,86 @@ def white_sd_estimate(y) -> float:
 
 @dataclasses.dataclass
 class GridSpec:
-    """Extents of the candidate grids (see the module docstring)."""
+    """Extents of the candidate grids (see the module docstring). The amplitude grids start at
+    the record's detectability limit: the smallest amplitude whose spectrum is `kl_min` nats
+    (Whittle divergence over the record's Fourier frequencies) away from white noise alone."""
 
     n_wn: int = 7
     wn_halfwidth: float | None = None  # log half-width; default max(4/√n, 0.02)
     n_rw: int = 5
-    rw_crossover: tuple = (1e-3, 0.1)  # crossover τ as fractions of the record length
-    n_tau: int = 4
-    tau_range: tuple = (20.0, 0.05)  # (samples, fraction of the record)
-    n_ratio: int = 3
-    ratio_range: tuple = (1.0, 10.0)
-    n_tau2: int = 3
-    n_ratio2: int = 2
+    rw_crossover: tuple = (1e-3, 0.1)  # legacy (grids before the detectability rule); unused
+    n_tau: int | None = None  # GM τ nodes; default: spacing ≤ ×2 over tau_range
+    tau_range: tuple = (20.0, 0.02)  # (samples, fraction of the record)
+    n_ratio: int = 3  # GM σ nodes per τ
+    ratio_range: tuple = (1.0, 10.0)  # legacy; unused
+    n_tau2: int = 3  # legacy; 2GM uses the GM τ nodes
+    n_ratio2: int = 3  # σ nodes per GM of 2GM
+    kl_min: float = 10.0  # detectability limit, nats over the record
+    rw_span: float = 40.0  # σ_w upper / lower end
+    gm_span: float = 6.0  # σ_gm upper / lower end (per τ)
+    tau2_min_ratio: float = 3.5  # 2GM: τ₂ / τ₁ at least this
+    prune: bool = True  # drop GM+RW / 2GM nodes within kl_min of WN+B+RW or WN+B+GM
 
 
-def _gm_nodes(taus, ratios, n_hat):
-    """σ_gm for each (τ, r): the GM's Allan deviation at τ is r × the white noise's (N̂/√τ)."""
-    T, R = np.meshgrid(taus, ratios, indexing="ij")
-    S = R * n_hat / np.sqrt(T) / _GM_ADEV_AT_TAU
-    return S.reshape(-1), T.reshape(-1)
+def _fourier_omegas(n: int) -> np.ndarray:
+    """Fourier angular frequencies 2πk/n, k = 1 .. ⌊(n−1)/2⌋ (k = 0 is the bias's)."""
+    return 2 * np.pi * np.arange(1, max(2, (n + 1) // 2)) / n
+
+
+def _spectrum(comp: str, params, rate_hz: float, om) -> np.ndarray:
+    """Per-sample spectral density (variance = (1/2π)∫S dω) of WN, RW or GM."""
+    if comp == "WN":
+        return np.full(om.shape, params**2)
+    if comp == "RW":
+        return params**2 / (4 * np.sin(om / 2) ** 2)
+    s, tau = params
+    phi = math.exp(-1.0 / (rate_hz * tau))
+    return s * s * (1 - phi * phi) / (1 - 2 * phi * np.cos(om) + phi * phi)
+
+
+def whittle_kl(s_true, s_alt) -> float:
+    """Expected log-likelihood ratio (nats) of truth vs alternative over a record, Whittle
+    approximation: Σ_k (r − 1 − log r), r = S_true/S_alt at the Fourier frequencies."""
+    r = np.asarray(s_true) / np.asarray(s_alt)
+    return float(np.sum(r - 1 - np.log(r)))
+
+
+def _kl_bins(n: int, max_bins: int = 400):
+    """Fourier frequencies binned in log k (every k up to ~60, then log bins): (ω, weight)."""
+    kmax = max(1, (n - 1) // 2)
+    ks = np.unique(np.round(np.geomspace(1, kmax, min(kmax, max_bins))).astype(int))
+    edges = np.concatenate([[0.5], 0.5 * (ks[1:] + ks[:-1]), [kmax + 0.5]])
+    return 2 * np.pi * ks / n, np.diff(edges)
+
+
+def _family_min_kl(q_spec, p_specs, wts, chunk=8):
+    """min over the rows of p_specs (spectra of a smaller structure's family, truths) of
+    KL(p ‖ q) for each row of q_spec (nodes of the bigger structure)."""
+    out = np.empty(q_spec.shape[0])
+    for i in range(0, q_spec.shape[0], chunk):
+        r = p_specs[None, :, :] / q_spec[i : i + chunk, None, :]
+        out[i : i + chunk] = np.min(np.sum(wts * (r - 1 - np.log(r)), -1), 1)
+    return out
+
+
+def _min_detectable(spec_of, base, wn_alts, kl_min, lo, hi):
+    """Smallest amplitude a in [lo, hi] (bisection in log) with min over the white-noise nodes
+    c of KL(base ‖ c² + spec_of(a)) ≥ kl_min (the component cannot hide in the white noise)."""
+
+    def kl(a):
+        sa = spec_of(a)
+        return min(whittle_kl(base, c * c + sa) for c in wn_alts)
+
+    if kl(hi) < kl_min:
+        return hi
+    a, b = math.log(lo), math.log(hi)
+    for _ in range(40):
+        m = 0.5 * (a + b)
+        if kl(math.exp(m)) >= kl_min:
+            b = m
+        else:
+            a = m
+    return math.exp(b)
 
 
 def candidate_hypotheses(
@@ -406,16 +480,62 @@ def candidate_hypotheses(
             )
         q_sd = math.sqrt(q_var)
         s_hat = math.sqrt(s_hat**2 - q_var)
-    n_hat = s_hat / math.sqrt(f)  # ARW, deg/√s
     w = g.wn_halfwidth if g.wn_halfwidth is not None else max(4 / math.sqrt(n), 0.02)
     wn_axis = s_hat * np.exp(np.linspace(-w, w, g.n_wn))
+    om = _fourier_omegas(n)
+    q_var = q_sd**2
+    base = np.full(om.shape, s_hat**2 + q_var)  # the record's white part (incl. quantisation)
+    wn_alts = np.sqrt(wn_axis**2 + q_var)
+    # RW: lower end at the detectability limit, upper = rw_span × lower
+    rw_lo = _min_detectable(
+        lambda a: _spectrum("RW", a, f, om), base, wn_alts, g.kl_min, 1e-8 * s_hat, 10 * s_hat
+    )
+    rw_axis = np.geomspace(rw_lo, rw_lo * g.rw_span, g.n_rw)
     t_lo, t_hi = g.tau_range[0] / f, g.tau_range[1] * T
-    lo_x, hi_x = g.rw_crossover
-    # K = √3 N̂ / τx  (deg/s/√s) → per-sample σ_w = K / √f
-    rw_axis = np.geomspace(
-        math.sqrt(3) * n_hat / (hi_x * T), math.sqrt(3) * n_hat / (lo_x * T), g.n_rw
-    ) / math.sqrt(f)
+    n_tau = g.n_tau or (max(2, math.ceil(math.log2(t_hi / t_lo) - 1e-9) + 1) if t_hi > t_lo else 2)
+    tau_axis = np.geomspace(t_lo, t_hi, n_tau) if t_hi > 2 * t_lo else np.array([])
+    gm_sigma = {}  # τ → σ nodes (lower end at the detectability limit)
+    for tau in tau_axis:
+        lo = _min_detectable(
+            lambda a, tau=tau: _spectrum("GM", (a, tau), f, om),
+            base,
+            wn_alts,
+            g.kl_min,
+            1e-6 * s_hat,
+            100 * s_hat,
+        )
+        gm_sigma[float(tau)] = np.geomspace(lo, lo * g.gm_span, g.n_ratio)
     notes = notes if notes is not None else []
+    # nested families (truths of the smaller structures) on fine grids, in binned spectra
+    om_b, wts = _kl_bins(n)
+    fam_wn = s_hat * np.exp(np.linspace(-w, w, 5))
+    fam_rw = np.geomspace(rw_lo, rw_lo * g.rw_span, 20) if g.prune else np.array([])
+    if tau_axis.size and g.prune:
+        fam_tau = np.geomspace(t_lo, t_hi, 13)
+        all_s = np.concatenate(list(gm_sigma.values()))
+        fam_s = np.geomspace(all_s.min(), all_s.max(), 16)
+    white_p = fam_wn[:, None] ** 2 + q_var
+
+    def spec_nodes(vals: dict) -> np.ndarray:
+        m = len(next(iter(vals.values())))
+        out = np.full((m, om_b.size), q_var)
+        out += np.asarray(vals["sigma_wn"])[:, None] ** 2
+        if "sigma_rw" in vals:
+            out += np.asarray(vals["sigma_rw"])[:, None] ** 2 / (4 * np.sin(om_b / 2) ** 2)
+        for a, b in (("sigma_gm", "tau_gm"), ("sigma_gm2", "tau_gm2")):
+            if a in vals:
+                for j, (sg, tg) in enumerate(zip(vals[a], vals[b], strict=True)):
+                    out[j] += _spectrum("GM", (sg, tg), f, om_b)
+        return out
+
+    def family(kind: str) -> np.ndarray:
+        """Spectra of a smaller structure's (continuous) family: WN+RW or WN+GM."""
+        if kind == "RW":
+            extra = fam_rw[:, None] ** 2 / (4 * np.sin(om_b / 2) ** 2)
+        else:
+            extra = np.stack([_spectrum("GM", (a, t), f, om_b) for a in fam_s for t in fam_tau])
+        return (white_p[:, None, :] + extra[None, :, :]).reshape(-1, om_b.size)
+
     hyps = []
     for s in structures:
         comps = _parse(s)
@@ -431,20 +551,55 @@ def candidate_hypotheses(
                     f"[{t_lo:.3g} s, {t_hi:.3g} s]"
                 )
                 continue
-            ratios = np.geomspace(*g.ratio_range, g.n_ratio)
             if "2GM" in comps:
-                cut = math.sqrt(t_lo * t_hi)
-                r2 = np.geomspace(*g.ratio_range, g.n_ratio2)
-                s1, t1 = _gm_nodes(np.geomspace(t_lo, cut, g.n_tau2), r2, n_hat)
-                s2, t2 = _gm_nodes(np.geomspace(cut * 1.5, t_hi, g.n_tau2), r2, n_hat)
-                i1, i2 = np.meshgrid(np.arange(s1.size), np.arange(s2.size), indexing="ij")
-                i1, i2 = i1.reshape(-1), i2.reshape(-1)
-                gm = {"sigma_gm": s1[i1], "tau_gm": t1[i1], "sigma_gm2": s2[i2], "tau_gm2": t2[i2]}
+                pairs = [
+                    (a, b) for a in tau_axis for b in tau_axis if b >= a * g.tau2_min_ratio * 0.999
+                ]
+                if not pairs:
+                    notes.append(f"{s} left out: record of {T:.4g} s too short for two GM τ")
+                    continue
+                cols = {k: [] for k in ("sigma_gm", "tau_gm", "sigma_gm2", "tau_gm2")}
+                for a, b in pairs:
+                    sa = np.geomspace(gm_sigma[float(a)][0], gm_sigma[float(a)][-1], g.n_ratio2)
+                    sb = np.geomspace(gm_sigma[float(b)][0], gm_sigma[float(b)][-1], g.n_ratio2)
+                    for x in sa:
+                        for y2 in sb:
+                            cols["sigma_gm"].append(x)
+                            cols["tau_gm"].append(a)
+                            cols["sigma_gm2"].append(y2)
+                            cols["tau_gm2"].append(b)
+                gm = {k: np.asarray(v) for k, v in cols.items()}
             else:
-                sg, tg = _gm_nodes(np.geomspace(t_lo, t_hi, g.n_tau), ratios, n_hat)
+                sg = np.concatenate([gm_sigma[float(t)] for t in tau_axis])
+                tg = np.repeat(tau_axis, g.n_ratio)
                 gm = {"sigma_gm": sg, "tau_gm": tg}
             grid_axes.update(gm)
-        hyps.append(_hypothesis(s, grid_axes, bias_sigma, q_sd))
+        h = _hypothesis(s, grid_axes, bias_sigma, q_sd)
+        smaller = []
+        if g.prune and "RW" in comps and ("GM" in comps or "2GM" in comps):
+            smaller = ["RW", "GM"]
+        elif g.prune and "2GM" in comps:
+            smaller = ["GM"]
+        if smaller:
+            vals = {k: np.asarray(v) for k, v in h.nodes().items()}
+            qs = spec_nodes(vals)
+            keep = np.ones(qs.shape[0], bool)
+            for kind in smaller:
+                keep &= _family_min_kl(qs, family(kind), wts) >= g.kl_min
+            if keep.sum() < keep.size:
+                notes.append(
+                    f"{s}: {keep.size - keep.sum()} of {keep.size} nodes within {g.kl_min:g} "
+                    f"nats of {' or '.join('WN+B+' + k for k in smaller)} left out"
+                )
+            if not keep.any():
+                notes.append(f"{s} left out: no node detectable against its nested structures")
+                continue
+            h = Hypothesis(
+                error_model(s, bias_sigma, q_sd),
+                Nodes({k: v[keep] for k, v in vals.items()}),
+                name=s,
+            )
+        hyps.append(h)
     if not hyps:
         raise ValueError("no candidate structure can be built for this record; " + "; ".join(notes))
     if len(hyps) == 1 and len(structures) > 1:

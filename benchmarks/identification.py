@@ -29,30 +29,52 @@ from adaptive_jax import identify as idn  # noqa: E402
 
 RATE = 1.0
 S_WN = 0.04  # deg/s per sample at 1 Hz: ARW 2.4 deg/√h
-TRUTH = {
-    "WN+B": {"sigma_wn": S_WN},
-    "WN+B+RW": {"sigma_wn": S_WN, "sigma_rw": 6.9e-4},
-    "WN+B+GM": {"sigma_wn": S_WN, "sigma_gm": 0.0276, "tau_gm": 100.0},
-    "WN+B+GM+RW": {"sigma_wn": S_WN, "sigma_rw": 6.9e-4, "sigma_gm": 0.0276, "tau_gm": 100.0},
-    "WN+B+2GM": {
-        "sigma_wn": S_WN,
-        "sigma_gm": 0.0378,
-        "tau_gm": 30.0,
-        "sigma_gm2": 0.012,
-        "tau_gm2": 300.0,
-    },
-}
+STRUCTURES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM")
 
 
-def simulated(runs, length, seed=0, save_every=100):
+def design_grid(length, seed=12345):
+    """The candidate grids for a `length`-sample 1 Hz record of white noise S_WN (the data's
+    scale and rate fix every extent) and the study's truths placed on nodes shared by all the
+    structures that hold that component: RW σ_w on the 2nd of its 5 nodes; GM on the middle τ
+    node and middle σ node; GM+RW and 2GM on the middle one of their kept nodes (their grids
+    are pruned to the nodes detectable against the nested smaller structures). All truths
+    use σ_wn = S_WN (between the
+    WN nodes, which follow the data)."""
+    y = np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (length,))) * S_WN
+    hyps = idn.candidate_hypotheses(y, RATE, STRUCTURES)
+    nodes = {h.name: {k: np.asarray(v) for k, v in h.nodes().items()} for h in hyps}
+    rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
+    gm = nodes["WN+B+GM"]
+    taus = np.unique(gm["tau_gm"])
+    t_mid = taus[len(taus) // 2]
+    s_mid = np.unique(gm["sigma_gm"][gm["tau_gm"] == t_mid])[1]
+
+    def surviving(name):  # the middle of the kept nodes (grids after pruning), WN at S_WN
+        v = nodes[name]
+        j = len(v["sigma_wn"]) // 2
+        return {"sigma_wn": S_WN, **{k: float(x[j]) for k, x in v.items() if k != "sigma_wn"}}
+
+    truth = {
+        "WN+B": {"sigma_wn": S_WN},
+        "WN+B+RW": {"sigma_wn": S_WN, "sigma_rw": float(rw[1])},
+        "WN+B+GM": {"sigma_wn": S_WN, "sigma_gm": float(s_mid), "tau_gm": float(t_mid)},
+        "WN+B+GM+RW": surviving("WN+B+GM+RW"),
+        "WN+B+2GM": surviving("WN+B+2GM"),
+    }
+    return hyps, truth
+
+
+def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES):
     ts = jnp.arange(1, length + 1) / RATE
-    out = {}
-    for s, th in TRUTH.items():
+    hyps, TRUTH = design_grid(length)
+    names = [h.name for h in hyps]
+    print("nodes", {h.name: h.num_nodes for h in hyps}, flush=True)
+    out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
+    for s in truths:
+        th = TRUTH[s]
         model = idn.error_model(s, bias_sigma=0.5)
         keys = jax.random.split(jax.random.PRNGKey(seed + list(TRUTH).index(s)), runs)
         ys = jax.vmap(lambda k, m=model, th=th: aj.simulate(m, th, k, ts)[1][:, 0])(keys)
-        hyps = idn.candidate_hypotheses(np.asarray(ys[0]), RATE)
-        names = [h.name for h in hyps]
         k_true = names.index(s)
 
         @eqx.filter_jit
@@ -78,20 +100,22 @@ def simulated(runs, length, seed=0, save_every=100):
                 "truth": th[k],
                 "rmse": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
                 "rms_sd": float(np.sqrt(np.mean(sdv[ok] ** 2))) if ok.any() else None,
+                "within_2sd": float(np.mean(np.abs(err[ok]) <= 2 * sdv[ok])) if ok.any() else None,
             }
             if ok.any() and calib[k]["rms_sd"] > 0:
                 calib[k]["ratio"] = calib[k]["rmse"] / calib[k]["rms_sd"]
+        marks = [m for m in (300, 1000, 2000, 3000, 5000, 10000, 20000, 30000) if m <= length]
         out[s] = {
             "fraction_correct_end": float(ok.mean()),
             "fraction_correct_vs_time": {
-                f"{tt:g}": float(correct[:, i].mean())
-                for i, tt in enumerate(t)
-                if (i + 1) % max(1, len(t) // 10) == 0
+                f"{m:g}": float(correct[:, int(np.searchsorted(t, m))].mean()) for m in marks
             },
             "mean_final_probabilities": dict(
                 zip(names, probs[:, -1].mean(0).tolist(), strict=True)
             ),
+            "min_final_p_true": float(probs[:, -1, k_true].min()),
             "calibration": calib,
+            "runs": runs,
             "wall_s": wall,
         }
         print(s, json.dumps(out[s]), flush=True)
@@ -145,11 +169,12 @@ def main():
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--length", type=int, default=10000)
     p.add_argument("--decimate", type=int, default=100)
+    p.add_argument("--truths", nargs="+", default=list(STRUCTURES))
     p.add_argument("--json", default=None)
     a = p.parse_args()
     res = {}
     if a.part in ("sim", "both"):
-        res["simulated"] = simulated(a.runs, a.length)
+        res["simulated"] = simulated(a.runs, a.length, truths=a.truths)
     if a.part in ("real", "both"):
         res["real"] = real(a.decimate)
     if a.json:
