@@ -315,6 +315,9 @@ def report(args) -> int:
 
 
 def main(argv=None) -> int:
+    from ._devices import use_all_cpu_cores
+
+    use_all_cpu_cores()  # before JAX starts: studies shard their runs over the cores
     parser = argparse.ArgumentParser(
         prog="adaptive-jax",
         description="Bayesian adaptive estimation (Stepanov & Motorin) with a JAX filter bank.",

@@ -18,7 +18,11 @@ import json
 import platform
 import time
 
-import jax
+from adaptive_jax._devices import use_all_cpu_cores
+
+use_all_cpu_cores()  # one XLA device per core: the runs are sharded over them
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
