@@ -61,4 +61,11 @@ from .identify import allan_deviation as allan_deviation
 from .identify import candidate_hypotheses as candidate_hypotheses
 from .identify import identify as identify_error_model  # noqa: F401
 from .identify import theoretical_adev as theoretical_adev
+
+# gradient-based grid refinement (DESIGN.md §5)
+from .refine import HypothesisRefinement as HypothesisRefinement
+from .refine import RefineReport as RefineReport
+from .refine import refine as refine
+from .refine import refine_schedule as refine_schedule
+from .refine import run_refined as run_refined
 # isort: on
