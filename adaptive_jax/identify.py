@@ -53,6 +53,11 @@ lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-rati
   on the same per-τ σ nodes as GM (`n_ratio2` = 3), so a single-GM truth on a GM node has no
   closer 2GM node than its own detectability limit.
 
+`GridSpec(prune=True)` also leaves out the GM+RW and 2GM nodes within `kl_min` nats of the
+nested WN+B+RW / WN+B+GM families (the bigger structure's look-alikes of a smaller one), so a
+smaller true structure can reach a clean decision; off by default, because real records (a
+flicker-like floor, no single candidate exactly true) are fitted by exactly those nodes.
+
 With these limits a grid sized for a record of T is sized for T: at a fraction of the record
 the lowest nodes are not yet detectable and the nesting shows again (the study reports
 probability vs time). Records shorter than 40 samples have no τ range (GM, 2GM left out).
@@ -379,7 +384,11 @@ class GridSpec:
     rw_span: float = 40.0  # σ_w upper / lower end
     gm_span: float = 6.0  # σ_gm upper / lower end (per τ)
     tau2_min_ratio: float = 3.5  # 2GM: τ₂ / τ₁ at least this
-    prune: bool = True  # drop GM+RW / 2GM nodes within kl_min of WN+B+RW or WN+B+GM
+    # drop GM+RW / 2GM nodes within kl_min of WN+B+RW or WN+B+GM: clean nested decisions on
+    # records that hold exactly one candidate structure (the simulated study), but the real
+    # records' flicker-like floor needs those nodes (Allan deviation within 25 %: 18 / 18
+    # records unpruned, 6 / 18 pruned), so off by default
+    prune: bool = False
 
 
 def _fourier_omegas(n: int) -> np.ndarray:
@@ -648,8 +657,8 @@ class Identification:
     n_missing: int
     time_s: np.ndarray  # (S,) time of the saved steps from the record start
     probabilities: np.ndarray  # (S, K)
-    decided: str | None
-    decided_time_s: float | None
+    decided: str | None  # above the threshold at the end of the record
+    decided_time_s: float | None  # start of its final stretch above the threshold
     best: str
     theta: dict  # per structure: {name: mean} at the end (per sample, rate_hz)
     theta_sd: dict
@@ -657,17 +666,29 @@ class Identification:
     bias: dict  # per structure: posterior mean and SD of the bias state, deg/s
     quantisation_sd: float
     notes: list
+    first_crossing: str | None = None  # the first structure to pass the threshold (may lose)
+    first_crossing_time_s: float | None = None
 
     def message(self) -> str:
+        p_best = self.probabilities[-1, self.structures.index(self.best)]
+        lost = ""
+        if self.first_crossing is not None and (
+            self.first_crossing != self.decided or self.first_crossing_time_s != self.decided_time_s
+        ):
+            lost = (
+                f" ({self.first_crossing} first passed it at t = "
+                f"{self.first_crossing_time_s:.4g} s but fell back)"
+            )
         if self.decided is not None:
             return (
-                f"decided: {self.decided} (probability > threshold) at t = "
-                f"{self.decided_time_s:.4g} s of {self.time_s[-1]:.4g} s"
+                f"decided: {self.decided} (probability > threshold from t = "
+                f"{self.decided_time_s:.4g} s to the end, {self.time_s[-1]:.4g} s; "
+                f"final probability {p_best:.4f}){lost}"
             )
         return (
-            f"no decision: no structure reached the threshold within the record "
-            f"({self.time_s[-1]:.4g} s); most probable {self.best} with probability "
-            f"{self.probabilities[-1, self.structures.index(self.best)]:.3f}"
+            f"no decision: no structure is above the threshold at the end of the record "
+            f"({self.time_s[-1]:.4g} s){lost}; most probable {self.best} with probability "
+            f"{p_best:.3f}"
         )
 
     def to_dict(self) -> dict:
@@ -751,6 +772,14 @@ def identify(
             else {}
         )
     best = names[int(np.argmax(probs[-1]))]
+    first = names[dec] if dec >= 0 else None
+    first_t = float((int(res.decision_step) + 1) / f) if dec >= 0 else None
+    decided, decided_t = final_decision(probs, saved, names, threshold, f)
+    if decided is not None and decided == first:
+        k = names.index(first)
+        later = saved >= int(res.decision_step)
+        if np.all(probs[later, k] > threshold):  # the first crossing still holds
+            decided_t = first_t
     return Identification(
         structures=names,
         rate_hz=f,
@@ -760,8 +789,8 @@ def identify(
         n_missing=n_missing,
         time_s=(saved + 1) / f,
         probabilities=probs,
-        decided=names[dec] if dec >= 0 else None,
-        decided_time_s=float((int(res.decision_step) + 1) / f) if dec >= 0 else None,
+        decided=decided,
+        decided_time_s=decided_t,
         best=best,
         theta=theta,
         theta_sd=theta_sd,
@@ -769,7 +798,23 @@ def identify(
         bias=bias,
         quantisation_sd=math.sqrt(quantisation_variance(q)) if q else 0.0,
         notes=notes,
+        first_crossing=first,
+        first_crossing_time_s=first_t,
     )
+
+
+def final_decision(probs, saved_steps, names, threshold, rate_hz):
+    """(structure, time) of the structure above `threshold` at the last saved step and the
+    start of its final unbroken stretch above it (saved steps' resolution); (None, None) if no
+    structure is above the threshold at the end."""
+    probs = np.asarray(probs)
+    k = int(np.argmax(probs[-1]))
+    if not probs[-1, k] > threshold:
+        return None, None
+    above = probs[:, k] > threshold
+    below = np.flatnonzero(~above)
+    i0 = int(below[-1]) + 1 if below.size else 0
+    return names[k], float((int(saved_steps[i0]) + 1) / rate_hz)
 
 
 def raw_theta(ident: Identification, structure: str | None = None) -> dict:

@@ -8,7 +8,8 @@ grids), `--runs` records of `--length` samples; the grids are built once per tru
 record (`candidate_hypotheses`) and shared by all its runs (one compiled, vmapped bank). Reports
 the fraction of runs whose true structure has probability > 0.99 at the end and at earlier
 times, and per parameter RMSE / RMS computed SD (in the decided-true runs).
-Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation.
+Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation,
+default grids (unpruned); simulated: `SIM_GRID` (the defaults with pruning on).
 """
 
 from __future__ import annotations
@@ -30,9 +31,12 @@ from adaptive_jax import identify as idn  # noqa: E402
 RATE = 1.0
 S_WN = 0.04  # deg/s per sample at 1 Hz: ARW 2.4 deg/√h
 STRUCTURES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM")
+# the simulated study's grids: the defaults with the nested look-alike GM+RW / 2GM nodes
+# pruned (each record holds exactly one candidate structure); the real data use the defaults
+SIM_GRID = idn.GridSpec(prune=True)
 
 
-def design_grid(length, seed=12345):
+def design_grid(length, seed=12345, grid=None):
     """The candidate grids for a `length`-sample 1 Hz record of white noise S_WN (the data's
     scale and rate fix every extent) and the study's truths placed on nodes shared by all the
     structures that hold that component: RW σ_w on the 2nd of its 5 nodes; GM on the middle τ
@@ -41,7 +45,7 @@ def design_grid(length, seed=12345):
     use σ_wn = S_WN (between the
     WN nodes, which follow the data)."""
     y = np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (length,))) * S_WN
-    hyps = idn.candidate_hypotheses(y, RATE, STRUCTURES)
+    hyps = idn.candidate_hypotheses(y, RATE, STRUCTURES, grid=grid)
     nodes = {h.name: {k: np.asarray(v) for k, v in h.nodes().items()} for h in hyps}
     rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
     gm = nodes["WN+B+GM"]
@@ -64,9 +68,9 @@ def design_grid(length, seed=12345):
     return hyps, truth
 
 
-def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES):
+def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=SIM_GRID):
     ts = jnp.arange(1, length + 1) / RATE
-    hyps, TRUTH = design_grid(length)
+    hyps, TRUTH = design_grid(length, grid=grid)
     names = [h.name for h in hyps]
     print("nodes", {h.name: h.num_nodes for h in hyps}, flush=True)
     out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
@@ -122,7 +126,7 @@ def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES):
     return out
 
 
-def real(decimate, files=range(1, 7), axes=range(3)):
+def real(decimate, files=range(1, 7), axes=range(3), grid=None):
     folder = idn.data_folder()
     if folder is None:
         print(
@@ -136,7 +140,7 @@ def real(decimate, files=range(1, 7), axes=range(3)):
         for c in axes:
             y = g[:, c]
             t0 = time.perf_counter()
-            r = idn.identify(y, 100.0, decimate_by=decimate, quantisation=0.05)
+            r = idn.identify(y, 100.0, decimate_by=decimate, quantisation=0.05, grid=grid)
             wall = time.perf_counter() - t0
             _, ad, _ = idn.allan_deviation(y, 100.0, taus)
             ma = idn.model_adev(r, taus)
@@ -170,13 +174,20 @@ def main():
     p.add_argument("--length", type=int, default=10000)
     p.add_argument("--decimate", type=int, default=100)
     p.add_argument("--truths", nargs="+", default=list(STRUCTURES))
+    p.add_argument(
+        "--prune",
+        choices=("default", "on", "off"),
+        default="default",
+        help="GridSpec.prune: default = on for --part sim (SIM_GRID), off for --part real",
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     res = {}
+    forced = None if a.prune == "default" else idn.GridSpec(prune=a.prune == "on")
     if a.part in ("sim", "both"):
-        res["simulated"] = simulated(a.runs, a.length, truths=a.truths)
+        res["simulated"] = simulated(a.runs, a.length, truths=a.truths, grid=forced or SIM_GRID)
     if a.part in ("real", "both"):
-        res["real"] = real(a.decimate)
+        res["real"] = real(a.decimate, grid=forced)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=1)

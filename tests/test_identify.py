@@ -215,3 +215,32 @@ def test_real_data_small():
     _, ad1, _ = idn.allan_deviation(y, 100.0, [1.0])
     white = math.hypot(r.theta[s]["sigma_wn"], r.quantisation_sd)
     assert idn.arw_from_sigma(white, r.rate_hz) == pytest.approx(60 * ad1[0], rel=0.15)
+
+
+def test_decided_is_the_structure_above_threshold_at_the_end():
+    names = ["WN+B", "WN+B+RW", "WN+B+GM"]
+    saved = np.array([9, 19, 29, 39, 49])  # 0-based steps, 1 Hz
+    # WN+B crosses first (t = 20 s) and falls back; WN+B+GM holds from t = 40 s to the end
+    p = np.array(
+        [[0.5, 0.2, 0.3], [0.995, 0.0, 0.005], [0.3, 0.0, 0.7], [0.0, 0.0, 1.0], [0, 0, 1]]
+    )
+    assert idn.final_decision(p, saved, names, 0.99, 1.0) == ("WN+B+GM", 40.0)
+    assert idn.final_decision(p[:3], saved[:3], names, 0.99, 1.0) == (None, None)
+    r = idn.Identification(
+        structures=names, rate_hz=1.0, raw_rate_hz=1.0, decimate=1, n_samples=50, n_missing=0,
+        time_s=(saved + 1.0), probabilities=p, decided="WN+B+GM", decided_time_s=40.0,
+        best="WN+B+GM", theta={}, theta_sd={}, physical={}, bias={}, quantisation_sd=0.0,
+        notes=[], first_crossing="WN+B", first_crossing_time_s=20.0,
+    )  # fmt: skip
+    msg = r.message()
+    assert msg.startswith("decided: WN+B+GM") and "from t = 40 s" in msg
+    assert "WN+B first passed it at t = 20 s but fell back" in msg
+    d = r.to_dict()
+    assert d["decided"] == "WN+B+GM" and d["first_crossing"] == "WN+B"
+    # on a real run: the decided structure is above the threshold at the end
+    y = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (3000,))) * 0.1
+    ident = idn.identify(y, 1.0, ["WN+B", "WN+B+RW"], threshold=0.6)
+    if ident.decided is not None:
+        k = ident.structures.index(ident.decided)
+        assert ident.probabilities[-1, k] > 0.6
+        assert ident.decided_time_s >= ident.first_crossing_time_s
