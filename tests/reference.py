@@ -13,6 +13,8 @@ filter kernels.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -54,32 +56,8 @@ def loop_filter(mats, ys):
 
     Returns (log-likelihood, filtered means (T, n), filtered covariances (T, n, n)).
     """
-    ys = np.asarray(ys, dtype=float)
-    x = mats["x0"].copy()
-    P = mats["P0"].copy()
-    ll = 0.0
-    means, covs = [], []
-    for i, y in enumerate(ys):
-        Phi, Gamma = mats["Phi"][i], mats["Gamma"][i]
-        H, Psi, chi = mats["H"][i], mats["Psi"][i], mats["chi"][i]
-        x = Phi @ x
-        P = Phi @ P @ Phi.T + Gamma @ Gamma.T
-        obs = ~np.isnan(y)
-        if obs.any():
-            Ho = H[obs]
-            Ro = (Psi @ Psi.T)[np.ix_(obs, obs)]
-            e = y[obs] - Ho @ x - chi[obs]
-            S = Ho @ P @ Ho.T + Ro
-            Si = np.linalg.inv(S)
-            K = P @ Ho.T @ Si
-            x = x + K @ e
-            P = P - K @ S @ K.T
-            P = 0.5 * (P + P.T)
-            _, logdet = np.linalg.slogdet(S)
-            ll += -0.5 * (e @ Si @ e + logdet + obs.sum() * np.log(2 * np.pi))
-        means.append(x.copy())
-        covs.append(P.copy())
-    return ll, np.array(means), np.array(covs)
+    lls, means, covs = loop_filter_path(mats, ys)
+    return (float(lls[-1]) if len(lls) else 0.0), means, covs
 
 
 def joint_moments(mats):
@@ -308,3 +286,35 @@ def bank_reference(hyps, ys, ts, prior_probs=None):
         logp = np.log(pp) + logZ
     probs = np.exp(logp - logsumexp(logp, axis=-1)[:, None])
     return dict(log_evidence=logZ, probabilities=probs, hyps=out)
+
+
+def log_midpoints(lo, hi, num):
+    """Geometric midpoints of `num` equal log-cells tiling [lo, hi]: cells = the bank's cells."""
+    du = math.log(hi / lo) / num
+    return np.exp(math.log(lo) + (np.arange(num) + 0.5) * du)
+
+
+def white_sigma_quadrature(model, ys, ts, lo, hi, num):
+    """Exact posterior of σ (white-noise SD, the only parameter, entering Ψ alone) under a
+    log-uniform prior on [lo, hi], by the midpoint rule in log σ on `num` cells over the dense
+    joint Gaussian: Σ_y(σ) = Σ_0 + σ² I. Returns (log-evidence, mean, SD)."""
+    T = len(ys)
+    mats = sample_model_batch(model, {"sigma": np.array([0.0, 0.77])}, ts)
+    _, _, my, S0 = joint_moments(mats[0])
+    lam, V = np.linalg.eigh(S0)
+    z = V.T @ (np.asarray(ys, dtype=float) - my)
+
+    def dense(sig):
+        v = lam[None, :] + sig[:, None] ** 2
+        return -0.5 * (np.sum(z**2 / v, 1) + np.sum(np.log(v), 1) + T * math.log(2 * math.pi))
+
+    # the eigen-form must agree with the plain dense log-likelihood
+    check = dense(np.array([0.77]))[0]
+    direct = dense_loglik(mats[1], ys)
+    assert abs(check - direct) <= 1e-12 * abs(direct), (check, direct)
+    sig = log_midpoints(lo, hi, num)
+    logw = dense(sig) - math.log(num)  # the prior is uniform in log σ
+    logZ = float(logsumexp(logw))
+    w = np.exp(logw - logZ)
+    mean = float(w @ sig)
+    return logZ, mean, math.sqrt(float(w @ (sig - mean) ** 2))

@@ -544,12 +544,6 @@ def test_log_likelihoods_of_minus_a_million_do_not_underflow():
 # Convergence to the exact posterior (quadrature of the dense joint Gaussian likelihood)
 
 
-def log_midpoints(lo, hi, num):
-    """Geometric midpoints of `num` equal log-cells tiling [lo, hi]: cells = the bank's cells."""
-    du = math.log(hi / lo) / num
-    return np.exp(math.log(lo) + (np.arange(num) + 0.5) * du)
-
-
 def padded(hyp, size):
     """The hypothesis' nodes and callable-prior weights as an explicit list of `size` nodes.
 
@@ -585,30 +579,13 @@ def test_1d_grid_converges_to_quadrature():
     ys = 0.5 + 0.8 * rng.normal(size=T)
     lo, hi = 0.3, 3.0
     L = math.log(hi / lo)  # log-uniform prior p(σ) = 1 / (σ L) on [lo, hi]
-    # dense joint Gaussian: Σ_y(σ) = Σ_0 + σ² I (Σ_0 from the state part, σ only enters Ψ)
-    mats = ref.sample_model_batch(model, {"sigma": np.array([0.0, 0.77])}, ts)
-    _, _, my, S0 = ref.joint_moments(mats[0])
-    lam, V = np.linalg.eigh(S0)
-    z = V.T @ (ys - my)
-
-    def dense(sig):
-        v = lam[None, :] + sig[:, None] ** 2
-        return -0.5 * (np.sum(z**2 / v, 1) + np.sum(np.log(v), 1) + T * math.log(2 * math.pi))
-
-    assert dense(np.array([0.77]))[0] == pytest.approx(ref.dense_loglik(mats[1], ys), rel=1e-12)
-    N = 4000
-    sig = log_midpoints(lo, hi, N)
-    logw = dense(sig) - math.log(N)  # midpoint rule in log σ, where the prior is uniform
-    logZ = float(ref.logsumexp(logw))
-    w = np.exp(logw - logZ)
-    mean = w @ sig
-    sd = math.sqrt(w @ (sig - mean) ** 2)
+    logZ, mean, sd = ref.white_sigma_quadrature(model, ys, ts, lo, hi, 4000)
 
     def prior(th):
         return -jnp.log(th["sigma"]) - math.log(L)
 
     levels = converge(
-        model, [{"sigma": log_midpoints(lo, hi, M)} for M in (8, 16, 32)], prior, ys, ts
+        model, [{"sigma": ref.log_midpoints(lo, hi, M)} for M in (8, 16, 32)], prior, ys, ts
     )
     errors = np.array(
         [
@@ -637,7 +614,7 @@ def test_2d_grid_converges_to_quadrature():
     (slo, shi), (tlo, thi) = (0.3, 2.0), (1.0, 20.0)
     Ls, Lt = math.log(shi / slo), math.log(thi / tlo)
     Ns, Nt = 400, 64
-    S, TAU = log_midpoints(slo, shi, Ns), log_midpoints(tlo, thi, Nt)
+    S, TAU = ref.log_midpoints(slo, shi, Ns), ref.log_midpoints(tlo, thi, Nt)
     # dense joint Gaussian per τ at s = 1; Σ_y(s, τ) = s² (Σ_y(1, τ) − σ_v² I) + σ_v² I
     thetas = {"s": np.append(np.ones(Nt), S[100]), "tau": np.append(TAU, TAU[30])}
     mats = ref.sample_model_batch(model, thetas, ts)
@@ -661,7 +638,8 @@ def test_2d_grid_converges_to_quadrature():
         return -jnp.log(th["s"]) - jnp.log(th["tau"]) - math.log(Ls * Lt)
 
     axes = [
-        {"s": log_midpoints(slo, shi, M), "tau": log_midpoints(tlo, thi, M)} for M in (4, 8, 16)
+        {"s": ref.log_midpoints(slo, shi, M), "tau": ref.log_midpoints(tlo, thi, M)}
+        for M in (4, 8, 16)
     ]
     errors = []
     for z, moments in converge(model, axes, prior, ys, ts):

@@ -18,11 +18,6 @@ from adaptive_jax.refine import refine, refine_schedule, run_refined
 P = aj.Param
 
 
-def log_midpoints(lo, hi, num):
-    du = math.log(hi / lo) / num
-    return np.exp(math.log(lo) + (np.arange(num) + 0.5) * du)
-
-
 def log_uniform(name, lo, hi):
     L = math.log(hi / lo)
 
@@ -64,24 +59,8 @@ def problem_1d():
     rng = np.random.default_rng(11)
     ts = np.arange(T, dtype=float)
     ys = 0.7 + 0.8 * rng.normal(size=T)
-    # Σ_y(σ) = Σ_0 + σ² I with Σ_0 from the state part (σ enters Ψ only)
-    mats = ref.sample_model_batch(model, {"sigma": np.array([0.0, 0.77])}, ts)
-    _, _, my, S0 = ref.joint_moments(mats[0])
-    lam, V = np.linalg.eigh(S0)
-    z = V.T @ (ys - my)
-
-    def dense(sig):
-        v = lam[None, :] + sig[:, None] ** 2
-        return -0.5 * (np.sum(z**2 / v, 1) + np.sum(np.log(v), 1) + T * math.log(2 * math.pi))
-
-    assert dense(np.array([0.77]))[0] == pytest.approx(ref.dense_loglik(mats[1], ys), rel=1e-12)
-    N = 40000
-    sig = log_midpoints(LO1, HI1, N)
-    logw = dense(sig) - math.log(N)  # midpoint rule in log σ, where the prior is uniform
-    logZ = float(ref.logsumexp(logw))
-    w = np.exp(logw - logZ)
-    mean = w @ sig
-    exact = (logZ, {"sigma": (mean, math.sqrt(w @ (sig - mean) ** 2))})
+    logZ, mean, sd = ref.white_sigma_quadrature(model, ys, ts, LO1, HI1, 40000)
+    exact = (logZ, {"sigma": (mean, sd)})
     return model, ys, ts, exact
 
 
@@ -89,8 +68,8 @@ def problem_1d():
 def test_1d_refined_beats_ten_times_finer_fixed_grid(problem_1d, rule):
     model, ys, ts, exact = problem_1d
     M = 5 if rule == "gauss-hermite" else 9
-    coarse = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, M)}, prior=PRIOR1)
-    fixed = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, 10 * M)}, prior=PRIOR1)
+    coarse = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, M)}, prior=PRIOR1)
+    fixed = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 10 * M)}, prior=PRIOR1)
     hyps, rep = refine([coarse], ys, ts, num_nodes=M, rule=rule, priors=[PRIOR1])
     e = rep[0]
     assert e.status == "refined" and e.converged and e.hessian_pd, rep
@@ -165,7 +144,7 @@ def problem_2d():
     # midpoint rule in (log s, log τ) (the prior is uniform there): a pilot pass over the whole
     # prior box, then a fine one over the sub-box holding all the mass (e^-40 cut)
     def midpoint(slo, shi, tlo, thi, n):
-        S, TAU = log_midpoints(slo, shi, n), log_midpoints(tlo, thi, n)
+        S, TAU = ref.log_midpoints(slo, shi, n), ref.log_midpoints(tlo, thi, n)
         cell = math.log(shi / slo) * math.log(thi / tlo) / n**2
         L = math.log(SHI / SLO) * math.log(THI / TLO)
         return S, TAU, gm_loglik(S[:, None], TAU[None, :], ys) + math.log(cell / L)
@@ -188,9 +167,9 @@ def problem_2d():
 def test_2d_refined_beats_ten_times_finer_fixed_grid(problem_2d):
     model, ys, ts, exact = problem_2d
     M = 5  # per axis: 25 refined nodes against 16 x 16 = 256 fixed ones
-    axes = {"s": log_midpoints(SLO, SHI, M), "tau": log_midpoints(TLO, THI, M)}
+    axes = {"s": ref.log_midpoints(SLO, SHI, M), "tau": ref.log_midpoints(TLO, THI, M)}
     coarse = aj.Hypothesis(model, axes, prior=prior2)
-    fine = {"s": log_midpoints(SLO, SHI, 16), "tau": log_midpoints(TLO, THI, 16)}
+    fine = {"s": ref.log_midpoints(SLO, SHI, 16), "tau": ref.log_midpoints(TLO, THI, 16)}
     fixed = aj.Hypothesis(model, fine, prior=prior2)
     hyps, rep = refine([coarse], ys, ts, num_nodes=M, priors=[prior2])
     e = rep[0]
@@ -231,7 +210,7 @@ def test_bimodal_posterior_keeps_the_coarse_grid_and_says_so(problem_1d):
 
 def test_non_convergence_and_flat_posterior_are_flagged(problem_1d):
     model, ys, ts, _ = problem_1d
-    h = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, 5)}, prior=PRIOR1)
+    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 5)}, prior=PRIOR1)
     hyps, rep = refine([h], ys, ts, priors=[PRIOR1], max_steps=1)
     e = rep[0]
     assert e.status == "not_converged" and not e.converged and e.result != "successful", rep
@@ -281,7 +260,7 @@ def test_mean_axis_is_left_untouched_and_marginalised_exactly(harmonic_problem):
     def pr_k(th):
         return prior(th) - math.log(2 * math.pi)
 
-    fine = aj.Hypothesis(model, {"K": K, "sigma": log_midpoints(lo, hi, 1500)}, prior=pr_k)
+    fine = aj.Hypothesis(model, {"K": K, "sigma": ref.log_midpoints(lo, hi, 1500)}, prior=pr_k)
     names = ["K", "sigma"]
     z0, m0 = bank_moments([fine], ys, ts, names)
     z1, m1 = bank_moments(hyps, ys, ts, names)
@@ -311,7 +290,7 @@ def test_schedule_and_one_call_mode(harmonic_problem):
 
 def test_bad_arguments_raise_value_error(problem_1d):
     model, ys, ts, _ = problem_1d
-    h = aj.Hypothesis(model, {"sigma": log_midpoints(LO1, HI1, 5)})
+    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 5)})
     with pytest.raises(ValueError, match="rule"):
         refine([h], ys, ts, rule="simpson")
     with pytest.raises(ValueError, match="priors"):
