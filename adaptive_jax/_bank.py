@@ -502,6 +502,8 @@ def bank_init(
             raise ValueError(f"hypotheses[{i}] must be a Hypothesis, got {type(h).__name__}")
     K = len(hyps)
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"threshold must be in (0, 1], got {threshold}")
     if not 0.0 <= floor < 1.0 / K:
         raise ValueError(f"floor must be in [0, 1/K) = [0, {1 / K:.3g}), got {floor}")
     if floor > 0 and threshold > 1 - (K - 1) * floor:
