@@ -596,7 +596,7 @@ def refine(
             grid over the marginal SDs.
         priors: per hypothesis, a callable θ -> log prior pdf (θ holds fixed and grid
             parameters), or None for the density implied by its grid (module docstring).
-        solver: an optimistix minimiser (default `optx.BFGS(rtol=1e-7, atol=1e-7)`), run in
+        solver: an optimistix minimiser (default `optx.BFGS(rtol=1e-5, atol=1e-5)`), run in
             whitened coordinates (the Hessian at the start is the identity there).
         max_steps: optimiser step limit; newton_tol: largest accepted Newton decrement
             √(gᵀH⁻¹g) at the optimum, in posterior SDs.
@@ -622,7 +622,10 @@ def refine(
         raise ValueError(f"width must be > 0, got {width}")
     if rule not in ("regular", "gauss-hermite"):
         raise ValueError(f"rule must be 'regular' or 'gauss-hermite', got {rule!r}")
-    solver = optx.BFGS(rtol=1e-7, atol=1e-7) if solver is None else solver
+    # 1e-5 in the whitened coordinates = 1e-5 posterior SDs: the objective (a sum over the whole
+    # record) is noisy at ~1e-8 in log p, and a tighter tolerance makes the Armijo line search
+    # spend tens of steps on noise after BFGS has converged; newton_tol is the acceptance test
+    solver = optx.BFGS(rtol=1e-5, atol=1e-5) if solver is None else solver
     ys_a = jnp.asarray(ys)
     ts_a = jnp.asarray(ts)
     T = ts_a.shape[0]
