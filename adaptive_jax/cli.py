@@ -121,13 +121,12 @@ def north_finding(args) -> int:
         from .plotting import north_finding_figure
 
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 0)
-        ts, ys, signal, drift, _ = nf.one_realisation(cfg, key)
-        K, xs, _ = nf.simulate_run(cfg, key)
+        ts, ys, signal, bias_plus_drift, _ = nf.one_realisation(cfg, key)  # = run 0
         real = {
             "t_s": ts,
             "y": ys,
             "signal": signal,
-            "bias_plus_drift": np.asarray(xs[:, 0] + xs[:, 1]),
+            "bias_plus_drift": bias_plus_drift,
             "saved_t_s": t,
             "adaptive_error_deg": runs["error_deg"][0],
             "adaptive_sd_deg": runs["sd_deg"][0],

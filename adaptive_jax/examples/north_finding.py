@@ -265,24 +265,19 @@ def saved_times(cfg: NorthFinding) -> np.ndarray:
     return (idx + 1) * cfg.dt_s
 
 
-def make_batch_fn(cfg: NorthFinding):
-    """A jitted function (root key, run indices (B,)) -> per-run outputs, vmapped over runs."""
-
-    def one(root, r):
-        K, _, ys = simulate_run(cfg, jax.random.fold_in(root, r))
-        out = estimate_run(cfg, K, ys)
-        out["heading_true"] = K
-        return out
-
-    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
-
-
 def one_realisation(cfg: NorthFinding, key):
-    """(times, measurements, error-free signal, drift, true heading) for the figure."""
+    """One run's record for the figure: times, measurements, the error-free signal
+    A cos(ωt + K), the bias plus drift d + ξ, and the true heading."""
     K, xs, ys = simulate_run(cfg, key)
     ts = cfg.times()
     signal = cfg.amplitude * jnp.cos(cfg.omega * ts + K)
-    return np.asarray(ts), np.asarray(ys), np.asarray(signal), np.asarray(xs[:, 1]), float(K)
+    return (
+        np.asarray(ts),
+        np.asarray(ys),
+        np.asarray(signal),
+        np.asarray(xs[:, 0] + xs[:, 1]),
+        float(K),
+    )
 
 
 def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, progress=None):
