@@ -204,13 +204,14 @@ def heading_bound(cfg: NorthFinding, n_headings: int = 8):
     ts = cfg.times()
     zeros = jnp.zeros_like(ts)
 
+    # Λ does not depend on K (it enters χ only): one filter gives it for every heading
+    lam = kalman_filter(model, {"K": jnp.zeros(())}, zeros, ts).innovation_covariances[:, 0, 0]
+
     def info(K):
         def innov(k):
             return kalman_filter(model, {"K": k}, zeros, ts).innovations[:, 0]
 
-        dE = jax.jacfwd(innov)(K)
-        lam = kalman_filter(model, {"K": K}, zeros, ts).innovation_covariances[:, 0, 0]
-        return jnp.cumsum(dE**2 / lam)
+        return jnp.cumsum(jax.jacfwd(innov)(K) ** 2 / lam)
 
     Ks = jnp.arange(n_headings) * (math.pi / n_headings)
     J = jax.vmap(info)(Ks)
