@@ -126,6 +126,12 @@ def _analyse(h: Hypothesis, structure: str, dtype):
 
 
 def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
+    plan = _make_plan(h, index, structure, dtype)
+    return plan, _arrays(h, plan, structure, dtype)
+
+
+def _make_plan(h: Hypothesis, index: int, structure: str, dtype) -> _Plan:
+    """The plan of one hypothesis (axes split, path, sizes) without its arrays."""
     if structure not in ("auto", "shared", "general"):
         raise ValueError(f"structure must be 'auto', 'shared' or 'general', got {structure!r}")
     names = h.names
@@ -149,7 +155,7 @@ def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
     else:
         M = sizes[0]
         Mc, Mm = (M, 1) if cov_axes else (1, M)
-    plan = _Plan(
+    return _Plan(
         kind="regression" if regression else "shared",
         linear=linear,
         names=names,
@@ -165,7 +171,6 @@ def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
         Mm=Mm,
         label=h.name if h.name is not None else f"h{index}",
     )
-    return plan, _arrays(h, plan, structure, dtype)
 
 
 def _arrays(h: Hypothesis, plan: _Plan, structure: str, dtype) -> _Arrays:

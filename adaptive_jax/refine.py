@@ -5,15 +5,19 @@ parameter narrows below the node spacing: the estimate is biased by up to half a
 reported SD is too small and the log-evidence is a poor quadrature. `refine` replaces the grid of
 each hypothesis by one laid over its Laplace approximation:
 
-1. a coarse pass (`run_bank(..., save_nodes=True)`) gives the node log-weights; the best node of
-   each hypothesis is the starting point, and the coarse posterior is checked for several
-   well-separated local maxima of non-negligible weight (then the coarse grid is kept);
-2. optimistix (BFGS by default) maximises log p(θ_c | Y) over the *covariance* parameters θ_c
+1. the coarse posterior over the covariance nodes (the objective of step 2 at every coarse
+   node, in one batched pass, or a given `run_bank(..., save_nodes=True)` result) gives the
+   starting point, its best node, and is checked for several well-separated local maxima of
+   non-negligible weight (then the coarse grid is kept);
+2. an optimistix minimiser maximises log p(θ_c | Y) over the *covariance* parameters θ_c
    (those entering Φ, Γ, H, Ψ or P0) in an unconstrained parametrisation u (u = log θ for
    positive axes, the angle itself for circular axes, θ otherwise), including the Jacobian, so
-   the mode and the Hessian are those of the density of u. The optimisation runs in whitened
-   coordinates u = u0 + A z, A from the Hessian at the start, so BFGS sees a unit-curvature
-   problem whatever the scale of θ;
+   the mode and the Hessian are those of the density of u. The default, `LatticeNewton`, takes
+   Newton steps from fits on a lattice of points evaluated side by side in one bank pass per
+   step (the bank's cost is the sequential scan, not the number of points), so a refinement
+   costs 3-7 passes over the record; any other minimiser (e.g. `optx.BFGS`) runs on
+   forward-mode gradients in coordinates whitened by the autodiff Hessian at the start (each
+   gradient about 3 passes, each Hessian about 8) — the two agree (tests/test_refine.py);
 3. the Laplace covariance C = (−∇²_u log p)⁻¹ at the mode gives a new grid on ±`width` SDs
    (regular nodes) or Gauss–Hermite nodes in z, u = u* + L z (L Lᵀ = C: rotated onto the
    posterior axes when the hypothesis has no mean axes, axis-aligned with the marginal SDs
@@ -51,11 +55,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._bank import BankResult, bank_init, run_bank
+from ._bank import BankResult, _make_plan, run_bank
 from ._grid import Hypothesis, Nodes, _log_cell_volume
 
 __all__ = [
     "HypothesisRefinement",
+    "LatticeNewton",
     "RefineReport",
     "refine",
     "refine_schedule",
@@ -481,6 +486,217 @@ def _result_names():
 
 
 # --------------------------------------------------------------------------------------------
+# The default solver: Newton steps from quadratic fits on a lattice, one batched pass per step
+
+
+def _lattice(d: int) -> np.ndarray:
+    """Lattice offsets (m, d): 5 points per axis up to d = 3, 3 per axis beyond (and ±2 on
+    each axis), so every quadratic coefficient is determined with room to spare."""
+    if d < 1 or d > 6:
+        raise ValueError(f"LatticeNewton handles 1 to 6 parameters, got {d}")
+    k = np.arange(-2, 3) if d <= 3 else np.arange(-1, 2)
+    Z = np.stack(np.meshgrid(*([k] * d), indexing="ij"), -1).reshape(-1, d).astype(float)
+    if d > 3:
+        axial = np.concatenate([2 * np.eye(d), -2 * np.eye(d)])
+        Z = np.concatenate([Z, axial])
+    return Z
+
+
+def _cubic_design(Z) -> tuple:
+    """Design matrix [1, z, z_i z_j (i ≤ j), z_i z_j z_k (i ≤ j ≤ k)] and the (i, j) index pairs
+    of the quadratic part. The cubic terms keep the objective's skewness out of the gradient:
+    fitted by a quadratic alone, f‴ h² (Σk⁴/Σk²)/6 would shift the fitted mode."""
+    d = Z.shape[1]
+    pairs = [(i, j) for i in range(d) for j in range(i, d)]
+    triples = [(i, j, k) for i in range(d) for j in range(i, d) for k in range(j, d)]
+    cols = [np.ones(Z.shape[0])] + [Z[:, i] for i in range(d)]
+    cols += [Z[:, i] * Z[:, j] for i, j in pairs]
+    cols += [Z[:, i] * Z[:, j] * Z[:, k] for i, j, k in triples]
+    return np.stack(cols, -1), pairs
+
+
+class _LatticeState(eqx.Module):
+    A: jax.Array  # (d, d): u = y + A z
+    h: jax.Array  # lattice spacing in z
+    value: jax.Array  # objective at the centre of the last fit
+    grad: jax.Array  # (d,) fitted gradient in u at that centre
+    hessian: jax.Array  # (d, d) fitted Hessian in u at that centre
+    decrement: jax.Array  # √(gᵀ Q⁻¹ g) of the last fit: the step taken, in posterior SDs
+    pd: jax.Array  # the last fit's Hessian is positive definite
+    fine: jax.Array  # the last fit was on the finest lattice
+    bad_fits: jax.Array  # consecutive fits without a positive definite Hessian
+    terminate: jax.Array
+    result: optx.RESULTS
+
+
+class LatticeNewton(optx.AbstractMinimiser):
+    """Newton's method for a smooth objective of a few parameters whose gradient and Hessian
+    come from a weighted least-squares fit on a lattice of points around the iterate, all
+    evaluated in one batch (`jax.vmap` of the objective).
+
+    Built for `refine`: the objective is a Kalman bank pass over the whole record, whose cost
+    is the sequential scan over the measurements, nearly independent of how many points are
+    evaluated side by side (49 points cost about twice one); a forward-mode gradient costs about
+    3 passes and a forward-over-forward Hessian about 8, so BFGS with an exact Hessian at the
+    end spends most of its time on derivatives that a lattice fit gives almost for free.
+
+    Each step lays the lattice y + A·h·k (k ∈ {−2, …, 2}^d up to d = 3, {−1, 0, 1}^d and the
+    axial points ±2 beyond; A whitens with the last fitted curvature, h is the spacing in
+    posterior SDs), fits f ≈ c + gᵀz + ½zᵀQz + cubic terms (fitted by a quadratic alone, the
+    skewness f‴ would shift g by f‴h²(Σk⁴/Σk²)/6) with weights 1/(1 + Δf/10) (Δf the rise above
+    the lattice's best value, in the objective's units: nats for a negative log density;
+    non-finite points get weight 0), and takes the Newton step −Q⁻¹g, capped at 3h. Far from
+    the minimum the lattice is wide (h = 1: ±2 SD); as the steps shrink it narrows to `fine`
+    SDs, where the fit is a finite-difference gradient and Hessian with O(fine²) error in the
+    Hessian. It stops when a fit on the finest lattice asks for a step below `atol` SDs (the
+    Newton decrement √(gᵀQ⁻¹g)). A fit whose Q is not positive definite moves to the lattice's
+    best point and doubles h (divides it by 4 when fewer points than coefficients are finite);
+    after `max_bad_fits` such fits in a row the solver stops with `pd` False (a flat or
+    non-convex objective). `rtol` and `norm` are part of optimistix' interface and not used:
+    the tolerance is already relative (in SDs).
+
+    The starting scale comes from `options["scale"]` ((d,) or (d, d): the first lattice is
+    y + scale·h0·k), default the identity. y must be a 1-D array of 1 to 6 parameters. The
+    state after the solve (`Solution.state`) holds the fitted value, gradient and Hessian at
+    the last lattice's centre and the last Newton decrement.
+    """
+
+    rtol: float = 0.0
+    atol: float = 1e-2
+    norm: Callable = optx.max_norm
+    h0: float = 0.5
+    fine: float | None = None  # None: 0.1 in float64, 0.5 in float32
+    max_bad_fits: int = 8
+
+    def _fine(self, dtype) -> float:
+        if self.fine is not None:
+            return float(self.fine)
+        return 0.1 if jnp.finfo(dtype).bits >= 64 else 0.5
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        if y.ndim != 1:
+            raise ValueError(f"LatticeNewton needs a 1-D y, got shape {y.shape}")
+        d = y.shape[0]
+        scale = (options or {}).get("scale")
+        scale = jnp.ones(d, y.dtype) if scale is None else jnp.asarray(scale, y.dtype)
+        A = jnp.diag(scale) if scale.ndim == 1 else scale
+        return _LatticeState(
+            A=A,
+            h=jnp.asarray(self.h0, y.dtype),
+            value=jnp.asarray(jnp.inf, y.dtype),
+            grad=jnp.zeros(d, y.dtype),
+            hessian=jnp.zeros((d, d), y.dtype),
+            decrement=jnp.asarray(jnp.inf, y.dtype),
+            pd=jnp.asarray(False),
+            fine=jnp.asarray(False),
+            bad_fits=jnp.asarray(0),
+            terminate=jnp.asarray(False),
+            result=optx.RESULTS.successful,
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        d = y.shape[0]
+        dt = y.dtype
+        fine = self._fine(dt)
+        Zl = _lattice(d)
+        X, pairs = _cubic_design(Zl)
+        centre = int(np.flatnonzero(np.all(Zl == 0, axis=1))[0])
+        h = state.h
+        U = y[None, :] + (h * jnp.asarray(Zl, dt)) @ state.A.T
+        F = jax.vmap(lambda u: fn(u, args)[0])(U)
+        fin = jnp.isfinite(F)
+        F0 = jnp.min(jnp.where(fin, F, jnp.inf))
+        dF = jnp.where(fin, F - F0, 0.0)
+        w = jnp.where(fin, 1.0 / (1.0 + dF / 10.0), 0.0)
+        sw = jnp.sqrt(w)[:, None]
+        # fit in lattice units k (well conditioned), then scale to z = h k
+        beta = jnp.linalg.lstsq(sw * jnp.asarray(X, dt), jnp.sqrt(w) * jnp.where(fin, dF, 0.0))[0]
+        g_k = beta[1 : d + 1]
+        Q_k = jnp.zeros((d, d), dt)
+        for c, (i, j) in enumerate(pairs):
+            v = beta[1 + d + c]
+            Q_k = Q_k.at[i, j].add(v if i != j else 2 * v)
+            if i != j:
+                Q_k = Q_k.at[j, i].add(v)
+        g_z, Q_z = g_k / h, Q_k / h**2
+        eig = jnp.linalg.eigvalsh(Q_z)
+        enough = jnp.sum(fin) >= X.shape[1]
+        pd = enough & (eig[0] > 1e-8 * jnp.maximum(jnp.abs(eig[-1]), 1e-300))
+        Q_safe = jnp.where(pd, Q_z, jnp.eye(d, dtype=dt))
+        newton = -jnp.linalg.solve(Q_safe, g_z)
+        dec = jnp.sqrt(jnp.maximum(-jnp.dot(g_z, newton), 0.0))
+        cap = 3.0 * h
+        nrm = jnp.sqrt(jnp.sum(newton**2))
+        newton = newton * jnp.minimum(1.0, cap / jnp.maximum(nrm, 1e-300))
+        best = jnp.argmin(jnp.where(fin, F, jnp.inf))
+        z_best = h * jnp.asarray(Zl, dt)[best]
+        z_step = jnp.where(pd, newton, z_best)
+        new_y = y + state.A @ z_step
+        # rescale: whiten with the fitted curvature (Q_z = Lq Lqᵀ, new A = A Lq⁻ᵀ)
+        Lq = jnp.linalg.cholesky(Q_safe)
+        A_new = jnp.where(
+            pd, jax.scipy.linalg.solve_triangular(Lq, state.A.T, lower=True).T, state.A
+        )
+        # no curvature: widen (flat or concave here), or narrow when too few points are finite
+        h_new = jnp.where(pd, jnp.clip(dec / 2.0, fine, 1.0), jnp.where(enough, 2.0 * h, h / 4))
+        bad_fits = jnp.where(pd, 0, state.bad_fits + 1)
+        Ainv = jnp.linalg.inv(state.A)
+        grad_u = Ainv.T @ g_z
+        hess_u = Ainv.T @ Q_z @ Ainv
+        value = F[centre]
+        was_fine = h <= fine * (1 + 1e-9)
+        done = pd & was_fine & (dec < self.atol)
+        flat = bad_fits >= self.max_bad_fits
+        bad = ~jnp.isfinite(value)
+        result = optx.RESULTS.where(bad, optx.RESULTS.nonfinite, optx.RESULTS.successful)
+        new_state = _LatticeState(
+            A=A_new,
+            h=h_new,
+            value=value,
+            grad=grad_u,
+            hessian=hess_u,
+            decrement=dec,
+            pd=pd,
+            fine=was_fine,
+            bad_fits=bad_fits,
+            terminate=done | flat | bad,
+            result=result,
+        )
+        return jnp.where(bad, y, new_y), new_state, None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
+
+
+@eqx.filter_jit
+def _minimise_lattice(problem: _Problem, u0, scale, ys, ts, solver, max_steps):
+    def f(u, args):
+        return -problem.log_target(u, ys, ts)
+
+    sol = optx.minimise(f, solver, u0, options={"scale": scale}, max_steps=max_steps, throw=False)
+    codes = jnp.stack([sol.result == getattr(optx.RESULTS, n) for n in _result_names()])
+    st = sol.state
+    return dict(
+        u=sol.value,
+        value=-st.value,
+        grad=st.grad,
+        hessian=0.5 * (st.hessian + st.hessian.T),
+        decrement=st.decrement,
+        code=jnp.argmax(codes),
+        steps=sol.stats["num_steps"],
+    )
+
+
+@eqx.filter_jit
+def _node_log_targets(problem: _Problem, U, ys, ts):
+    """log p(θ_c | Y) + const (density in u) at each row of U, in one batched pass."""
+    return jax.vmap(lambda u: problem.log_target(u, ys, ts))(U)
+
+
+# --------------------------------------------------------------------------------------------
 # Coarse-grid analysis
 
 
@@ -577,10 +793,11 @@ def refine(
     priors: Sequence[Callable | None] | None = None,
     solver: optx.AbstractMinimiser | None = None,
     max_steps: int = 100,
-    newton_tol: float = 1e-3,
+    newton_tol: float = 1e-2,
     mode_threshold: float = 1e-3,
     structure: str = "auto",
     coarse: BankResult | None = None,
+    exact_hessian: bool = False,
 ) -> tuple[list[Hypothesis], RefineReport]:
     """Refine each hypothesis' grid over its covariance parameters onto its Laplace region.
 
@@ -596,15 +813,24 @@ def refine(
             grid over the marginal SDs.
         priors: per hypothesis, a callable θ -> log prior pdf (θ holds fixed and grid
             parameters), or None for the density implied by its grid (module docstring).
-        solver: an optimistix minimiser (default `optx.BFGS(rtol=1e-5, atol=1e-5)`), run in
-            whitened coordinates (the Hessian at the start is the identity there).
+        solver: an optimistix minimiser. Default `LatticeNewton()`: Newton steps from
+            quadratic fits on a lattice of points evaluated in one batched bank pass per step;
+            its Laplace Hessian is the fit on the finest lattice (±0.2 SD) at the mode. Any other
+            minimiser (e.g. `optx.BFGS(rtol=1e-5, atol=1e-5)`) runs on forward-mode gradients
+            in coordinates whitened by the autodiff Hessian at the start, and the Laplace
+            Hessian is the autodiff one at the optimum (forward over forward mode).
         max_steps: optimiser step limit; newton_tol: largest accepted Newton decrement
-            √(gᵀH⁻¹g) at the optimum, in posterior SDs.
+            √(gᵀH⁻¹g), in posterior SDs (`LatticeNewton`: of its last step, i.e. the distance
+            from the mode before that step; other solvers: at the optimum).
         mode_threshold: a secondary coarse local maximum counts when its weight is at least
             this fraction of the top node's; the optimiser then also starts from it (up to 3
             more starts), and distinct optima mean several modes: the coarse grid is kept.
         structure: passed to `run_bank`.
-        coarse: a `run_bank(hypotheses, ys, ts, save_nodes=True)` result to reuse for step 1.
+        coarse: a `run_bank(hypotheses, ys, ts, save_nodes=True)` result to reuse for step 1;
+            by default the coarse posterior over the covariance nodes comes from one batched
+            evaluation of the objective at those nodes (marginalised over the mean nodes).
+        exact_hessian: with `LatticeNewton`, replace the fitted Laplace Hessian by the autodiff
+            one at the mode (forward over forward mode: about 8 passes over the record).
 
     Returns (hypotheses, report): a refined hypothesis where the refinement succeeded and the
     input hypothesis (unchanged) where it did not, with the reason in the report. Hypotheses
@@ -622,27 +848,33 @@ def refine(
         raise ValueError(f"width must be > 0, got {width}")
     if rule not in ("regular", "gauss-hermite"):
         raise ValueError(f"rule must be 'regular' or 'gauss-hermite', got {rule!r}")
-    # 1e-5 in the whitened coordinates = 1e-5 posterior SDs: the objective (a sum over the whole
-    # record) is noisy at ~1e-8 in log p, and a tighter tolerance makes the Armijo line search
-    # spend tens of steps on noise after BFGS has converged; newton_tol is the acceptance test
-    solver = optx.BFGS(rtol=1e-5, atol=1e-5) if solver is None else solver
+    # (BFGS: tolerances of 1e-5 in the whitened coordinates = 1e-5 posterior SDs; the objective,
+    # a sum over the whole record, is noisy at ~1e-8 in log p, and tighter tolerances make the
+    # Armijo line search spend tens of steps on noise after BFGS has converged)
+    solver = LatticeNewton() if solver is None else solver
+    if not isinstance(solver, optx.AbstractMinimiser):
+        raise ValueError(f"solver must be an optimistix minimiser, got {type(solver).__name__}")
     ys_a = jnp.asarray(ys)
     ts_a = jnp.asarray(ts)
     T = ts_a.shape[0]
-    if coarse is None:
-        coarse = run_bank(hyps, ys_a, ts_a, save_every=T, save_nodes=True, structure=structure)
-    elif coarse.log_weights[0] is None:
+    if coarse is not None and coarse.log_weights[0] is None:
         raise ValueError("coarse must come from run_bank(..., save_nodes=True)")
-    state = bank_init(hyps, structure=structure)
+    dtype = jnp.result_type(float)
+    names = set()
     out_h, entries = [], []
     for k, h in enumerate(hyps):
-        plan = state.plans[k]
-        logw = np.asarray(coarse.log_weights[k][-1], dtype=float)
+        if not isinstance(h, Hypothesis):
+            raise ValueError(f"hypotheses[{k}] must be a Hypothesis, got {type(h).__name__}")
+        plan = _make_plan(h, k, structure, dtype)
+        if plan.label in names:
+            raise ValueError(f"hypothesis names must be distinct, {plan.label!r} repeats")
+        names.add(plan.label)
+        logw = None if coarse is None else np.asarray(coarse.log_weights[k][-1], dtype=float)
         nh, entry = _refine_one(
             h, plan, logw, priors[k], ys_a, ts_a,
             num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
             max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
-            structure=structure,
+            structure=structure, exact_hessian=exact_hessian,
         )  # fmt: skip
         out_h.append(nh)
         entries.append(entry)
@@ -650,7 +882,7 @@ def refine(
 
 
 def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotate, solver,
-                max_steps, newton_tol, mode_threshold, structure):  # fmt: skip
+                max_steps, newton_tol, mode_threshold, structure, exact_hessian):  # fmt: skip
     names = h.names
     cov_axes, mean_axes = plan.cov_axes, plan.mean_axes
     if not h.product and mean_axes:
@@ -680,14 +912,50 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         base["log_pdf"] = log_pdf
     nodes = {k: np.asarray(v) for k, v in h.nodes().items()}
 
+    # the objective: log p(θ_c | Y) + const in u, marginalised over the mean nodes
+    mean_vols = [_log_cell_volume(np.asarray(h.axis_values[a]), h.periods[a]) for a in mean_axes]
+    if mean_vols:
+        mesh = np.meshgrid(*mean_vols, indexing="ij")
+        mean_logvol = np.sum([m.reshape(-1) for m in mesh], axis=0)
+    else:
+        mean_logvol = np.zeros(1)
+    problem = _Problem(
+        h.model,
+        dict(h.fixed),
+        tuple(h.axis_values[a] for a in mean_axes),
+        jnp.asarray(mean_logvol),
+        log_pdf,
+        names,
+        cov_names,
+        mean_names,
+        tuple(h.periods[a] for a in mean_axes),
+        kinds,
+        structure,
+    )
+
     # 1. coarse posterior over the covariance nodes: start, modes, edges
     if h.product:
-        full = np.transpose(logw.reshape(h.shape), tuple(cov_axes) + tuple(mean_axes))
         csize = tuple(h.shape[a] for a in cov_axes)
-        cov_lp = full.reshape(csize + (-1,))
-        top = np.max(cov_lp)
-        with np.errstate(divide="ignore"):
-            cov_lp = np.log(np.sum(np.exp(cov_lp - top), axis=-1)) + top
+        if logw is not None:
+            full = np.transpose(logw.reshape(h.shape), tuple(cov_axes) + tuple(mean_axes))
+            cov_lp = full.reshape(csize + (-1,))
+            top = np.max(cov_lp)
+            with np.errstate(divide="ignore"):
+                cov_lp = np.log(np.sum(np.exp(cov_lp - top), axis=-1)) + top
+        else:
+            # node mass = density in u × cell volume in u, all nodes in one batched pass
+            u_axes = [
+                np.asarray(_to_u(k, jnp.asarray(h.axis_values[a])), dtype=float)
+                for a, k in zip(cov_axes, kinds, strict=True)
+            ]
+            U = np.stack([m.reshape(-1) for m in np.meshgrid(*u_axes, indexing="ij")], -1)
+            lt = np.asarray(_node_log_targets(problem, jnp.asarray(U), ys, ts), dtype=float)
+            vol_u = [
+                _log_cell_volume(ua, h.periods[a] if k == "angle" else None)
+                for ua, a, k in zip(u_axes, cov_axes, kinds, strict=True)
+            ]
+            lv = sum(m.reshape(-1) for m in np.meshgrid(*vol_u, indexing="ij"))
+            cov_lp = (lt + lv).reshape(csize)
         best = np.unravel_index(int(np.argmax(cov_lp)), csize)
         start = {
             n: float(np.asarray(h.axis_values[a])[i])
@@ -714,6 +982,12 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
             [_median_step(h.axis_values[a], k) for a, k in zip(cov_axes, kinds, strict=True)]
         )
     else:
+        if logw is None:
+            U = np.stack(
+                [np.asarray(_to_u(k, jnp.asarray(nodes[n])), dtype=float)
+                 for n, k in zip(cov_names, kinds, strict=True)], -1
+            )  # fmt: skip
+            logw = np.asarray(_node_log_targets(problem, jnp.asarray(U), ys, ts), dtype=float)
         j = int(np.argmax(logw))
         start = {n: float(nodes[n][j]) for n in cov_names}
         at_edge, modes = False, [(start, 1.0)]
@@ -721,40 +995,27 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     base.update(start_theta=start, at_edge=at_edge, modes=tuple(modes), multimodal=len(modes) > 1)
 
     # 2. optimise in u
-    mean_vols = [_log_cell_volume(np.asarray(h.axis_values[a]), h.periods[a]) for a in mean_axes]
-    if mean_vols:
-        mesh = np.meshgrid(*mean_vols, indexing="ij")
-        mean_logvol = np.sum([m.reshape(-1) for m in mesh], axis=0)
-    else:
-        mean_logvol = np.zeros(1)
-    problem = _Problem(
-        h.model,
-        dict(h.fixed),
-        tuple(h.axis_values[a] for a in mean_axes),
-        jnp.asarray(mean_logvol),
-        log_pdf,
-        names,
-        cov_names,
-        mean_names,
-        tuple(h.periods[a] for a in mean_axes),
-        kinds,
-        structure,
-    )
-    u0 = jnp.asarray(
-        [float(_to_u(k, jnp.asarray(start[n]))) for n, k in zip(cov_names, kinds, strict=True)]
-    )
-    fit = jax.device_get(_fit(problem, u0, spacing, ys, ts, solver, int(max_steps)))
+    lattice = isinstance(solver, LatticeNewton)
+
+    def fit_from(th):
+        u0 = jnp.asarray(
+            [float(_to_u(k, jnp.asarray(th[n]))) for n, k in zip(cov_names, kinds, strict=True)]
+        )
+        if not lattice:
+            return jax.device_get(_fit(problem, u0, spacing, ys, ts, solver, int(max_steps)))
+        out = jax.device_get(
+            _minimise_lattice(problem, u0, jnp.asarray(spacing), ys, ts, solver, int(max_steps))
+        )
+        if exact_hessian:
+            _, g, H = jax.device_get(_derivatives(problem, jnp.asarray(out["u"]), ys, ts))
+            out = {**out, "grad": g, "hessian": H}
+        return out
+
+    fit = fit_from(start)
     if len(modes) > 1:
         # several coarse local maxima: optimise from each; distinct optima = several modes
         # (coarse grids alias a curved ridge into separate maxima that share one optimum)
-        optima = [fit]
-        for th, _ in modes[1:4]:
-            v0 = jnp.asarray(
-                [float(_to_u(k, jnp.asarray(th[n]))) for n, k in zip(cov_names, kinds, strict=True)]
-            )
-            optima.append(
-                jax.device_get(_fit(problem, v0, spacing, ys, ts, solver, int(max_steps)))
-            )
+        optima = [fit] + [fit_from(th) for th, _ in modes[1:4]]
         if not _same_optimum(optima):
             return keep(
                 "multimodal",
@@ -786,7 +1047,10 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         return keep("hessian_not_pd", f"−∇² log p has eigenvalues {eig}: coarse grid kept")
     C = np.linalg.inv(H)
     C = 0.5 * (C + C.T)
-    dec = float(math.sqrt(max(grad @ C @ grad, 0.0)))
+    if lattice and not exact_hessian:
+        dec = float(fit["decrement"])  # the last step's (its fit is at the pre-step centre)
+    else:
+        dec = float(math.sqrt(max(grad @ C @ grad, 0.0)))
     J = np.diag([math.exp(u[i]) if k == "log" else 1.0 for i, k in enumerate(kinds)])
     Ct = J @ C @ J
     base.update(

@@ -9,11 +9,12 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 import reference as ref
 
 import adaptive_jax as aj
-from adaptive_jax.refine import refine, refine_schedule, run_refined
+from adaptive_jax.refine import LatticeNewton, refine, refine_schedule, run_refined
 
 P = aj.Param
 
@@ -183,6 +184,74 @@ def test_2d_refined_beats_ten_times_finer_fixed_grid(problem_2d):
     # Laplace SDs are close to the exact posterior SDs
     for k in ("s", "tau"):
         assert e.laplace_sd[k] == pytest.approx(exact[1][k][1], rel=0.15)
+
+
+# --------------------------------------------------------------------------------------------
+# The default solver (batched lattice fits) against analytic optima and the autodiff path
+
+
+def gamma_bowl(dtype):
+    """−log of a Gamma(a, b) density in u = log x (a correlated pair, x1 and x2 = x1·e^v):
+    mode and Hessian in closed form."""
+    a, b, c = 40.0, 3.0, 0.6
+
+    def f(y, args):
+        u, v = y[0], y[1]
+        return (b * jnp.exp(u) - a * u) + 0.5 * (v - c * u) ** 2 / 0.04
+
+    u_star = math.log(a / b)
+    mode = np.array([u_star, c * u_star])
+    # ∇²: [[a + c²/0.04, −c/0.04], [−c/0.04, 1/0.04]]
+    H = np.array([[a + c * c / 0.04, -c / 0.04], [-c / 0.04, 1 / 0.04]])
+    return f, mode, H
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_lattice_newton_finds_analytic_mode_and_curvature(dtype):
+    f, mode, H = gamma_bowl(dtype)
+    y0 = jnp.asarray([0.0, 1.5], dtype)  # ~16 and ~2 posterior SDs from the mode
+    sol = optx.minimise(
+        f, LatticeNewton(), y0, options={"scale": jnp.asarray([1.0, 1.0], dtype)},
+        max_steps=50, throw=False,
+    )  # fmt: skip
+    assert sol.result == optx.RESULTS.successful
+    assert sol.value.dtype == dtype
+    st = sol.state
+    assert bool(st.pd) and bool(st.fine)
+    # distance from the analytic mode in posterior SDs (Mahalanobis in the exact Hessian)
+    du = np.asarray(sol.value, float) - mode
+    tol = 1e-4 if dtype == np.float64 else 2e-2
+    assert math.sqrt(du @ H @ du) < tol, (sol.value, mode)
+    rel = 2e-3 if dtype == np.float64 else 2e-2
+    np.testing.assert_allclose(np.asarray(st.hessian, float), H, rtol=rel, atol=rel * H[0, 0])
+    assert int(sol.stats["num_steps"]) <= 12
+
+
+def test_lattice_newton_equals_the_autodiff_path(problem_2d):
+    """Default solver against BFGS on forward-mode gradients with the autodiff Hessian."""
+    model, ys, ts, exact = problem_2d
+    axes = {"s": ref.log_midpoints(SLO, SHI, 5), "tau": ref.log_midpoints(TLO, THI, 5)}
+    coarse = aj.Hypothesis(model, axes, prior=prior2)
+    h_lat, rep_lat = refine([coarse], ys, ts, num_nodes=5, priors=[prior2])
+    bfgs = optx.BFGS(rtol=1e-5, atol=1e-5)
+    h_ad, rep_ad = refine([coarse], ys, ts, num_nodes=5, priors=[prior2], solver=bfgs)
+    _, rep_ex = refine([coarse], ys, ts, num_nodes=5, priors=[prior2], exact_hessian=True)
+    a, b, x = rep_lat[0], rep_ad[0], rep_ex[0]
+    assert a.status == b.status == x.status == "refined", (rep_lat, rep_ad, rep_ex)
+    assert a.steps < b.steps
+    H = np.linalg.inv(b.laplace_cov_u)
+    du = a.map_u - b.map_u
+    assert math.sqrt(du @ H @ du) < 1e-3  # the same mode, to 1e-3 posterior SDs
+    np.testing.assert_allclose(a.laplace_cov_u, b.laplace_cov_u, rtol=5e-3)
+    np.testing.assert_allclose(x.laplace_cov_u, b.laplace_cov_u, rtol=1e-6)
+    # the refined banks agree with each other and with the quadrature
+    z_a, m_a = bank_moments(h_lat, ys, ts, ["s", "tau"])
+    z_b, m_b = bank_moments(h_ad, ys, ts, ["s", "tau"])
+    assert z_a == pytest.approx(z_b, abs=1e-3)
+    for k in ("s", "tau"):
+        assert m_a[k][0] == pytest.approx(m_b[k][0], abs=1e-3 * m_b[k][1])
+        assert m_a[k][1] == pytest.approx(m_b[k][1], rel=1e-3)
+    assert np.all(errors((z_a, m_a), exact) < 0.02)
 
 
 # --------------------------------------------------------------------------------------------
