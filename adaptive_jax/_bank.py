@@ -17,6 +17,7 @@ kernel: that is the per-node reference path every fast path is tested against.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -658,6 +659,8 @@ class BankResult(eqx.Module):
     saved_steps: Int[Array, " S"]
     state: BankState  # final state: feed more data with `bank_update` or `continue_bank`
     names: tuple = eqx.field(static=True)
+    # `run_bank(..., refine=...)`: the `RefineReport`s (one per refinement), else None
+    refinement: Any = None
 
     def __getitem__(self, name: str) -> dict:
         """All per-hypothesis fields of hypothesis `name` as a dict."""
@@ -756,6 +759,7 @@ def run_bank(
     save_nodes: bool = False,
     chunk_size: int | None = None,
     unroll: int = 1,
+    refine: bool | dict | None = None,
 ) -> BankResult:
     """Run the adaptive bank (paper §3) over a record and return its saved summaries.
 
@@ -771,9 +775,28 @@ def run_bank(
     "auto" picks the fastest exact path, "shared" disables the regression path, "general"
     forces one independent filter per node. Works under jit and vmap (over records) and is
     differentiable w.r.t. data and grid node values.
+
+    `refine`: True, or a dict of `adaptive_jax.refine.run_refined` options (`refine_at`,
+    `priors`, and any `refine` keyword such as `num_nodes`), first refines the hypotheses'
+    grids on the record (DESIGN.md §5) and runs the bank on the refined grids; the reports are
+    in `result.refinement`. Not traceable (the refined grids are built in Python).
     """
     if int(save_every) != save_every or save_every < 1:
         raise ValueError(f"save_every must be a positive integer, got {save_every}")
+    if refine:
+        from .refine import run_refined
+
+        if not isinstance(refine, bool | dict):
+            raise ValueError(f"refine must be True or a dict of options, got {refine!r}")
+        opts = dict(refine) if isinstance(refine, dict) else {}
+        refine_at = opts.pop("refine_at", None)
+        priors = opts.pop("priors", None)
+        res, reports = run_refined(
+            hypotheses, ys, ts, refine_at=refine_at, priors=priors, refine_kwargs=opts,
+            save_every=save_every, threshold=threshold, prior_probs=prior_probs, floor=floor,
+            structure=structure, save_nodes=save_nodes, chunk_size=chunk_size, unroll=unroll,
+        )  # fmt: skip
+        return dataclasses.replace(res, refinement=tuple(reports))
     state = bank_init(
         hypotheses,
         prior_probs=prior_probs,

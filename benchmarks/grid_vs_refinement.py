@@ -10,8 +10,10 @@ Two problems, Monte Carlo over records simulated at a fixed truth:
 
 Per grid: RMSE of the posterior mean θ̂ (relative to the truth), RMS of the reported posterior SD,
 their ratio (calibration), RMS log-evidence error against a very fine fixed grid, and warm wall
-time per record (refined: coarse pass + optimisation + refined pass; compile excluded by timing
-runs after the first).
+time per record (refined: `refine` — coarse posterior, optimisation, Laplace grid — plus the
+bank pass on the refined grid; compile excluded by timing runs after the first). Refined rows
+use the default solver (`LatticeNewton`); "refined-bfgs" rows use optimistix BFGS on
+forward-mode gradients with the autodiff Hessian, for comparison.
 
     python benchmarks/grid_vs_refinement.py [--runs 20] [--png grid_vs_refinement.png]
 """
@@ -29,6 +31,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import optimistix as optx  # noqa: E402
 
 import adaptive_jax as aj  # noqa: E402
 from adaptive_jax.examples.north_finding import NorthFinding  # noqa: E402
@@ -87,16 +90,18 @@ def evaluate(problem, runs, fixed_sizes, refined_sizes, fine_size):
             r, wall = timed(lambda h=h, ys=ys, ts=ts, T=T: aj.run_bank([h], ys, ts, save_every=T))
             record(("fixed", n), r, logz_ref, wall, run)
         coarse = problem["hyp"](problem["fixed_axes"](5))
-        for n in refined_sizes:
+        methods = [("refined", n, None) for n in refined_sizes]
+        methods.append(("refined-bfgs", refined_sizes[0], optx.BFGS(rtol=1e-5, atol=1e-5)))
+        for kind, n, solver in methods:
 
-            def go(n=n, coarse=coarse, ys=ys, ts=ts, T=T):
-                hyps, rep = refine([coarse], ys, ts, num_nodes=n, priors=[prior])
+            def go(n=n, coarse=coarse, ys=ys, ts=ts, T=T, solver=solver):
+                hyps, rep = refine([coarse], ys, ts, num_nodes=n, priors=[prior], solver=solver)
                 return aj.run_bank(hyps, ys, ts, save_every=T), rep
 
             (r, rep), wall = timed(go)
             if not rep.all_refined:
-                print(f"  run {run} refined {n}: {rep}")
-            record(("refined", n), r, logz_ref, wall, run)
+                print(f"  run {run} {kind} {n}: {rep}")
+            record((kind, n), r, logz_ref, wall, run)
         print(f"  run {run + 1}/{runs} done", flush=True)
     rows = []
     for (kind, n), d in out.items():
@@ -198,7 +203,7 @@ def figure(results, path):
 
     fig, axes = plt.subplots(len(results), 4, figsize=(16, 3.6 * len(results)), squeeze=False)
     for row, (label, names, rows) in zip(axes, results, strict=True):
-        for kind, style in (("fixed", "o-"), ("refined", "s-")):
+        for kind, style in (("fixed", "o-"), ("refined", "s-"), ("refined-bfgs", "x")):
             rs = [r for r in rows if r["kind"] == kind]
             x = [r["nodes"] for r in rs]
             for k in names:

@@ -355,6 +355,13 @@ def test_schedule_and_one_call_mode(harmonic_problem):
     direct = aj.run_bank(hyps, ys, ts)
     np.testing.assert_allclose(res.log_evidence, direct.log_evidence, rtol=1e-12)
     assert res.names == ("h",) and len(reps2) == 3
+    # the same through run_bank(..., refine=...)
+    res3 = aj.run_bank([coarse], ys, ts, refine={"refine_at": [75, 150, 300], "num_nodes": 7})
+    np.testing.assert_allclose(res3.log_evidence, direct.log_evidence, rtol=1e-12)
+    assert len(res3.refinement) == 3 and res3.refinement[-1]["h"].refined
+    assert aj.run_bank([coarse], ys, ts).refinement is None
+    with pytest.raises(ValueError, match="refine"):
+        aj.run_bank([coarse], ys, ts, refine="yes")
 
 
 def test_bad_arguments_raise_value_error(problem_1d):
