@@ -53,10 +53,23 @@ lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-rati
   on the same per-τ σ nodes as GM (`n_ratio2` = 3), so a single-GM truth on a GM node has no
   closer 2GM node than its own detectability limit.
 
-`GridSpec(prune=True)` also leaves out the GM+RW and 2GM nodes within `kl_min` nats of the
-nested WN+B+RW / WN+B+GM families (the bigger structure's look-alikes of a smaller one), so a
-smaller true structure can reach a clean decision; off by default, because real records (a
-flicker-like floor, no single candidate exactly true) are fitted by exactly those nodes.
+Look-alikes and soft pruning. The GM+RW and 2GM nodes within `kl_min` nats of the nested
+WN+B+RW / WN+B+GM families (the bigger structure's look-alikes of a smaller one; for GM+RW
+either family, for 2GM the WN+B+GM one) make a smaller true structure saturate at
+1/(1 + f) (uniform priors: GM+RW at 10⁴ samples has 475 look-alikes of 525 nodes, 2GM 175 of
+189). By default they stay in the grid but share, together, a small prior mass of their
+hypothesis — `lookalike_mass_gmrw` (0.035) and `lookalike_mass_2gm` (0.001) — the other nodes
+the rest; so f shrinks in proportion to that mass, while a record whose likelihood favours a
+look-alike by more than log(1/mass-ratio) nats still reaches it. Real records (a flicker-like
+floor, no candidate exactly true) need exactly those nodes: with hard pruning
+(`GridSpec(prune=True)`, the look-alikes left out) the ADIS16405 records' model Allan deviation
+is within 25 % of the data on 6 / 18, with uniform priors on 18 / 18, but then the simulated
+nested truths RW and GM pass 0.99 in only 0-17 % of records. The two masses: the smallest
+GM+RW mass (steps of 0.005) that keeps the real records at 18 / 18 is 0.035 (0.03 drops one
+record, whose GM+RW-vs-RW evidence is a coin flip at 10⁴ samples); the real records need no 2GM
+look-alike once the GM+RW ones are reachable, so 2GM's mass is set by the simulated
+single-GM truth (≥ 95 % at 0.001-0.002, tuned on runs other than the study's).
+`benchmarks/README.md` has the measurements.
 
 With these limits a grid sized for a record of T is sized for T: at a fraction of the record
 the lowest nodes are not yet detectable and the nesting shows again (the study reports
@@ -368,7 +381,9 @@ def white_sd_estimate(y) -> float:
 class GridSpec:
     """Extents of the candidate grids (see the module docstring). The amplitude grids start at
     the record's detectability limit: the smallest amplitude whose spectrum is `kl_min` nats
-    (Whittle divergence over the record's Fourier frequencies) away from white noise alone."""
+    (Whittle divergence over the record's Fourier frequencies) away from white noise alone.
+    GM+RW / 2GM look-alikes of the nested structures get `lookalike_mass_*` of their
+    hypothesis's prior (soft pruning), or are left out with `prune=True`."""
 
     n_wn: int = 7
     wn_halfwidth: float | None = None  # log half-width; default max(4/√n, 0.02)
@@ -384,10 +399,12 @@ class GridSpec:
     rw_span: float = 40.0  # σ_w upper / lower end
     gm_span: float = 6.0  # σ_gm upper / lower end (per τ)
     tau2_min_ratio: float = 3.5  # 2GM: τ₂ / τ₁ at least this
-    # drop GM+RW / 2GM nodes within kl_min of WN+B+RW or WN+B+GM: clean nested decisions on
-    # records that hold exactly one candidate structure (the simulated study), but the real
-    # records' flicker-like floor needs those nodes (Allan deviation within 25 %: 18 / 18
-    # records unpruned, 6 / 18 pruned), so off by default
+    # look-alikes: the GM+RW / 2GM nodes within kl_min nats of the WN+B+RW or WN+B+GM family.
+    # Soft pruning (default): the look-alikes of a hypothesis hold, together, this prior mass
+    # of it (GM+RW / 2GM), the other nodes the rest. None or 0: uniform priors. `prune=True`:
+    # leave them out (hard pruning). Why these values: the module docstring.
+    lookalike_mass_gmrw: float | None = 0.035
+    lookalike_mass_2gm: float | None = 1e-3
     prune: bool = False
 
 
@@ -450,6 +467,26 @@ def _min_detectable(spec_of, base, wn_alts, kl_min, lo, hi):
         else:
             a = m
     return math.exp(b)
+
+
+def lookalike_nodes(node_specs, family_specs, wts, kl_min: float) -> np.ndarray:
+    """(M,) bool: the nodes (rows of `node_specs`, binned spectra) within `kl_min` nats
+    (Whittle, weights `wts`) of some member of any of the smaller families (`family_specs`,
+    arrays of spectra): the bigger structure's look-alikes of a nested smaller one."""
+    far = np.ones(node_specs.shape[0], bool)
+    for fam in family_specs:
+        far &= _family_min_kl(node_specs, fam, wts) >= kl_min
+    return ~far
+
+
+def lookalike_log_prior(look, mass: float) -> np.ndarray:
+    """Node log-weights: the `look` nodes share `mass` uniformly, the others 1 − mass
+    (normalised: logsumexp = 0). Needs at least one node of each kind."""
+    look = np.asarray(look, bool)
+    n_look, n_rest = int(look.sum()), int((~look).sum())
+    if not (n_look and n_rest and 0 < mass < 1):
+        raise ValueError("need look-alike and other nodes and 0 < mass < 1")
+    return np.where(look, math.log(mass / n_look), math.log1p(-mass) - math.log(n_rest))
 
 
 def candidate_hypotheses(
@@ -518,8 +555,14 @@ def candidate_hypotheses(
     # nested families (truths of the smaller structures) on fine grids, in binned spectra
     om_b, wts = _kl_bins(n)
     fam_wn = s_hat * np.exp(np.linspace(-w, w, 5))
-    fam_rw = np.geomspace(rw_lo, rw_lo * g.rw_span, 20) if g.prune else np.array([])
-    if tau_axis.size and g.prune:
+    masses = {}
+    for key in ("lookalike_mass_gmrw", "lookalike_mass_2gm"):
+        masses[key] = float(getattr(g, key) or 0.0)
+        if not 0.0 <= masses[key] < 1.0:
+            raise ValueError(f"GridSpec.{key} must lie in [0, 1), got {getattr(g, key)}")
+    sort_out = g.prune or max(masses.values()) > 0  # look-alike nodes are needed
+    fam_rw = np.geomspace(rw_lo, rw_lo * g.rw_span, 20) if sort_out else np.array([])
+    if tau_axis.size and sort_out:
         fam_tau = np.geomspace(t_lo, t_hi, 13)
         all_s = np.concatenate(list(gm_sigma.values()))
         fam_s = np.geomspace(all_s.min(), all_s.max(), 16)
@@ -585,29 +628,43 @@ def candidate_hypotheses(
             grid_axes.update(gm)
         h = _hypothesis(s, grid_axes, bias_sigma, q_sd)
         smaller = []
-        if g.prune and "RW" in comps and ("GM" in comps or "2GM" in comps):
+        if sort_out and "RW" in comps and ("GM" in comps or "2GM" in comps):
             smaller = ["RW", "GM"]
-        elif g.prune and "2GM" in comps:
+        elif sort_out and "2GM" in comps:
             smaller = ["GM"]
-        if smaller:
+        mass = masses["lookalike_mass_gmrw" if "RW" in comps else "lookalike_mass_2gm"]
+        if smaller and (g.prune or mass > 0):
             vals = {k: np.asarray(v) for k, v in h.nodes().items()}
-            qs = spec_nodes(vals)
-            keep = np.ones(qs.shape[0], bool)
-            for kind in smaller:
-                keep &= _family_min_kl(qs, family(kind), wts) >= g.kl_min
-            if keep.sum() < keep.size:
-                notes.append(
-                    f"{s}: {keep.size - keep.sum()} of {keep.size} nodes within {g.kl_min:g} "
-                    f"nats of {' or '.join('WN+B+' + k for k in smaller)} left out"
+            look = lookalike_nodes(spec_nodes(vals), [family(k) for k in smaller], wts, g.kl_min)
+            fams = " or ".join("WN+B+" + k for k in smaller)
+            n_look = int(look.sum())
+            if g.prune:
+                if n_look:
+                    notes.append(
+                        f"{s}: {n_look} of {look.size} nodes within {g.kl_min:g} nats of "
+                        f"{fams} left out"
+                    )
+                if n_look == look.size:
+                    notes.append(f"{s} left out: no node detectable against its nested structures")
+                    continue
+                h = Hypothesis(
+                    error_model(s, bias_sigma, q_sd),
+                    Nodes({k: v[~look] for k, v in vals.items()}),
+                    name=s,
                 )
-            if not keep.any():
-                notes.append(f"{s} left out: no node detectable against its nested structures")
-                continue
-            h = Hypothesis(
-                error_model(s, bias_sigma, q_sd),
-                Nodes({k: v[keep] for k, v in vals.items()}),
-                name=s,
-            )
+            elif 0 < n_look < look.size:
+                h = Hypothesis(
+                    error_model(s, bias_sigma, q_sd),
+                    Nodes(vals),
+                    prior=lookalike_log_prior(look, mass),
+                    name=s,
+                )
+                notes.append(
+                    f"{s}: {n_look} of {look.size} nodes within {g.kl_min:g} nats of {fams} "
+                    f"share prior mass {mass:g}"
+                )
+            elif n_look:
+                notes.append(f"{s}: every node is within {g.kl_min:g} nats of {fams} (uniform)")
         hyps.append(h)
     if not hyps:
         raise ValueError("no candidate structure can be built for this record; " + "; ".join(notes))

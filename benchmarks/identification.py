@@ -8,8 +8,10 @@ grids), `--runs` records of `--length` samples; the grids are built once per tru
 record (`candidate_hypotheses`) and shared by all its runs (one compiled, vmapped bank). Reports
 the fraction of runs whose true structure has probability > 0.99 at the end and at earlier
 times, and per parameter RMSE / RMS computed SD (in the decided-true runs).
-Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation,
-default grids (unpruned); simulated: `SIM_GRID` (the defaults with pruning on).
+Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation.
+Both parts use the default grids (`GridSpec()`: look-alike GM+RW / 2GM nodes soft-pruned to
+a small share of their hypothesis's prior); `--prune on` / `off` and `--lookalike-mass`
+compare other grids.
 """
 
 from __future__ import annotations
@@ -31,29 +33,30 @@ from adaptive_jax import identify as idn  # noqa: E402
 RATE = 1.0
 S_WN = 0.04  # deg/s per sample at 1 Hz: ARW 2.4 deg/√h
 STRUCTURES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM")
-# the simulated study's grids: the defaults with the nested look-alike GM+RW / 2GM nodes
-# pruned (each record holds exactly one candidate structure); the real data use the defaults
-SIM_GRID = idn.GridSpec(prune=True)
 
 
 def design_grid(length, seed=12345, grid=None):
     """The candidate grids for a `length`-sample 1 Hz record of white noise S_WN (the data's
     scale and rate fix every extent) and the study's truths placed on nodes shared by all the
     structures that hold that component: RW σ_w on the 2nd of its 5 nodes; GM on the middle τ
-    node and middle σ node; GM+RW and 2GM on the middle one of their kept nodes (their grids
-    are pruned to the nodes detectable against the nested smaller structures). All truths
-    use σ_wn = S_WN (between the
+    node and middle σ node; GM+RW and 2GM on the middle one of their main nodes (those
+    detectable against the nested smaller structures: the nodes with the largest prior
+    weight, or the kept nodes of a hard-pruned grid). All truths use σ_wn = S_WN (between the
     WN nodes, which follow the data)."""
     y = np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (length,))) * S_WN
     hyps = idn.candidate_hypotheses(y, RATE, STRUCTURES, grid=grid)
-    nodes = {h.name: {k: np.asarray(v) for k, v in h.nodes().items()} for h in hyps}
+    nodes = {}
+    for h in hyps:
+        lp = np.asarray(h.log_prior)
+        main = lp >= lp.max() - 1e-9  # soft-pruned grids: the look-alikes weigh less
+        nodes[h.name] = {k: np.asarray(v)[main] for k, v in h.nodes().items()}
     rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
     gm = nodes["WN+B+GM"]
     taus = np.unique(gm["tau_gm"])
     t_mid = taus[len(taus) // 2]
     s_mid = np.unique(gm["sigma_gm"][gm["tau_gm"] == t_mid])[1]
 
-    def surviving(name):  # the middle of the kept nodes (grids after pruning), WN at S_WN
+    def surviving(name):  # the middle of the main nodes, WN at S_WN
         v = nodes[name]
         j = len(v["sigma_wn"]) // 2
         return {"sigma_wn": S_WN, **{k: float(x[j]) for k, x in v.items() if k != "sigma_wn"}}
@@ -68,7 +71,7 @@ def design_grid(length, seed=12345, grid=None):
     return hyps, truth
 
 
-def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=SIM_GRID):
+def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None):
     ts = jnp.arange(1, length + 1) / RATE
     hyps, TRUTH = design_grid(length, grid=grid)
     names = [h.name for h in hyps]
@@ -176,18 +179,37 @@ def main():
     p.add_argument("--truths", nargs="+", default=list(STRUCTURES))
     p.add_argument(
         "--prune",
-        choices=("default", "on", "off"),
-        default="default",
-        help="GridSpec.prune: default = on for --part sim (SIM_GRID), off for --part real",
+        choices=("soft", "on", "off"),
+        default="soft",
+        help="look-alike GM+RW / 2GM nodes: soft = small prior mass (the default grid), "
+        "on = left out, off = uniform priors",
+    )
+    p.add_argument(
+        "--lookalike-mass",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("GMRW", "TWOGM"),
+        help="GridSpec.lookalike_mass_gmrw and lookalike_mass_2gm (soft)",
     )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     res = {}
-    forced = None if a.prune == "default" else idn.GridSpec(prune=a.prune == "on")
+    if a.prune == "soft":
+        kw = {}
+        if a.lookalike_mass is not None:
+            m_gmrw, m_2gm = a.lookalike_mass
+            kw = {"lookalike_mass_gmrw": m_gmrw, "lookalike_mass_2gm": m_2gm}
+        grid = idn.GridSpec(**kw)
+    else:
+        grid = idn.GridSpec(
+            prune=a.prune == "on", lookalike_mass_gmrw=None, lookalike_mass_2gm=None
+        )
+    print("grid", grid, flush=True)
     if a.part in ("sim", "both"):
-        res["simulated"] = simulated(a.runs, a.length, truths=a.truths, grid=forced or SIM_GRID)
+        res["simulated"] = simulated(a.runs, a.length, truths=a.truths, grid=grid)
     if a.part in ("real", "both"):
-        res["real"] = real(a.decimate, grid=forced)
+        res["real"] = real(a.decimate, grid=grid)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=1)

@@ -244,3 +244,36 @@ def test_decided_is_the_structure_above_threshold_at_the_end():
         k = ident.structures.index(ident.decided)
         assert ident.probabilities[-1, k] > 0.6
         assert ident.decided_time_s >= ident.first_crossing_time_s
+
+
+def test_soft_pruning_prior_mass_and_nested_truth():
+    """Soft pruning: the look-alike nodes (those a hard-pruned grid leaves out) hold exactly
+    the set prior mass of their hypothesis, and a nested RW truth is no longer held at
+    1/(1 + f) by the bigger structure's look-alikes."""
+    f, n = 1.0, 5000
+    y0 = np.asarray(jax.random.normal(jax.random.PRNGKey(7), (n,))) * 0.04
+    both = ["WN+B+RW", "WN+B+GM+RW"]
+    m = 0.02
+    soft = idn.candidate_hypotheses(y0, f, both, grid=idn.GridSpec(lookalike_mass_gmrw=m))
+    hard = idn.candidate_hypotheses(y0, f, both, grid=idn.GridSpec(prune=True))
+    flat = idn.candidate_hypotheses(
+        y0, f, both, grid=idn.GridSpec(lookalike_mass_gmrw=None, lookalike_mass_2gm=None)
+    )
+    s, h = soft[1], hard[1]
+    assert s.num_nodes == flat[1].num_nodes > h.num_nodes
+    w = np.exp(np.asarray(s.log_prior))
+    sn = np.stack([np.asarray(v) for v in s.nodes().values()], 1)
+    hn = np.stack([np.asarray(v) for v in h.nodes().values()], 1)
+    kept = np.array([np.any(np.all(np.isclose(hn, row, rtol=1e-12), 1)) for row in sn])
+    assert kept.sum() == h.num_nodes
+    assert w.sum() == pytest.approx(1.0)
+    assert w[~kept].sum() == pytest.approx(m, rel=1e-10)
+    np.testing.assert_allclose(w[kept], (1 - m) / kept.sum(), rtol=1e-10)
+    np.testing.assert_allclose(w[~kept], m / (~kept).sum(), rtol=1e-10)
+    np.testing.assert_allclose(np.exp(np.asarray(soft[0].log_prior)), 1 / soft[0].num_nodes)
+    # a WN+B+RW truth on an RW node: uniform priors stall, soft pruning decides
+    rw = float(np.unique(np.asarray(s.nodes()["sigma_rw"]))[1])
+    y = _simulate("WN+B+RW", {"sigma_wn": 0.04, "sigma_rw": rw}, f, n, seed=8)
+    p_flat = idn.identify(y, f, hypotheses=flat, n_saves=5).probabilities[-1, 0]
+    p_soft = idn.identify(y, f, hypotheses=soft, n_saves=5).probabilities[-1, 0]
+    assert p_soft > 0.99 > p_flat, (p_soft, p_flat)
