@@ -131,6 +131,14 @@ def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
     return plan, _arrays(h, plan, structure, dtype)
 
 
+@eqx.filter_jit
+def _build(h: Hypothesis, plan: _Plan, structure: str, dtype_name: str):
+    """The arrays and initial carry of one hypothesis, compiled once per model structure and
+    grid size (evaluated op by op, the vmaps over the nodes cost 10-20 ms per `bank_init`)."""
+    arrs = _arrays(h, plan, structure, jnp.dtype(dtype_name))
+    return arrs, _init_carry(plan, arrs)
+
+
 def _make_plan(h: Hypothesis, index: int, structure: str, dtype) -> _Plan:
     """The plan of one hypothesis (axes split, path, sizes) without its arrays."""
     if structure not in ("auto", "shared", "general"):
@@ -528,13 +536,14 @@ def bank_init(
     labels = []
     plans, arrays, carries = [], [], []
     for i, h in enumerate(hyps):
-        plan, arrs = _plan_hypothesis(h, i, structure, dtype)
+        plan = _make_plan(h, i, structure, dtype)
         if plan.label in labels:
             raise ValueError(f"hypothesis names must be distinct, {plan.label!r} repeats")
         labels.append(plan.label)
+        arrs, carry = _build(h, plan, structure, jnp.dtype(dtype).name)
         plans.append(plan)
         arrays.append(arrs)
-        carries.append(_init_carry(plan, arrs))
+        carries.append(carry)
     if len({p.m for p in plans}) != 1:
         raise ValueError(f"hypotheses must share the measurement dim, got {[p.m for p in plans]}")
     return BankState(

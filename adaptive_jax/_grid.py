@@ -102,6 +102,11 @@ def _log_cell_volume(nodes: np.ndarray, period: float | None) -> np.ndarray:
     return np.log(out)
 
 
+@eqx.filter_jit
+def _prior_at_nodes(prior, fixed, nodes):
+    return jax.vmap(lambda th: jnp.asarray(prior({**fixed, **th})))(nodes)
+
+
 class Hypothesis(eqx.Module):
     """One hypothesis h_k: a shaping filter with a grid of nodes θ^{kj} and prior log-weights.
 
@@ -206,7 +211,10 @@ class Hypothesis(eqx.Module):
             return jnp.full((M,), -math.log(M))
         if callable(prior):
             nodes = self.nodes()
-            logpdf = jax.vmap(lambda th: jnp.asarray(prior({**self.fixed, **th})))(nodes)
+            if isinstance(prior, eqx.Module):  # e.g. refine's: compiled once per structure
+                logpdf = _prior_at_nodes(prior, self.fixed, nodes)
+            else:  # a plain function may be new at every call: op by op, no compilation
+                logpdf = jax.vmap(lambda th: jnp.asarray(prior({**self.fixed, **th})))(nodes)
             if logpdf.shape != (M,):
                 raise ValueError(
                     f"prior must return a scalar log pdf, got shape {logpdf.shape[1:]}"

@@ -15,7 +15,7 @@ bank pass on the refined grid; compile excluded by timing runs after the first).
 use the default solver (`LatticeNewton`); "refined-bfgs" rows use optimistix BFGS on
 forward-mode gradients with the autodiff Hessian, for comparison.
 
-    python benchmarks/grid_vs_refinement.py [--runs 20] [--png grid_vs_refinement.png]
+    python benchmarks/grid_vs_refinement.py [--runs 20] [--problems north gm] [--png PATH]
 """
 
 from __future__ import annotations
@@ -231,17 +231,20 @@ def main(argv=None):
     p.add_argument("--gm-length", type=int, default=500)
     p.add_argument("--png", default="benchmarks/grid_vs_refinement.png")
     p.add_argument("--json", default=None)
+    p.add_argument("--problems", nargs="+", choices=("north", "gm"), default=["north", "gm"])
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     results = []
-    north = north_problem(a.duration)
-    print(north["label"], flush=True)
-    rows = evaluate(north, a.runs, [5, 20, 50, 200, 500], [5, 9, 15], fine_size=4000)
-    results.append((north["label"], north["names"], rows))
-    gm = gm_problem(a.gm_length)
-    print(gm["label"], flush=True)
-    rows = evaluate(gm, a.runs, [5, 10, 20, 50], [5, 7], fine_size=150)
-    results.append((gm["label"], gm["names"], rows))
+    if "north" in a.problems:
+        north = north_problem(a.duration)
+        print(north["label"], flush=True)
+        rows = evaluate(north, a.runs, [5, 20, 50, 200, 500], [5, 9, 15], fine_size=4000)
+        results.append((north["label"], north["names"], rows))
+    if "gm" in a.problems:
+        gm = gm_problem(a.gm_length)
+        print(gm["label"], flush=True)
+        rows = evaluate(gm, a.runs, [5, 10, 20, 50], [5, 7], fine_size=150)
+        results.append((gm["label"], gm["names"], rows))
     for label, names, rows in results:
         print(f"\n{label}\n{table(rows, names)}")
     if a.png:
