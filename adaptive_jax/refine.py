@@ -813,12 +813,13 @@ def refine(
             grid over the marginal SDs.
         priors: per hypothesis, a callable θ -> log prior pdf (θ holds fixed and grid
             parameters), or None for the density implied by its grid (module docstring).
-        solver: an optimistix minimiser. Default `LatticeNewton()`: Newton steps from
-            quadratic fits on a lattice of points evaluated in one batched bank pass per step;
-            its Laplace Hessian is the fit on the finest lattice (±0.2 SD) at the mode. Any other
-            minimiser (e.g. `optx.BFGS(rtol=1e-5, atol=1e-5)`) runs on forward-mode gradients
-            in coordinates whitened by the autodiff Hessian at the start, and the Laplace
-            Hessian is the autodiff one at the optimum (forward over forward mode).
+        solver: an optimistix minimiser; None: `LatticeNewton()` up to 6 covariance
+            parameters, `optx.BFGS(rtol=1e-5, atol=1e-5)` beyond. `LatticeNewton` takes
+            Newton steps from cubic fits on a lattice of points evaluated in one batched bank
+            pass per step; its Laplace Hessian is the fit on the finest lattice (±0.2 SD) at
+            the mode. Any other minimiser runs on forward-mode gradients in coordinates
+            whitened by the autodiff Hessian at the start, and the Laplace Hessian is the
+            autodiff one at the optimum (forward over forward mode).
         max_steps: optimiser step limit; newton_tol: largest accepted Newton decrement
             √(gᵀH⁻¹g), in posterior SDs (`LatticeNewton`: of its last step, i.e. the distance
             from the mode before that step; other solvers: at the optimum).
@@ -851,8 +852,7 @@ def refine(
     # (BFGS: tolerances of 1e-5 in the whitened coordinates = 1e-5 posterior SDs; the objective,
     # a sum over the whole record, is noisy at ~1e-8 in log p, and tighter tolerances make the
     # Armijo line search spend tens of steps on noise after BFGS has converged)
-    solver = LatticeNewton() if solver is None else solver
-    if not isinstance(solver, optx.AbstractMinimiser):
+    if solver is not None and not isinstance(solver, optx.AbstractMinimiser):
         raise ValueError(f"solver must be an optimistix minimiser, got {type(solver).__name__}")
     ys_a = jnp.asarray(ys)
     ts_a = jnp.asarray(ts)
@@ -995,7 +995,14 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     base.update(start_theta=start, at_edge=at_edge, modes=tuple(modes), multimodal=len(modes) > 1)
 
     # 2. optimise in u
+    if solver is None:  # the lattice grows as 5^d / 3^d: beyond 6 parameters, BFGS
+        solver = LatticeNewton() if len(cov_names) <= 6 else optx.BFGS(rtol=1e-5, atol=1e-5)
     lattice = isinstance(solver, LatticeNewton)
+    if lattice and len(cov_names) > 6:
+        raise ValueError(
+            f"LatticeNewton handles up to 6 covariance parameters, {plan.label} has "
+            f"{len(cov_names)}: pass solver=optx.BFGS(...)"
+        )
 
     def fit_from(th):
         u0 = jnp.asarray(
