@@ -94,7 +94,9 @@ class HypothesisRefinement:
     reaches distinct optima; maxima that lead to one optimum are noted in `message`),
     "not_converged" (the optimiser stopped without success, or the Newton decrement at its
     end exceeds the tolerance), "hessian_not_pd" (−∇² log p not positive definite at the optimum),
-    "nonfinite", "too_wide" (an angle's Laplace region spans more than a period),
+    "nonfinite", "at_boundary" (the mode lies on the edge of the prior's support, e.g. a
+    coarse grid's outer cell edge with the grid-implied prior), "too_wide" (an angle's Laplace
+    region spans more than a period),
     "no_covariance_axes" (only mean axes: nothing to refine), "no_prior_pdf" (an explicit node
     list needs `priors=`).
     """
@@ -525,6 +527,10 @@ class _LatticeState(eqx.Module):
     pd: jax.Array  # the last fit's Hessian is positive definite
     fine: jax.Array  # the last fit was on the finest lattice
     bad_fits: jax.Array  # consecutive fits without a positive definite Hessian
+    retreats: jax.Array  # steps that left the objective's support (non-finite centre)
+    boundary: jax.Array  # retreats reached max_retreats: the minimum is on the support's edge
+    y_ok: jax.Array  # the last lattice centre with a finite value
+    seen_ok: jax.Array  # some centre had a finite value
     terminate: jax.Array
     result: optx.RESULTS
 
@@ -552,8 +558,12 @@ class LatticeNewton(optx.AbstractMinimiser):
     Newton decrement √(gᵀQ⁻¹g)). A fit whose Q is not positive definite moves to the lattice's
     best point and doubles h (divides it by 4 when fewer points than coefficients are finite);
     after `max_bad_fits` such fits in a row the solver stops with `pd` False (a flat or
-    non-convex objective). `rtol` and `norm` are part of optimistix' interface and not used:
-    the tolerance is already relative (in SDs).
+    non-convex objective). A step onto a non-finite point (outside the objective's support)
+    is taken back (to the best finite lattice point around it, or to the last finite centre)
+    with h halved; after `max_retreats` of
+    them the solver stops with `boundary` True (the minimum lies on the support's edge, where
+    a Laplace approximation does not hold). `rtol` and `norm` are part of optimistix'
+    interface and not used: the tolerance is already relative (in SDs).
 
     The starting scale comes from `options["scale"]` ((d,) or (d, d): the first lattice is
     y + scale·h0·k), default the identity. y must be a 1-D array of 1 to 6 parameters. The
@@ -567,6 +577,7 @@ class LatticeNewton(optx.AbstractMinimiser):
     h0: float = 0.5
     fine: float | None = None  # None: 0.1 in float64, 0.5 in float32
     max_bad_fits: int = 8
+    max_retreats: int = 3
 
     def _fine(self, dtype) -> float:
         if self.fine is not None:
@@ -590,6 +601,10 @@ class LatticeNewton(optx.AbstractMinimiser):
             pd=jnp.asarray(False),
             fine=jnp.asarray(False),
             bad_fits=jnp.asarray(0),
+            retreats=jnp.asarray(0),
+            boundary=jnp.asarray(False),
+            y_ok=y,
+            seen_ok=jnp.asarray(False),
             terminate=jnp.asarray(False),
             result=optx.RESULTS.successful,
         )
@@ -630,8 +645,16 @@ class LatticeNewton(optx.AbstractMinimiser):
         newton = newton * jnp.minimum(1.0, cap / jnp.maximum(nrm, 1e-300))
         best = jnp.argmin(jnp.where(fin, F, jnp.inf))
         z_best = h * jnp.asarray(Zl, dt)[best]
+        # the last step left the objective's support (e.g. a mode on the prior's edge): back to
+        # the best finite lattice point, on a finer lattice
+        any_fin = jnp.any(fin)
+        retreat = ~fin[centre]
+        pd = pd & fin[centre]
         z_step = jnp.where(pd, newton, z_best)
-        new_y = y + state.A @ z_step
+        back = jnp.where(any_fin, y + state.A @ z_best, state.y_ok)
+        new_y = jnp.where(retreat, back, y + state.A @ z_step)
+        y_ok = jnp.where(fin[centre], y, state.y_ok)
+        seen_ok = state.seen_ok | fin[centre]
         # rescale: whiten with the fitted curvature (Q_z = Lq Lqᵀ, new A = A Lq⁻ᵀ)
         Lq = jnp.linalg.cholesky(Q_safe)
         A_new = jnp.where(
@@ -639,7 +662,10 @@ class LatticeNewton(optx.AbstractMinimiser):
         )
         # no curvature: widen (flat or concave here), or narrow when too few points are finite
         h_new = jnp.where(pd, jnp.clip(dec / 2.0, fine, 1.0), jnp.where(enough, 2.0 * h, h / 4))
+        h_new = jnp.where(retreat, h / 2, h_new)
         bad_fits = jnp.where(pd, 0, state.bad_fits + 1)
+        retreats = state.retreats + retreat.astype(state.retreats.dtype)
+        boundary = retreats >= self.max_retreats
         Ainv = jnp.linalg.inv(state.A)
         grad_u = Ainv.T @ g_z
         hess_u = Ainv.T @ Q_z @ Ainv
@@ -647,7 +673,7 @@ class LatticeNewton(optx.AbstractMinimiser):
         was_fine = h <= fine * (1 + 1e-9)
         done = pd & was_fine & (dec < self.atol)
         flat = bad_fits >= self.max_bad_fits
-        bad = ~jnp.isfinite(value)
+        bad = (~any_fin) & (~seen_ok)  # never a finite value: nothing to go back to
         result = optx.RESULTS.where(bad, optx.RESULTS.nonfinite, optx.RESULTS.successful)
         new_state = _LatticeState(
             A=A_new,
@@ -659,10 +685,14 @@ class LatticeNewton(optx.AbstractMinimiser):
             pd=pd,
             fine=was_fine,
             bad_fits=bad_fits,
-            terminate=done | flat | bad,
+            retreats=retreats,
+            boundary=boundary,
+            y_ok=y_ok,
+            seen_ok=seen_ok,
+            terminate=done | flat | bad | boundary,
             result=result,
         )
-        return jnp.where(bad, y, new_y), new_state, None
+        return new_y, new_state, None
 
     def terminate(self, fn, y, args, options, state, tags):
         return state.terminate, state.result
@@ -685,6 +715,7 @@ def _minimise_lattice(problem: _Problem, u0, scale, ys, ts, solver, max_steps):
         grad=st.grad,
         hessian=0.5 * (st.hessian + st.hessian.T),
         decrement=st.decrement,
+        boundary=st.boundary,
         code=jnp.argmax(codes),
         steps=sol.stats["num_steps"],
     )
@@ -1042,6 +1073,12 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     base.update(
         map_theta=theta_map, map_u=u, result=result, steps=steps, log_target=float(fit["value"])
     )
+    if lattice and bool(fit["boundary"]):
+        return keep(
+            "at_boundary",
+            "the posterior's mode lies on the edge of the prior's support (the optimiser's "
+            "steps kept leaving it): no Laplace region, coarse grid kept",
+        )
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(H)) and np.all(np.isfinite(grad))):
         return keep("nonfinite", "non-finite objective, gradient or Hessian at the optimum")
     eig = np.linalg.eigvalsh(H)

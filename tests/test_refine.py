@@ -291,6 +291,18 @@ def test_non_convergence_and_flat_posterior_are_flagged(problem_1d):
     assert hyps[0] is h
 
 
+def test_mode_on_the_edge_of_the_prior_support_is_reported(problem_1d):
+    """Data with σ ≈ 0.8 and a grid (hence a grid-implied prior) that stops below 0.3: the
+    posterior piles up against the support's edge, where no Laplace region exists."""
+    model, ys, ts, _ = problem_1d
+    h = aj.Hypothesis(model, {"sigma": aj.log_axis(0.01, 0.2, 5)})
+    hyps, rep = refine([h], ys, ts)
+    e = rep[0]
+    assert e.status == "at_boundary" and hyps[0] is h, rep
+    edge = 0.2 * math.sqrt((0.2 / 0.01) ** (1 / 4))  # the outer cell edge
+    assert e.map_theta["sigma"] == pytest.approx(edge, rel=0.05)
+
+
 # --------------------------------------------------------------------------------------------
 # Mean axes (regression path) are kept as they are
 
