@@ -9,7 +9,9 @@ Two problems, Monte Carlo over records simulated at a fixed truth:
   Gauss–Hermite nodes) from a 5 × 5 coarse grid.
 
 Per grid: RMSE of the posterior mean θ̂ (relative to the truth), RMS of the reported posterior SD,
-their ratio (calibration), RMS log-evidence error against a very fine fixed grid, and warm wall
+their ratio (calibration), RMSE of the filtered state x̂ at the end (RMS over its components;
+north finding also the heading K, in degrees), RMS log-evidence error against a very fine fixed
+grid, and warm wall
 time per record (refined: `refine` — coarse posterior, optimisation, Laplace grid — plus the
 bank pass on the refined grid; compile excluded by timing runs after the first). Refined rows
 use the default solver (`LatticeNewton`); "refined-bfgs" rows use optimistix BFGS on
@@ -71,8 +73,14 @@ def evaluate(problem, runs, fixed_sizes, refined_sizes, fine_size):
     prior = problem["prior"]
     out = {}
 
-    def record(key, r, logz_ref, wall, run):
-        d = out.setdefault(key, {"err": [], "sd": [], "dz": [], "time": []})
+    def record(key, r, logz_ref, wall, run, truth_x):
+        d = out.setdefault(key, {"err": [], "sd": [], "dz": [], "time": [], "x": [], "k": []})
+        # the filtered state at the end against the simulated one (RMS over its components)
+        dx = np.asarray(r.x_mean[0][-1]) - truth_x["x"]
+        d["x"].append(float(np.sqrt(np.mean(dx**2))))
+        if truth_x.get("K") is not None:  # the heading (a mean axis), wrapped, in degrees
+            dk = float(r.theta_mean[0]["K"][-1]) - truth_x["K"]
+            d["k"].append(math.degrees((dk + math.pi) % (2 * math.pi) - math.pi))
         d["err"].append([float(r.theta_mean[0][k][-1]) / truth[k] - 1 for k in names])
         d["sd"].append([float(r.theta_sd[0][k][-1]) / truth[k] for k in names])
         d["dz"].append(float(r.log_evidence[-1, 0]) - logz_ref)
@@ -80,7 +88,7 @@ def evaluate(problem, runs, fixed_sizes, refined_sizes, fine_size):
             d["time"].append(wall)
 
     for run in range(runs):
-        ys, ts = problem["simulate"](run)
+        ys, ts, truth_x = problem["simulate"](run)
         T = len(ts)
         fine = problem["hyp"](problem["fixed_axes"](fine_size))
         rf = aj.run_bank([fine], ys, ts, save_every=T)
@@ -88,7 +96,7 @@ def evaluate(problem, runs, fixed_sizes, refined_sizes, fine_size):
         for n in fixed_sizes:
             h = problem["hyp"](problem["fixed_axes"](n))
             r, wall = timed(lambda h=h, ys=ys, ts=ts, T=T: aj.run_bank([h], ys, ts, save_every=T))
-            record(("fixed", n), r, logz_ref, wall, run)
+            record(("fixed", n), r, logz_ref, wall, run, truth_x)
         coarse = problem["hyp"](problem["fixed_axes"](5))
         methods = [("refined", n, None) for n in refined_sizes]
         methods.append(("refined-bfgs", refined_sizes[0], optx.BFGS(rtol=1e-5, atol=1e-5)))
@@ -101,7 +109,7 @@ def evaluate(problem, runs, fixed_sizes, refined_sizes, fine_size):
             (r, rep), wall = timed(go)
             if not rep.all_refined:
                 print(f"  run {run} {kind} {n}: {rep}")
-            record((kind, n), r, logz_ref, wall, run)
+            record((kind, n), r, logz_ref, wall, run, truth_x)
         print(f"  run {run + 1}/{runs} done", flush=True)
     rows = []
     for (kind, n), d in out.items():
@@ -118,6 +126,8 @@ def evaluate(problem, runs, fixed_sizes, refined_sizes, fine_size):
                 rms_sd={k: float(v) for k, v in zip(names, rsd, strict=True)},
                 ratio={k: float(v) for k, v in zip(names, rmse / rsd, strict=True)},
                 dz_rms=float(np.sqrt(np.mean(np.square(d["dz"])))),
+                x_rmse=float(np.sqrt(np.mean(np.square(d["x"])))),
+                k_rmse_deg=float(np.sqrt(np.mean(np.square(d["k"])))) if d["k"] else None,
                 time_s=float(np.median(d["time"])) if d["time"] else float("nan"),
             )
         )
@@ -141,8 +151,8 @@ def north_problem(duration_s):
         key = jax.random.PRNGKey(run)
         k1, k2 = jax.random.split(key)
         Ktrue = jax.random.uniform(k1, (), minval=-math.pi, maxval=math.pi)
-        _, ys = aj.simulate(truth_model, {"K": Ktrue}, k2, ts)
-        return ys[:, 0], ts
+        xs, ys = aj.simulate(truth_model, {"K": Ktrue}, k2, ts)
+        return ys[:, 0], ts, {"x": np.asarray(xs[-1]), "K": float(Ktrue)}
 
     return dict(
         names=["sigma_w"],
@@ -164,8 +174,8 @@ def gm_problem(T):
     ts = jnp.arange(T, dtype=float)
 
     def simulate(run):
-        _, ys = aj.simulate(model, {"s": s, "tau": tau}, jax.random.PRNGKey(1000 + run), ts)
-        return ys[:, 0], ts
+        xs, ys = aj.simulate(model, {"s": s, "tau": tau}, jax.random.PRNGKey(1000 + run), ts)
+        return ys[:, 0], ts, {"x": np.asarray(xs[-1])}
 
     return dict(
         names=["s", "tau"],
@@ -183,13 +193,18 @@ def table(rows, names):
     head = "| grid | n | nodes | " + " | ".join(
         f"RMSE {k} (rel) | RMS SD {k} | RMSE/RMS SD {k}" for k in names
     )
+    heading = rows[0]["k_rmse_deg"] is not None
+    head += " | RMSE x̂ (end)" + (" | RMSE K, deg" if heading else "")
     head += " | RMS log-evidence error | wall s/record |"
-    sep = "|" + "---|" * (3 + 3 * len(names) + 2)
+    sep = "|" + "---|" * (3 + 3 * len(names) + 3 + heading)
     lines = [head, sep]
     for r in rows:
         cells = [r["kind"], str(r["n"]), str(r["nodes"])]
         for k in names:
             cells += [f"{r['rmse'][k]:.4g}", f"{r['rms_sd'][k]:.4g}", f"{r['ratio'][k]:.3f}"]
+        cells += [f"{r['x_rmse']:.4g}"]
+        if r["k_rmse_deg"] is not None:
+            cells += [f"{r['k_rmse_deg']:.4g}"]
         cells += [f"{r['dz_rms']:.3g}", f"{r['time_s']:.3g}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
