@@ -126,17 +126,26 @@ def _analyse(h: Hypothesis, structure: str, dtype):
     return out
 
 
-def _plan_hypothesis(h: Hypothesis, index: int, structure: str, dtype):
-    plan = _make_plan(h, index, structure, dtype)
-    return plan, _arrays(h, plan, structure, dtype)
-
-
 @eqx.filter_jit
 def _build(h: Hypothesis, plan: _Plan, structure: str, dtype_name: str):
     """The arrays and initial carry of one hypothesis, compiled once per model structure and
     grid size (evaluated op by op, the vmaps over the nodes cost 10-20 ms per `bank_init`)."""
     arrs = _arrays(h, plan, structure, jnp.dtype(dtype_name))
     return arrs, _init_carry(plan, arrs)
+
+
+def _make_plans(hyps: Sequence[Hypothesis], structure: str, dtype) -> list[_Plan]:
+    """The plans of a list of hypotheses (each must be a Hypothesis, labels distinct)."""
+    plans, labels = [], set()
+    for i, h in enumerate(hyps):
+        if not isinstance(h, Hypothesis):
+            raise ValueError(f"hypotheses[{i}] must be a Hypothesis, got {type(h).__name__}")
+        plan = _make_plan(h, i, structure, dtype)
+        if plan.label in labels:
+            raise ValueError(f"hypothesis names must be distinct, {plan.label!r} repeats")
+        labels.add(plan.label)
+        plans.append(plan)
+    return plans
 
 
 def _make_plan(h: Hypothesis, index: int, structure: str, dtype) -> _Plan:
@@ -511,11 +520,9 @@ def bank_init(
     hyps = list(hypotheses) if not isinstance(hypotheses, Hypothesis) else [hypotheses]
     if not hyps:
         raise ValueError("hypotheses must hold at least one Hypothesis")
-    for i, h in enumerate(hyps):
-        if not isinstance(h, Hypothesis):
-            raise ValueError(f"hypotheses[{i}] must be a Hypothesis, got {type(h).__name__}")
     K = len(hyps)
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    plans = _make_plans(hyps, structure, dtype)
     if not 0.0 < threshold <= 1.0:
         raise ValueError(f"threshold must be in (0, 1], got {threshold}")
     if not 0.0 <= floor < 1.0 / K:
@@ -533,15 +540,9 @@ def bank_init(
             raise ValueError(f"prior_probs must be {K} non-negative numbers summing to 1, got {pp}")
         with np.errstate(divide="ignore"):
             lph = jnp.asarray(np.log(pp), dtype)
-    labels = []
-    plans, arrays, carries = [], [], []
-    for i, h in enumerate(hyps):
-        plan = _make_plan(h, i, structure, dtype)
-        if plan.label in labels:
-            raise ValueError(f"hypothesis names must be distinct, {plan.label!r} repeats")
-        labels.append(plan.label)
+    arrays, carries = [], []
+    for h, plan in zip(hyps, plans, strict=True):
         arrs, carry = _build(h, plan, structure, jnp.dtype(dtype).name)
-        plans.append(plan)
         arrays.append(arrs)
         carries.append(carry)
     if len({p.m for p in plans}) != 1:

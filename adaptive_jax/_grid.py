@@ -102,9 +102,12 @@ def _log_cell_volume(nodes: np.ndarray, period: float | None) -> np.ndarray:
     return np.log(out)
 
 
-@eqx.filter_jit
-def _prior_at_nodes(prior, fixed, nodes):
+def _prior_values(prior, fixed, nodes):
+    """prior(θ) at every node (fixed parameters included), vmapped."""
     return jax.vmap(lambda th: jnp.asarray(prior({**fixed, **th})))(nodes)
+
+
+_prior_at_nodes = eqx.filter_jit(_prior_values)
 
 
 class Hypothesis(eqx.Module):
@@ -214,7 +217,7 @@ class Hypothesis(eqx.Module):
             if isinstance(prior, eqx.Module):  # e.g. refine's: compiled once per structure
                 logpdf = _prior_at_nodes(prior, self.fixed, nodes)
             else:  # a plain function may be new at every call: op by op, no compilation
-                logpdf = jax.vmap(lambda th: jnp.asarray(prior({**self.fixed, **th})))(nodes)
+                logpdf = _prior_values(prior, self.fixed, nodes)
             if logpdf.shape != (M,):
                 raise ValueError(
                     f"prior must return a scalar log pdf, got shape {logpdf.shape[1:]}"

@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._bank import BankResult, _make_plan, run_bank
+from ._bank import BankResult, _make_plans, run_bank
 from ._grid import Hypothesis, Nodes, _log_cell_volume
 
 __all__ = [
@@ -890,16 +890,9 @@ def refine(
     T = ts_a.shape[0]
     if coarse is not None and coarse.log_weights[0] is None:
         raise ValueError("coarse must come from run_bank(..., save_nodes=True)")
-    dtype = jnp.result_type(float)
-    names = set()
+    plans = _make_plans(hyps, structure, jnp.result_type(float))
     out_h, entries = [], []
-    for k, h in enumerate(hyps):
-        if not isinstance(h, Hypothesis):
-            raise ValueError(f"hypotheses[{k}] must be a Hypothesis, got {type(h).__name__}")
-        plan = _make_plan(h, k, structure, dtype)
-        if plan.label in names:
-            raise ValueError(f"hypothesis names must be distinct, {plan.label!r} repeats")
-        names.add(plan.label)
+    for k, (h, plan) in enumerate(zip(hyps, plans, strict=True)):
         logw = None if coarse is None else np.asarray(coarse.log_weights[k][-1], dtype=float)
         nh, entry = _refine_one(
             h, plan, logw, priors[k], ys_a, ts_a,
