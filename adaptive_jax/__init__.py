@@ -10,6 +10,7 @@ __version__ = "0.1.0"
 
 # models: shaping filters as pure-function pytrees (eqs (2)-(3))
 from ._models import AbstractModel as AbstractModel
+from ._models import Flicker as Flicker
 from ._models import GaussMarkov as GaussMarkov
 from ._models import Harmonic as Harmonic
 from ._models import LinearChi as LinearChi

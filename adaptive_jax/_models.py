@@ -10,8 +10,9 @@ with Δt_i = t_i − t_{i−1} and, for the first step, Δt_1 = t_2 − t_1 (the
 step before the first measurement). θ is a dict of named scalar parameters; a model component
 refers to one of them with `Param("name")`.
 
-Components (bias, random walk, Gauss–Markov, white noise, harmonic, polynomial) compose by `+`
-into a `Sum` with a block-diagonal state, stacked noises and summed χ. Models never switch x64 on.
+Components (bias, random walk, Gauss–Markov, flicker, white noise, harmonic, polynomial)
+compose by `+` into a `Sum` with a block-diagonal state, stacked noises and summed χ. Models
+never switch x64 on.
 """
 
 from __future__ import annotations
@@ -383,6 +384,59 @@ class GaussMarkov(_OneState):
     def initial(self, theta):
         s = _resolve(self.sigma, theta)
         return jnp.zeros(1), jnp.reshape(s**2, (1, 1))
+
+
+def flicker_weights(taus) -> np.ndarray:
+    """Stationary variances per unit B² of the Gauss–Markov terms of `Flicker`: Δ_k/π, Δ_k the
+    log-τ width each τ_k stands for (half the gaps to its neighbours; the end terms the full
+    gap to their one neighbour), so Σ_k over the band approximates a 1/f rate spectrum."""
+    lt = np.log(np.asarray(taus, dtype=float))
+    gaps = np.diff(lt)
+    width = np.empty(lt.shape)
+    width[0], width[-1] = gaps[0], gaps[-1]
+    width[1:-1] = 0.5 * (gaps[1:] + gaps[:-1])
+    return width / math.pi
+
+
+class Flicker(_Scalar):
+    """Flicker (1/f, bias-instability) rate noise over a band, as a fixed sum of Gauss–Markov
+    processes with correlation times `taus` (log-spaced; one amplitude).
+
+    Term k has stationary variance B² Δ_k/π (`flicker_weights`), which makes the rate
+    spectrum ≈ B²/(2π f) (two-sided, as in IEEE Std 952) between 1/(2π τ_max) and
+    1/(2π τ_min), and the Allan deviation flat at ≈ B √(2 ln 2/π) ≈ 0.664 B for τ between a
+    few τ_min and τ_max/3 (the usual reading of bias instability B from the floor of an Allan
+    plot). Spacing of one term per decade keeps the floor's ripple near 1 %. State: one GM per
+    τ_k (exact discretisation), x_0 stationary.
+    """
+
+    amplitude: Any
+    taus: tuple = eqx.field(static=True)
+
+    def __init__(self, amplitude, taus: Sequence[float]):
+        self.amplitude = _number(amplitude, "amplitude", nonnegative=True)
+        t = tuple(float(x) for x in np.asarray(taus, dtype=float).ravel())
+        if len(t) < 2 or not all(math.isfinite(x) and x > 0 for x in t):
+            raise ValueError(f"Flicker taus must be >= 2 finite positive times, got {taus!r}")
+        if any(b <= a for a, b in zip(t, t[1:], strict=False)):
+            raise ValueError(f"Flicker taus must be strictly increasing, got {taus!r}")
+        self.taus = t
+
+    def _sd(self, theta):
+        w = jnp.asarray(np.sqrt(flicker_weights(self.taus)))
+        return _resolve(self.amplitude, theta) * w
+
+    def transition(self, theta, t, dt):
+        tau = jnp.asarray(self.taus)
+        phi = jnp.exp(-dt / tau)
+        g = self._sd(theta) * jnp.sqrt(-jnp.expm1(-2 * dt / tau))
+        return jnp.diag(phi), jnp.diag(g)
+
+    def observation(self, theta, t):
+        return jnp.ones((1, len(self.taus))), _zeros(1, 0)
+
+    def initial(self, theta):
+        return jnp.zeros(len(self.taus)), jnp.diag(self._sd(theta) ** 2)
 
 
 class _NoState(_Scalar):

@@ -16,6 +16,11 @@ Components and their parameters (per-sample quantities at the rate `f` the bank 
 - ``GM``  first-order Gauss–Markov (bias-instability surrogate): `GaussMarkov(sigma_gm, tau_gm)`,
   stationary SD σ_gm [deg/s] (×3600 → deg/h), correlation time τ [s]. ``2GM`` adds a second one
   (`sigma_gm2`, `tau_gm2`, τ₂ > τ₁): two GMs spread over a decade approximate a flicker floor.
+- ``FL``  flicker (1/f) rate noise, bias instability B [deg/s] (×3600 → deg/h): `Flicker`, a
+  fixed sum of GM terms with one correlation time per decade from `fl_tau_min` (10) samples
+  to the record length (`flicker_band`) and stationary variances B² Δ/π; its Allan deviation
+  is flat at ≈ 0.664 B from a few τ_min to a third of the record (the usual reading of bias
+  instability from the floor of an Allan plot), the floor the ADIS16405 records show.
 - ``Q``   quantisation (LSB q): a fixed white component of variance q²/12 per raw sample (valid
   when the noise SD is well above q, checked); with it the grid parameter `sigma_wn` is the
   sensor's own white noise, without it the quantisation is inside `sigma_wn`. For a rate
@@ -28,7 +33,7 @@ Averaging/decimation by N (block means, `decimate`): the bank then runs at f/N. 
 units (ARW, RRW, σ_gm, τ) the model is the same; per sample at the new rate (exact discrete
 forms of the Allan variance, see `decimated_theta`): σ_wn² → σ_wn²/N − σ_w²(N²−1)/(6N)
 (the block means smooth the walk's within-block part: a negative white term), σ_w → σ_w √N,
-GM σ and τ unchanged
+GM σ and τ and FL's B unchanged
 (the block mean of a GM process is a GM process with the same τ up to O(N dt/τ), so candidate
 τ grids start at ≥ 20 samples of the decimated rate), quantisation variance q²/(12N).
 
@@ -43,12 +48,13 @@ over the record's Fourier frequencies 2πk/n, k ≥ 1 — k = 0 is the bias's). 
 lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-ratio SD ≈ √(2·KL)).
 
 - σ_wn: σ̂ · exp(±w), w = max(4/√n, 0.02), `n_wn` (7) log-spaced nodes;
-- σ_w (RW): from the detectability limit up ×`rw_span` (40), `n_rw` (5) log-spaced nodes
+- σ_w (RW): from the detectability limit up ×`rw_span` (40), `n_rw` (9) log-spaced nodes
   (at 1 Hz, n = 10⁴: RW's Allan deviation at T/3 is then ≈ 10× the white noise's there);
 - GM: τ ∈ [20/f, T/50] (a GM with τ < 20 samples is white to the bank; τ > T/50 puts the
   spectrum's knee below the 8th Fourier frequency, where a GM and a random walk look alike),
   log-spaced at ≤ ×2 (`n_tau` default); per τ node σ_gm from its detectability limit up
   ×`gm_span` (6), `n_ratio` (3) nodes (explicit node list: uniform prior = log-uniform);
+- FL: B from its detectability limit up ×`fl_span` (30), `n_fl` (12) log-spaced nodes;
 - 2GM: τ₁ < τ₂ pairs from the same τ nodes with τ₂/τ₁ ≥ `tau2_min_ratio` (3.5), each GM's σ
   on the same per-τ σ nodes as GM (`n_ratio2` = 3), so a single-GM truth on a GM node has no
   closer 2GM node than its own detectability limit.
@@ -93,10 +99,18 @@ from pathlib import Path
 import numpy as np
 
 from ._grid import Hypothesis, Nodes
-from ._models import GaussMarkov, Param, RandomConstant, RandomWalk, WhiteNoise
+from ._models import (
+    Flicker,
+    GaussMarkov,
+    Param,
+    RandomConstant,
+    RandomWalk,
+    WhiteNoise,
+    flicker_weights,
+)
 
-CANDIDATES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM")
-COMPONENTS = ("WN", "B", "RW", "GM", "2GM")
+CANDIDATES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM", "WN+B+FL", "WN+B+FL+RW")
+COMPONENTS = ("WN", "B", "RW", "GM", "2GM", "FL")
 DEG_S_TO_DEG_H = 3600.0
 SQRT_S_PER_SQRT_H = 60.0  # 1/√s = 60/√h
 _GM_ADEV_AT_TAU = math.sqrt(2 * (1 - 0.5 * (3 - 4 * math.exp(-1) + math.exp(-2))))  # ≈ 0.580
@@ -143,6 +157,8 @@ def to_physical(theta: dict, rate_hz: float) -> dict:
             out[k + "_deg_h"] = float(v) * DEG_S_TO_DEG_H
         elif k.startswith("tau_gm"):
             out[k + "_s"] = float(v)
+        elif k == "b_fl":
+            out["bias_instability_deg_h"] = float(v) * DEG_S_TO_DEG_H
         else:
             out[k] = float(v)
     return out
@@ -291,10 +307,13 @@ def _gm_avar(sigma, tau, rate_hz, m):
     return sigma**2 * out
 
 
-def theoretical_adev(structure: str, theta: dict, rate_hz: float, taus, quantisation=0.0):
+def theoretical_adev(
+    structure: str, theta: dict, rate_hz: float, taus, quantisation=0.0, flicker_taus=None
+):
     """Allan deviation of a composed model at `taus` (whole samples at `rate_hz`), exact for
-    the sampled processes: WN σ²/m, RW σ_w²(2m²+1)/(6m), GM from its autocovariance, bias 0,
-    quantisation q²/(12m); components add in variance. theta holds per-sample parameters."""
+    the sampled processes: WN σ²/m, RW σ_w²(2m²+1)/(6m), GM from its autocovariance, FL the sum
+    of its GM terms (correlation times `flicker_taus`, s), bias 0, quantisation q²/(12m);
+    components add in variance. theta holds per-sample parameters."""
     comps = _parse(structure)
     m = np.maximum(1, np.round(np.asarray(taus, dtype=float) * rate_hz)).astype(np.int64)
     mf = m.astype(float)
@@ -309,6 +328,11 @@ def theoretical_adev(structure: str, theta: dict, rate_hz: float, taus, quantisa
         avar += _gm_avar(theta["sigma_gm"], theta["tau_gm"], rate_hz, m)
     if "2GM" in comps:
         avar += _gm_avar(theta["sigma_gm2"], theta["tau_gm2"], rate_hz, m)
+    if "FL" in comps:
+        if flicker_taus is None:
+            raise ValueError("a structure with FL needs its flicker_taus")
+        for w, t in zip(flicker_weights(flicker_taus), flicker_taus, strict=True):
+            avar += _gm_avar(theta["b_fl"] * math.sqrt(w), t, rate_hz, m)
     return np.sqrt(avar)
 
 
@@ -331,6 +355,18 @@ def _parse(structure: str) -> tuple:
     return parts
 
 
+def flicker_band(n: int, rate_hz: float, grid: GridSpec | None = None) -> tuple:
+    """Correlation times (s) of the FL terms for a record of n samples at `rate_hz`: log-spaced
+    at ≤ `fl_per_decade`⁻¹ decade from `fl_tau_min` samples to the record length T (longer
+    correlation times are a bias to the record)."""
+    g = grid or GridSpec()
+    lo, hi = g.fl_tau_min / rate_hz, n / rate_hz
+    if not hi > 2 * lo:
+        return ()
+    k = max(2, math.ceil(g.fl_per_decade * math.log10(hi / lo) - 1e-9) + 1)
+    return tuple(float(t) for t in np.geomspace(lo, hi, k))
+
+
 def structure_params(structure: str) -> tuple:
     """Grid parameter names of a structure, in order."""
     comps = _parse(structure)
@@ -343,11 +379,16 @@ def structure_params(structure: str) -> tuple:
         names += ["sigma_gm", "tau_gm"]
     if "2GM" in comps:
         names += ["sigma_gm2", "tau_gm2"]
+    if "FL" in comps:
+        names.append("b_fl")
     return tuple(names)
 
 
-def error_model(structure: str, bias_sigma: float = 1.0, quantisation_sd: float = 0.0):
-    """The shaping filter of a structure. State order: bias, random walk, GM(s)."""
+def error_model(
+    structure: str, bias_sigma: float = 1.0, quantisation_sd: float = 0.0, flicker_taus=None
+):
+    """The shaping filter of a structure. State order: bias, random walk, GM(s), flicker terms
+    (`flicker_taus`, s: needed with FL)."""
     comps = _parse(structure)
     parts = []
     if "B" in comps:
@@ -358,6 +399,10 @@ def error_model(structure: str, bias_sigma: float = 1.0, quantisation_sd: float 
         parts.append(GaussMarkov(Param("sigma_gm"), Param("tau_gm")))
     if "2GM" in comps:
         parts.append(GaussMarkov(Param("sigma_gm2"), Param("tau_gm2")))
+    if "FL" in comps:
+        if not flicker_taus:
+            raise ValueError("a structure with FL needs its flicker_taus (see flicker_band)")
+        parts.append(Flicker(Param("b_fl"), flicker_taus))
     if "WN" in comps:
         parts.append(WhiteNoise(Param("sigma_wn")))
     if quantisation_sd > 0:
@@ -387,7 +432,7 @@ class GridSpec:
 
     n_wn: int = 7
     wn_halfwidth: float | None = None  # log half-width; default max(4/√n, 0.02)
-    n_rw: int = 5
+    n_rw: int = 9
     rw_crossover: tuple = (1e-3, 0.1)  # legacy (grids before the detectability rule); unused
     n_tau: int | None = None  # GM τ nodes; default: spacing ≤ ×2 over tau_range
     tau_range: tuple = (20.0, 0.02)  # (samples, fraction of the record)
@@ -403,9 +448,17 @@ class GridSpec:
     # Soft pruning (default): the look-alikes of a hypothesis hold, together, this prior mass
     # of it (GM+RW / 2GM), the other nodes the rest. None or 0: uniform priors. `prune=True`:
     # leave them out (hard pruning). Why these values: the module docstring.
-    lookalike_mass_gmrw: float | None = 0.035
+    lookalike_mass_gmrw: float | None = 1e-3
     lookalike_mass_2gm: float | None = 1e-3
     prune: bool = False
+    # flicker (FL): terms from fl_tau_min samples to the record length, fl_per_decade per
+    # decade; its amplitude B from the detectability limit up ×fl_span, n_fl log-spaced nodes
+    fl_tau_min: float = 10.0
+    fl_per_decade: float = 1.0
+    n_fl: int = 12
+    fl_span: float = 30.0
+    # FL+RW nodes within kl_min of WN+B+RW or WN+B+FL share this mass of FL+RW (as above)
+    lookalike_mass_flrw: float | None = 0.035
 
 
 def _fourier_omegas(n: int) -> np.ndarray:
@@ -419,6 +472,12 @@ def _spectrum(comp: str, params, rate_hz: float, om) -> np.ndarray:
         return np.full(om.shape, params**2)
     if comp == "RW":
         return params**2 / (4 * np.sin(om / 2) ** 2)
+    if comp == "FL":
+        b, taus = params
+        return sum(
+            _spectrum("GM", (b * math.sqrt(w), t), rate_hz, om)
+            for w, t in zip(flicker_weights(taus), taus, strict=True)
+        )
     s, tau = params
     phi = math.exp(-1.0 / (rate_hz * tau))
     return s * s * (1 - phi * phi) / (1 - 2 * phi * np.cos(om) + phi * phi)
@@ -551,12 +610,24 @@ def candidate_hypotheses(
             100 * s_hat,
         )
         gm_sigma[float(tau)] = np.geomspace(lo, lo * g.gm_span, g.n_ratio)
+    fl_taus = flicker_band(y.shape[0], f, g)
+    fl_axis = np.array([])
+    if fl_taus:
+        fl_lo = _min_detectable(
+            lambda a: _spectrum("FL", (a, fl_taus), f, om),
+            base,
+            wn_alts,
+            g.kl_min,
+            1e-6 * s_hat,
+            100 * s_hat,
+        )
+        fl_axis = np.geomspace(fl_lo, fl_lo * g.fl_span, g.n_fl)
     notes = notes if notes is not None else []
     # nested families (truths of the smaller structures) on fine grids, in binned spectra
     om_b, wts = _kl_bins(n)
     fam_wn = s_hat * np.exp(np.linspace(-w, w, 5))
     masses = {}
-    for key in ("lookalike_mass_gmrw", "lookalike_mass_2gm"):
+    for key in ("lookalike_mass_gmrw", "lookalike_mass_2gm", "lookalike_mass_flrw"):
         masses[key] = float(getattr(g, key) or 0.0)
         if not 0.0 <= masses[key] < 1.0:
             raise ValueError(f"GridSpec.{key} must lie in [0, 1), got {getattr(g, key)}")
@@ -566,6 +637,8 @@ def candidate_hypotheses(
         fam_tau = np.geomspace(t_lo, t_hi, 13)
         all_s = np.concatenate(list(gm_sigma.values()))
         fam_s = np.geomspace(all_s.min(), all_s.max(), 16)
+    if fl_taus and sort_out:
+        fam_fl = np.geomspace(fl_axis[0], fl_axis[-1], 20)
     white_p = fam_wn[:, None] ** 2 + q_var
 
     def spec_nodes(vals: dict) -> np.ndarray:
@@ -578,12 +651,17 @@ def candidate_hypotheses(
             if a in vals:
                 for j, (sg, tg) in enumerate(zip(vals[a], vals[b], strict=True)):
                     out[j] += _spectrum("GM", (sg, tg), f, om_b)
+        if "b_fl" in vals:
+            unit = _spectrum("FL", (1.0, fl_taus), f, om_b)
+            out += np.asarray(vals["b_fl"])[:, None] ** 2 * unit[None, :]
         return out
 
     def family(kind: str) -> np.ndarray:
-        """Spectra of a smaller structure's (continuous) family: WN+RW or WN+GM."""
+        """Spectra of a smaller structure's (continuous) family: WN+RW, WN+GM or WN+FL."""
         if kind == "RW":
             extra = fam_rw[:, None] ** 2 / (4 * np.sin(om_b / 2) ** 2)
+        elif kind == "FL":
+            extra = fam_fl[:, None] ** 2 * _spectrum("FL", (1.0, fl_taus), f, om_b)[None, :]
         else:
             extra = np.stack([_spectrum("GM", (a, t), f, om_b) for a in fam_s for t in fam_tau])
         return (white_p[:, None, :] + extra[None, :, :]).reshape(-1, om_b.size)
@@ -626,13 +704,20 @@ def candidate_hypotheses(
                 tg = np.repeat(tau_axis, g.n_ratio)
                 gm = {"sigma_gm": sg, "tau_gm": tg}
             grid_axes.update(gm)
-        h = _hypothesis(s, grid_axes, bias_sigma, q_sd)
+        if "FL" in comps:
+            if not fl_taus:
+                notes.append(f"{s} left out: record of {T:.4g} s too short for a flicker band")
+                continue
+            grid_axes["b_fl"] = fl_axis
+        h = _hypothesis(s, grid_axes, bias_sigma, q_sd, fl_taus)
         smaller = []
         if sort_out and "RW" in comps and ("GM" in comps or "2GM" in comps):
-            smaller = ["RW", "GM"]
+            smaller, mass_key = ["RW", "GM"], "lookalike_mass_gmrw"
+        elif sort_out and "RW" in comps and "FL" in comps:
+            smaller, mass_key = ["RW", "FL"], "lookalike_mass_flrw"
         elif sort_out and "2GM" in comps:
-            smaller = ["GM"]
-        mass = masses["lookalike_mass_gmrw" if "RW" in comps else "lookalike_mass_2gm"]
+            smaller, mass_key = ["GM"], "lookalike_mass_2gm"
+        mass = masses[mass_key] if smaller else 0.0
         if smaller and (g.prune or mass > 0):
             vals = {k: np.asarray(v) for k, v in h.nodes().items()}
             look = lookalike_nodes(spec_nodes(vals), [family(k) for k in smaller], wts, g.kl_min)
@@ -648,13 +733,13 @@ def candidate_hypotheses(
                     notes.append(f"{s} left out: no node detectable against its nested structures")
                     continue
                 h = Hypothesis(
-                    error_model(s, bias_sigma, q_sd),
+                    error_model(s, bias_sigma, q_sd, fl_taus),
                     Nodes({k: v[~look] for k, v in vals.items()}),
                     name=s,
                 )
             elif 0 < n_look < look.size:
                 h = Hypothesis(
-                    error_model(s, bias_sigma, q_sd),
+                    error_model(s, bias_sigma, q_sd, fl_taus),
                     Nodes(vals),
                     prior=lookalike_log_prior(look, mass),
                     name=s,
@@ -673,7 +758,7 @@ def candidate_hypotheses(
     return hyps
 
 
-def _hypothesis(structure, axes: dict, bias_sigma, q_sd) -> Hypothesis:
+def _hypothesis(structure, axes: dict, bias_sigma, q_sd, fl_taus=()) -> Hypothesis:
     """Product of the per-component node lists as one explicit node list (uniform prior)."""
     names = structure_params(structure)
     groups = []  # tuples of names that vary together
@@ -693,7 +778,7 @@ def _hypothesis(structure, axes: dict, bias_sigma, q_sd) -> Hypothesis:
     for grp, ii in zip(groups, idx, strict=True):
         for k in grp:
             values[k] = np.asarray(axes[k])[ii.reshape(-1)]
-    model = error_model(structure, bias_sigma, q_sd)
+    model = error_model(structure, bias_sigma, q_sd, fl_taus)
     return Hypothesis(model, Nodes({k: values[k] for k in names}), name=structure)
 
 
@@ -725,6 +810,7 @@ class Identification:
     notes: list
     first_crossing: str | None = None  # the first structure to pass the threshold (may lose)
     first_crossing_time_s: float | None = None
+    flicker_taus: tuple = ()  # correlation times (s) of the FL terms, when FL is a candidate
 
     def message(self) -> str:
         p_best = self.probabilities[-1, self.structures.index(self.best)]
@@ -803,6 +889,7 @@ def identify(
     if hyps is None:
         hyps = candidate_hypotheses(y, f, structures, quantisation=q, grid=grid, notes=notes)
     names = [h.name for h in hyps]
+    fl_taus = _flicker_taus_of(hyps)
     save_every = max(1, n // max(1, n_saves))
     if chunk_size is None:
         chunk_size = save_every * 50
@@ -857,7 +944,20 @@ def identify(
         notes=notes,
         first_crossing=first,
         first_crossing_time_s=first_t,
+        flicker_taus=fl_taus,
     )
+
+
+def _flicker_taus_of(hyps) -> tuple:
+    """The FL terms' correlation times of the first hypothesis that has a Flicker component."""
+    from ._models import Sum
+
+    for h in hyps:
+        comps = h.model.components if isinstance(h.model, Sum) else (h.model,)
+        for c in comps:
+            if isinstance(c, Flicker):
+                return c.taus
+    return ()
 
 
 def final_decision(probs, saved_steps, names, threshold, rate_hz):
@@ -895,7 +995,14 @@ def model_adev(ident: Identification, taus, structure: str | None = None):
     `taus`, evaluated exactly at the raw rate (so τ may go below one decimated sample)."""
     s = structure or ident.decided or ident.best
     q = ident.quantisation_sd * math.sqrt(12 * ident.decimate) if ident.quantisation_sd else 0.0
-    return theoretical_adev(s, raw_theta(ident, s), ident.raw_rate_hz, taus, quantisation=q)
+    return theoretical_adev(
+        s,
+        raw_theta(ident, s),
+        ident.raw_rate_hz,
+        taus,
+        quantisation=q,
+        flicker_taus=ident.flicker_taus,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -927,13 +1034,16 @@ def identification_figure(path, ident: Identification, taus, adev, title: str = 
     for comp in _parse(s):
         if comp == "B":
             continue
-        part = {"WN": "WN", "RW": "RW", "GM": "GM", "2GM": "2GM"}[comp]
-        sub = dict(th)
+        part, sub = comp, dict(th)
         if comp == "2GM":
             sub = {"sigma_gm": th["sigma_gm2"], "tau_gm": th["tau_gm2"]}
             part = "GM"
         ax.loglog(
-            tt, theoretical_adev(part, sub, ident.raw_rate_hz, tt), "--", lw=0.8, label=f"  {comp}"
+            tt,
+            theoretical_adev(part, sub, ident.raw_rate_hz, tt, flicker_taus=ident.flicker_taus),
+            "--",
+            lw=0.8,
+            label=f"  {comp}",
         )
     ax.set(xlabel="τ, s", ylabel="Allan deviation, deg/s", title=title or "Allan deviation")
     ax.legend(fontsize=8)
@@ -948,7 +1058,8 @@ def add_identify_parser(subparsers):
         help="identify a static sensor's error model (structure probabilities, parameters)",
         description="Run the bank of candidate error structures (" + ", ".join(CANDIDATES) + ") "
         "over a static record; report structure probabilities over time, the decision and its "
-        "time, parameters with SDs (ARW deg/√h, RRW deg/h/√h, GM σ deg/h, τ s), and a figure.",
+        "time, parameters with SDs (ARW deg/√h, RRW deg/h/√h, GM σ deg/h, τ s, bias "
+        "instability deg/h), and a figure.",
     )
     p.add_argument("--data", required=True, help=".npz (or .npy) file")
     p.add_argument("--key", default="gyro", help="array name in the .npz (gyro)")

@@ -9,9 +9,9 @@ record (`candidate_hypotheses`) and shared by all its runs (one compiled, vmappe
 the fraction of runs whose true structure has probability > 0.99 at the end and at earlier
 times, and per parameter RMSE / RMS computed SD (in the decided-true runs).
 Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation.
-Both parts use the default grids (`GridSpec()`: look-alike GM+RW / 2GM nodes soft-pruned to
-a small share of their hypothesis's prior); `--prune on` / `off` and `--lookalike-mass`
-compare other grids.
+Both parts use the default grids (`GridSpec()`: look-alike GM+RW / 2GM / FL+RW nodes
+soft-pruned to a small share of their hypothesis's prior); `--prune on` / `off` and
+`--lookalike-mass` compare other grids.
 """
 
 from __future__ import annotations
@@ -32,14 +32,15 @@ from adaptive_jax import identify as idn  # noqa: E402
 
 RATE = 1.0
 S_WN = 0.04  # deg/s per sample at 1 Hz: ARW 2.4 deg/√h
-STRUCTURES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM")
+STRUCTURES = idn.CANDIDATES
 
 
 def design_grid(length, seed=12345, grid=None):
     """The candidate grids for a `length`-sample 1 Hz record of white noise S_WN (the data's
     scale and rate fix every extent) and the study's truths placed on nodes shared by all the
-    structures that hold that component: RW σ_w on the 2nd of its 5 nodes; GM on the middle τ
-    node and middle σ node; GM+RW and 2GM on the middle one of their main nodes (those
+    structures that hold that component: RW σ_w on the node nearest 2.5× its lowest; GM on the
+    middle τ node and middle σ node; FL's B on its middle node; GM+RW, 2GM and FL+RW on the
+    middle one of their main nodes (those
     detectable against the nested smaller structures: the nodes with the largest prior
     weight, or the kept nodes of a hard-pruned grid). All truths use σ_wn = S_WN (between the
     WN nodes, which follow the data)."""
@@ -51,6 +52,8 @@ def design_grid(length, seed=12345, grid=None):
         main = lp >= lp.max() - 1e-9  # soft-pruned grids: the look-alikes weigh less
         nodes[h.name] = {k: np.asarray(v)[main] for k, v in h.nodes().items()}
     rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
+    rw_truth = rw[np.argmin(np.abs(np.log(rw / (2.5 * rw[0]))))]  # the node nearest 2.5× the lowest
+    fl = np.unique(nodes["WN+B+FL"]["b_fl"])
     gm = nodes["WN+B+GM"]
     taus = np.unique(gm["tau_gm"])
     t_mid = taus[len(taus) // 2]
@@ -63,10 +66,12 @@ def design_grid(length, seed=12345, grid=None):
 
     truth = {
         "WN+B": {"sigma_wn": S_WN},
-        "WN+B+RW": {"sigma_wn": S_WN, "sigma_rw": float(rw[1])},
+        "WN+B+RW": {"sigma_wn": S_WN, "sigma_rw": float(rw_truth)},
         "WN+B+GM": {"sigma_wn": S_WN, "sigma_gm": float(s_mid), "tau_gm": float(t_mid)},
         "WN+B+GM+RW": surviving("WN+B+GM+RW"),
         "WN+B+2GM": surviving("WN+B+2GM"),
+        "WN+B+FL": {"sigma_wn": S_WN, "b_fl": float(fl[len(fl) // 2])},
+        "WN+B+FL+RW": surviving("WN+B+FL+RW"),
     }
     return hyps, truth
 
@@ -79,7 +84,7 @@ def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None
     out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
     for s in truths:
         th = TRUTH[s]
-        model = idn.error_model(s, bias_sigma=0.5)
+        model = idn.error_model(s, bias_sigma=0.5, flicker_taus=idn._flicker_taus_of(hyps))
         keys = jax.random.split(jax.random.PRNGKey(seed + list(TRUTH).index(s)), runs)
         ys = jax.vmap(lambda k, m=model, th=th: aj.simulate(m, th, k, ts)[1][:, 0])(keys)
         k_true = names.index(s)
@@ -181,16 +186,16 @@ def main():
         "--prune",
         choices=("soft", "on", "off"),
         default="soft",
-        help="look-alike GM+RW / 2GM nodes: soft = small prior mass (the default grid), "
+        help="look-alike GM+RW / 2GM / FL+RW nodes: soft = small prior mass (the default grid), "
         "on = left out, off = uniform priors",
     )
     p.add_argument(
         "--lookalike-mass",
         type=float,
-        nargs=2,
+        nargs=3,
         default=None,
-        metavar=("GMRW", "TWOGM"),
-        help="GridSpec.lookalike_mass_gmrw and lookalike_mass_2gm (soft)",
+        metavar=("GMRW", "TWOGM", "FLRW"),
+        help="GridSpec.lookalike_mass_gmrw, _2gm and _flrw (soft)",
     )
     p.add_argument("--json", default=None)
     a = p.parse_args()
@@ -198,12 +203,19 @@ def main():
     if a.prune == "soft":
         kw = {}
         if a.lookalike_mass is not None:
-            m_gmrw, m_2gm = a.lookalike_mass
-            kw = {"lookalike_mass_gmrw": m_gmrw, "lookalike_mass_2gm": m_2gm}
+            m_gmrw, m_2gm, m_flrw = a.lookalike_mass
+            kw = {
+                "lookalike_mass_gmrw": m_gmrw,
+                "lookalike_mass_2gm": m_2gm,
+                "lookalike_mass_flrw": m_flrw,
+            }
         grid = idn.GridSpec(**kw)
     else:
         grid = idn.GridSpec(
-            prune=a.prune == "on", lookalike_mass_gmrw=None, lookalike_mass_2gm=None
+            prune=a.prune == "on",
+            lookalike_mass_gmrw=None,
+            lookalike_mass_2gm=None,
+            lookalike_mass_flrw=None,
         )
     print("grid", grid, flush=True)
     if a.part in ("sim", "both"):

@@ -277,3 +277,60 @@ def test_soft_pruning_prior_mass_and_nested_truth():
     p_flat = idn.identify(y, f, hypotheses=flat, n_saves=5).probabilities[-1, 0]
     p_soft = idn.identify(y, f, hypotheses=soft, n_saves=5).probabilities[-1, 0]
     assert p_soft > 0.99 > p_flat, (p_soft, p_flat)
+
+
+def test_flicker_structure_units_and_band():
+    assert idn.structure_params("WN+B+FL+RW") == ("sigma_wn", "sigma_rw", "b_fl")
+    assert idn.to_physical({"b_fl": 0.01}, 7.0) == pytest.approx({"bias_instability_deg_h": 36.0})
+    band = idn.flicker_band(10000, 1.0)  # 10 samples .. the record, one term per decade
+    np.testing.assert_allclose(band, [10.0, 100.0, 1000.0, 10000.0])
+    assert idn.flicker_band(15, 1.0) == ()
+    with pytest.raises(ValueError, match="flicker_taus"):
+        idn.error_model("WN+B+FL")
+    with pytest.raises(ValueError, match="flicker_taus"):
+        idn.theoretical_adev("FL", {"b_fl": 1.0}, 1.0, [1.0])
+    # the FL model's Allan variance is its GM terms' (stationary variances B² Δ/π)
+    th = {"b_fl": 0.02}
+    t = np.array([1.0, 30.0, 300.0])
+    gm = sum(
+        idn.theoretical_adev("GM", {"sigma_gm": 0.02 * math.sqrt(math.log(10) / math.pi),
+                                    "tau_gm": tk}, 1.0, t) ** 2
+        for tk in band
+    )  # fmt: skip
+    np.testing.assert_allclose(idn.theoretical_adev("FL", th, 1.0, t, flicker_taus=band) ** 2, gm)
+
+
+def test_flicker_adev_matches_simulation():
+    """Mean Allan variance of simulated WN+B+FL+RW records = the model's, within MC error."""
+    th = {"sigma_wn": 0.2, "sigma_rw": 1e-3, "b_fl": 0.05}
+    f, n, R = 1.0, 20000, 24
+    band = idn.flicker_band(n, f)
+    model = idn.error_model("WN+B+FL+RW", bias_sigma=1.0, flicker_taus=band)
+    ts = jnp.arange(1, n + 1) / f
+    keys = jax.random.split(jax.random.PRNGKey(5), R)
+    ys = np.asarray(jax.vmap(lambda k: aj.simulate(model, th, k, ts)[1][:, 0])(keys))
+    taus = np.array([1.0, 10.0, 100.0, 1000.0])
+    av = np.array([idn.allan_deviation(y, f, taus)[1] ** 2 for y in ys])
+    mean, se = av.mean(0), av.std(0, ddof=1) / math.sqrt(R)
+    theory = idn.theoretical_adev("WN+B+FL+RW", th, f, taus, flicker_taus=band) ** 2
+    assert np.all(np.abs(mean - theory) < 4 * se), (mean / theory, se / theory)
+
+
+def test_identifies_flicker_and_its_bias_instability():
+    f, n = 1.0, 5000
+    band = idn.flicker_band(n, f)
+    b = 0.02
+    model = idn.error_model("WN+B+FL", bias_sigma=0.5, flicker_taus=band)
+    ts = jnp.arange(1, n + 1) / f
+    y = np.asarray(aj.simulate(model, {"sigma_wn": 0.04, "b_fl": b}, jax.random.PRNGKey(9), ts)[1])
+    notes = []
+    cands = ["WN+B", "WN+B+GM", "WN+B+FL", "WN+B+FL+RW"]
+    hyps = idn.candidate_hypotheses(y[:, 0], f, cands, notes=notes)
+    assert [h.name for h in hyps] == cands
+    assert any(s.startswith("WN+B+FL+RW:") and "share prior mass" in s for s in notes), notes
+    r = idn.identify(y[:, 0], f, hypotheses=hyps, n_saves=10)
+    assert r.best == "WN+B+FL", r.probabilities[-1]
+    assert r.flicker_taus == band
+    est, sd = r.theta["WN+B+FL"]["b_fl"], r.theta_sd["WN+B+FL"]["b_fl"]
+    assert abs(est - b) < 3 * sd + 0.2 * b  # nodes ×1.36 apart: at most half a cell off
+    assert r.physical["WN+B+FL"]["bias_instability_deg_h"] == pytest.approx(est * 3600)

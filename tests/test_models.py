@@ -310,3 +310,60 @@ def test_sum_rejects_non_models_and_mismatched_m():
     )
     with pytest.raises(ValueError, match="measurement dim"):
         (two + aj.WhiteNoise(1.0)).observation({}, 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Flicker: a fixed sum of Gauss–Markov terms with one amplitude
+
+
+def test_flicker_matrices_and_loglik_against_numpy():
+    taus = np.array([2.0, 20.0, 200.0])
+    B, dt = 0.3, 0.5
+    model = aj.Flicker(aj.Param("b"), taus) + aj.WhiteNoise(0.2)
+    # handwritten: variances B² Δ_k/π with Δ = ln 10 for every term (geometric τ)
+    var = B**2 * np.log(10.0) / np.pi * np.ones(3)
+    phi = np.exp(-dt / taus)
+    mats = dict(
+        Phi=np.diag(phi),
+        Gamma=np.diag(np.sqrt(var * (1 - phi**2))),
+        H=np.ones((1, 3)),
+        Psi=np.array([[0.2]]),
+        x0=np.zeros(3),
+        P0=np.diag(var),
+    )
+    Phi, Gamma = model.transition({"b": B}, jnp.asarray(0.0), jnp.asarray(dt))
+    np.testing.assert_allclose(Phi, mats["Phi"], rtol=1e-12)
+    np.testing.assert_allclose(Gamma @ Gamma.T, mats["Gamma"] @ mats["Gamma"].T, rtol=1e-12)
+    np.testing.assert_allclose(model.initial({"b": B})[1], mats["P0"], rtol=1e-12)
+    ts = np.arange(1, 41) * dt
+    T = len(ts)
+    ys = np.random.default_rng(0).normal(size=(T, 1))
+    seq = {k: [mats[k]] * T for k in ("Phi", "Gamma", "H", "Psi")}
+    seq.update(x0=mats["x0"], P0=mats["P0"], chi=[np.zeros(1)] * T)
+    ll, means, _ = ref.loop_filter(seq, ys)
+    got = aj.kalman_filter(model, {"b": B}, jnp.asarray(ys), jnp.asarray(ts))
+    np.testing.assert_allclose(float(got.log_likelihood), ll, rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(got.means), means, rtol=1e-8, atol=1e-12)
+
+
+def test_flicker_spectrum_and_allan_floor():
+    """Rate spectrum ≈ B²/(2π f) (two-sided, IEEE Std 952) inside the band and the Allan
+    deviation floor ≈ B √(2 ln 2/π): the published flicker values, to the band's ripple."""
+    from adaptive_jax import identify as idn
+
+    taus = tuple(np.geomspace(10.0, 1e5, 5))
+    B, f = 0.01, 1.0
+    fr = np.geomspace(1 / (2 * np.pi * 3e4), 1 / (2 * np.pi * 30), 40)  # Hz, inside the band
+    om = 2 * np.pi * fr / f
+    per_sample = idn._spectrum("FL", (B, taus), f, om)  # variance = ∫ S dω/2π over (−π, π)
+    two_sided_hz = per_sample / f  # variance = ∫ S_Hz dν over (−f/2, f/2)  (IEEE Std 952)
+    np.testing.assert_allclose(two_sided_hz, B**2 / (2 * np.pi * fr), rtol=0.15)
+    t = [100.0, 300.0, 1000.0, 3000.0]
+    adev = idn.theoretical_adev("FL", {"b_fl": B}, f, t, flicker_taus=taus)
+    np.testing.assert_allclose(adev, B * np.sqrt(2 * np.log(2) / np.pi), rtol=0.03)
+
+
+@pytest.mark.parametrize("taus", [[1.0], [2.0, 1.0], [1.0, np.inf], [0.0, 1.0]])
+def test_flicker_bad_taus(taus):
+    with pytest.raises(ValueError, match="taus"):
+        aj.Flicker(1.0, taus)
