@@ -109,7 +109,7 @@ from ._models import (
     flicker_weights,
 )
 
-CANDIDATES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM", "WN+B+FL", "WN+B+FL+RW")
+CANDIDATES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM", "WN+B+FL")
 COMPONENTS = ("WN", "B", "RW", "GM", "2GM", "FL")
 DEG_S_TO_DEG_H = 3600.0
 SQRT_S_PER_SQRT_H = 60.0  # 1/√s = 60/√h
@@ -448,7 +448,7 @@ class GridSpec:
     # Soft pruning (default): the look-alikes of a hypothesis hold, together, this prior mass
     # of it (GM+RW / 2GM), the other nodes the rest. None or 0: uniform priors. `prune=True`:
     # leave them out (hard pruning). Why these values: the module docstring.
-    lookalike_mass_gmrw: float | None = 1e-3
+    lookalike_mass_gmrw: float | None = 0.01
     lookalike_mass_2gm: float | None = 1e-3
     prune: bool = False
     # flicker (FL): terms from fl_tau_min samples to the record length, fl_per_decade per
@@ -458,7 +458,7 @@ class GridSpec:
     n_fl: int = 12
     fl_span: float = 30.0
     # FL+RW nodes within kl_min of WN+B+RW or WN+B+FL share this mass of FL+RW (as above)
-    lookalike_mass_flrw: float | None = 0.035
+    lookalike_mass_flrw: float | None = 1e-3
 
 
 def _fourier_omegas(n: int) -> np.ndarray:

@@ -33,9 +33,16 @@ from adaptive_jax import identify as idn  # noqa: E402
 RATE = 1.0
 S_WN = 0.04  # deg/s per sample at 1 Hz: ARW 2.4 deg/√h
 STRUCTURES = idn.CANDIDATES
+# per-truth seed offsets (fixed, so a truth's records do not depend on the candidate set)
+SEED_OFFSET = {
+    s: k
+    for k, s in enumerate(
+        ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM", "WN+B+FL", "WN+B+FL+RW")
+    )
+}
 
 
-def design_grid(length, seed=12345, grid=None):
+def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
     """The candidate grids for a `length`-sample 1 Hz record of white noise S_WN (the data's
     scale and rate fix every extent) and the study's truths placed on nodes shared by all the
     structures that hold that component: RW σ_w on the node nearest 2.5× its lowest; GM on the
@@ -45,12 +52,15 @@ def design_grid(length, seed=12345, grid=None):
     weight, or the kept nodes of a hard-pruned grid). All truths use σ_wn = S_WN (between the
     WN nodes, which follow the data)."""
     y = np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (length,))) * S_WN
-    hyps = idn.candidate_hypotheses(y, RATE, STRUCTURES, grid=grid)
+    hyps = idn.candidate_hypotheses(y, RATE, structures, grid=grid)
     nodes = {}
     for h in hyps:
         lp = np.asarray(h.log_prior)
         main = lp >= lp.max() - 1e-9  # soft-pruned grids: the look-alikes weigh less
         nodes[h.name] = {k: np.asarray(v)[main] for k, v in h.nodes().items()}
+    # the single-component grids fix the truths, whether or not their structure is a candidate
+    single = idn.candidate_hypotheses(y, RATE, ["WN+B+RW", "WN+B+GM", "WN+B+FL"], grid=grid)
+    nodes.update({h.name: {k: np.asarray(v) for k, v in h.nodes().items()} for h in single})
     rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
     rw_truth = rw[np.argmin(np.abs(np.log(rw / (2.5 * rw[0]))))]  # the node nearest 2.5× the lowest
     fl = np.unique(nodes["WN+B+FL"]["b_fl"])
@@ -68,24 +78,25 @@ def design_grid(length, seed=12345, grid=None):
         "WN+B": {"sigma_wn": S_WN},
         "WN+B+RW": {"sigma_wn": S_WN, "sigma_rw": float(rw_truth)},
         "WN+B+GM": {"sigma_wn": S_WN, "sigma_gm": float(s_mid), "tau_gm": float(t_mid)},
-        "WN+B+GM+RW": surviving("WN+B+GM+RW"),
-        "WN+B+2GM": surviving("WN+B+2GM"),
         "WN+B+FL": {"sigma_wn": S_WN, "b_fl": float(fl[len(fl) // 2])},
-        "WN+B+FL+RW": surviving("WN+B+FL+RW"),
     }
+    for name in ("WN+B+GM+RW", "WN+B+2GM", "WN+B+FL+RW"):
+        if name in nodes:
+            truth[name] = surviving(name)
+    truth = {k: truth[k] for k in [h.name for h in hyps] if k in truth}
     return hyps, truth
 
 
-def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None):
+def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None, structures=None):
     ts = jnp.arange(1, length + 1) / RATE
-    hyps, TRUTH = design_grid(length, grid=grid)
+    hyps, TRUTH = design_grid(length, grid=grid, structures=structures or STRUCTURES)
     names = [h.name for h in hyps]
     print("nodes", {h.name: h.num_nodes for h in hyps}, flush=True)
     out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
     for s in truths:
         th = TRUTH[s]
         model = idn.error_model(s, bias_sigma=0.5, flicker_taus=idn._flicker_taus_of(hyps))
-        keys = jax.random.split(jax.random.PRNGKey(seed + list(TRUTH).index(s)), runs)
+        keys = jax.random.split(jax.random.PRNGKey(seed + SEED_OFFSET[s]), runs)
         ys = jax.vmap(lambda k, m=model, th=th: aj.simulate(m, th, k, ts)[1][:, 0])(keys)
         k_true = names.index(s)
 
@@ -134,7 +145,7 @@ def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None
     return out
 
 
-def real(decimate, files=range(1, 7), axes=range(3), grid=None):
+def real(decimate, files=range(1, 7), axes=range(3), grid=None, structures=STRUCTURES):
     folder = idn.data_folder()
     if folder is None:
         print(
@@ -148,7 +159,9 @@ def real(decimate, files=range(1, 7), axes=range(3), grid=None):
         for c in axes:
             y = g[:, c]
             t0 = time.perf_counter()
-            r = idn.identify(y, 100.0, decimate_by=decimate, quantisation=0.05, grid=grid)
+            r = idn.identify(
+                y, 100.0, structures, decimate_by=decimate, quantisation=0.05, grid=grid
+            )
             wall = time.perf_counter() - t0
             _, ad, _ = idn.allan_deviation(y, 100.0, taus)
             ma = idn.model_adev(r, taus)
@@ -181,7 +194,10 @@ def main():
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--length", type=int, default=10000)
     p.add_argument("--decimate", type=int, default=100)
-    p.add_argument("--truths", nargs="+", default=list(STRUCTURES))
+    p.add_argument("--truths", nargs="+", default=None, help="default: the candidates")
+    p.add_argument(
+        "--structures", nargs="+", default=list(STRUCTURES), help="candidate set (CANDIDATES)"
+    )
     p.add_argument(
         "--prune",
         choices=("soft", "on", "off"),
@@ -219,9 +235,11 @@ def main():
         )
     print("grid", grid, flush=True)
     if a.part in ("sim", "both"):
-        res["simulated"] = simulated(a.runs, a.length, truths=a.truths, grid=grid)
+        res["simulated"] = simulated(
+            a.runs, a.length, truths=a.truths or a.structures, grid=grid, structures=a.structures
+        )
     if a.part in ("real", "both"):
-        res["real"] = real(a.decimate, grid=grid)
+        res["real"] = real(a.decimate, grid=grid, structures=a.structures)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=1)
