@@ -59,23 +59,30 @@ lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-rati
   on the same per-τ σ nodes as GM (`n_ratio2` = 3), so a single-GM truth on a GM node has no
   closer 2GM node than its own detectability limit.
 
-Look-alikes and soft pruning. The GM+RW and 2GM nodes within `kl_min` nats of the nested
-WN+B+RW / WN+B+GM families (the bigger structure's look-alikes of a smaller one; for GM+RW
-either family, for 2GM the WN+B+GM one) make a smaller true structure saturate at
-1/(1 + f) (uniform priors: GM+RW at 10⁴ samples has 475 look-alikes of 525 nodes, 2GM 175 of
-189). By default they stay in the grid but share, together, a small prior mass of their
-hypothesis — `lookalike_mass_gmrw` (0.035) and `lookalike_mass_2gm` (0.001) — the other nodes
-the rest; so f shrinks in proportion to that mass, while a record whose likelihood favours a
-look-alike by more than log(1/mass-ratio) nats still reaches it. Real records (a flicker-like
-floor, no candidate exactly true) need exactly those nodes: with hard pruning
-(`GridSpec(prune=True)`, the look-alikes left out) the ADIS16405 records' model Allan deviation
-is within 25 % of the data on 6 / 18, with uniform priors on 18 / 18, but then the simulated
-nested truths RW and GM pass 0.99 in only 0-17 % of records. The two masses: the smallest
-GM+RW mass (steps of 0.005) that keeps the real records at 18 / 18 is 0.035 (0.03 drops one
-record, whose GM+RW-vs-RW evidence is a coin flip at 10⁴ samples); the real records need no 2GM
-look-alike once the GM+RW ones are reachable, so 2GM's mass is set by the simulated
-single-GM truth (≥ 95 % at 0.001-0.002, tuned on runs other than the study's).
-`benchmarks/README.md` has the measurements.
+Look-alikes and soft pruning. The GM+RW, 2GM and FL+RW nodes within `kl_min` nats of the
+nested WN+B+RW / WN+B+GM / WN+B+FL families (the bigger structure's look-alikes of a smaller
+one; for GM+RW the RW or GM family, for 2GM the GM one, for FL+RW the RW or FL one) make a
+smaller true structure saturate at 1/(1 + f) (uniform priors: GM+RW at 10⁴ samples has 853
+look-alikes of 945 nodes, 2GM 175 of 189). By default they stay in the grid but share,
+together, a small prior mass of their hypothesis — `lookalike_mass_gmrw` (0.01),
+`lookalike_mass_2gm` (0.001), `lookalike_mass_flrw` (0.001) — the other nodes the rest; so f
+shrinks in proportion to that mass, while a record whose likelihood favours a look-alike by
+more than log(1/mass-ratio) nats still reaches it. `GridSpec(prune=True)` leaves them out (hard
+pruning). The GM+RW mass is a trade-off that no value resolves at 2.8 h: the simulated RW
+truth wants ≤ 0.005 (≥ 95 % of runs above 0.99), one ADIS16405 record (imu1-z) wants ≥ 0.01
+(its evidence for GM+RW over WN+B+RW is about 6 nats, all in look-alike nodes 3-7 nats from
+the RW family, the band the RW truth loses to; with less it is called WN+B+RW, whose Allan
+deviation is 45 % off at τ = 300 s); the default keeps the real record. The 2GM and FL+RW
+masses are set by the simulated GM and FL truths. `benchmarks/README.md` has the measurements.
+
+Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
+``--hypotheses``), not by default. With WN+B+FL in the set most ADIS16405 records are called
+flicker (the floor the issue describes), but the simulated truths lose to it: the GM truth
+falls from ≥ 95 % to 77 % of runs above 0.99 at 10⁴ s (a weak GM and a weak flicker share the
+band where either shows above the white noise), WN+B to 94 %, RW to 89 %. With WN+B+FL+RW
+too, it and WN+B+GM+RW cannot be told apart on 10⁴ samples when the random walk is strong
+(the walk hides the flicker's long-τ part, where FL and a GM differ): FL+RW and GM+RW truths
+34 % and 51 %. `benchmarks/README.md` has the measurements.
 
 With these limits a grid sized for a record of T is sized for T: at a fraction of the record
 the lowest nodes are not yet detectable and the nesting shows again (the study reports
@@ -109,7 +116,8 @@ from ._models import (
     flicker_weights,
 )
 
-CANDIDATES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM", "WN+B+FL")
+CANDIDATES = ("WN+B", "WN+B+RW", "WN+B+GM", "WN+B+GM+RW", "WN+B+2GM")
+FLICKER = ("WN+B+FL", "WN+B+FL+RW")  # built on request (module docstring: Flicker)
 COMPONENTS = ("WN", "B", "RW", "GM", "2GM", "FL")
 DEG_S_TO_DEG_H = 3600.0
 SQRT_S_PER_SQRT_H = 60.0  # 1/√s = 60/√h
@@ -1057,7 +1065,8 @@ def add_identify_parser(subparsers):
         "identify",
         help="identify a static sensor's error model (structure probabilities, parameters)",
         description="Run the bank of candidate error structures (" + ", ".join(CANDIDATES) + ") "
-        "over a static record; report structure probabilities over time, the decision and its "
+        "over a static record (flicker structures " + ", ".join(FLICKER) + " on request); "
+        "report structure probabilities over time, the decision and its "
         "time, parameters with SDs (ARW deg/√h, RRW deg/h/√h, GM σ deg/h, τ s, bias "
         "instability deg/h), and a figure.",
     )
