@@ -70,14 +70,15 @@ shrinks in proportion to that mass, while a record whose likelihood favours a lo
 more than log(1/mass-ratio) nats still reaches it. `GridSpec(prune=True)` leaves them out (hard
 pruning). The GM+RW mass is a trade-off that no value resolves at 2.8 h: the simulated RW
 truth wants ≤ 0.005 (≥ 95 % of runs above 0.99), one ADIS16405 record (imu1-z) wants ≥ 0.01
-(its evidence for GM+RW over WN+B+RW is about 6 nats, all in look-alike nodes 3-7 nats from
-the RW family, the band the RW truth loses to; with less it is called WN+B+RW, whose Allan
+(its best GM+RW nodes beat the best WN+B+RW node by 6 nats of log-likelihood, its
+uniform-prior evidence by 4.6 nats, all from look-alike nodes 3-7 nats from the RW family, the
+band the RW truth loses to; with less it is called WN+B+RW, whose Allan
 deviation is 45 % off at τ = 300 s); the default keeps the real record. The 2GM and FL+RW
 masses are set by the simulated GM and FL truths. `benchmarks/README.md` has the measurements.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
 ``--hypotheses``), not by default. With WN+B+FL in the set most ADIS16405 records are called
-flicker (the floor the issue describes), but the simulated truths lose to it: the GM truth
+flicker (the floor the data README describes), but the simulated truths lose to it: the GM truth
 falls from ≥ 95 % to 77 % of runs above 0.99 at 10⁴ s (a weak GM and a weak flicker share the
 band where either shows above the white noise), WN+B to 94 %, RW to 89 %. With WN+B+FL+RW
 too, it and WN+B+GM+RW cannot be told apart on 10⁴ samples when the random walk is strong
