@@ -113,6 +113,7 @@ from ._models import (
     Param,
     RandomConstant,
     RandomWalk,
+    Sum,
     WhiteNoise,
     flicker_weights,
 )
@@ -619,11 +620,14 @@ def candidate_hypotheses(
             100 * s_hat,
         )
         gm_sigma[float(tau)] = np.geomspace(lo, lo * g.gm_span, g.n_ratio)
+    om_b, wts = _kl_bins(n)  # binned Fourier frequencies for the look-alike divergences
     fl_taus = flicker_band(y.shape[0], f, g)
     fl_axis = np.array([])
     if fl_taus:
+        fl_unit = _spectrum("FL", (1.0, fl_taus), f, om)  # FL's spectrum is B² × this
+        fl_unit_b = _spectrum("FL", (1.0, fl_taus), f, om_b)
         fl_lo = _min_detectable(
-            lambda a: _spectrum("FL", (a, fl_taus), f, om),
+            lambda a: a * a * fl_unit,
             base,
             wn_alts,
             g.kl_min,
@@ -633,7 +637,6 @@ def candidate_hypotheses(
         fl_axis = np.geomspace(fl_lo, fl_lo * g.fl_span, g.n_fl)
     notes = notes if notes is not None else []
     # nested families (truths of the smaller structures) on fine grids, in binned spectra
-    om_b, wts = _kl_bins(n)
     fam_wn = s_hat * np.exp(np.linspace(-w, w, 5))
     masses = {}
     for key in ("lookalike_mass_gmrw", "lookalike_mass_2gm", "lookalike_mass_flrw"):
@@ -661,8 +664,7 @@ def candidate_hypotheses(
                 for j, (sg, tg) in enumerate(zip(vals[a], vals[b], strict=True)):
                     out[j] += _spectrum("GM", (sg, tg), f, om_b)
         if "b_fl" in vals:
-            unit = _spectrum("FL", (1.0, fl_taus), f, om_b)
-            out += np.asarray(vals["b_fl"])[:, None] ** 2 * unit[None, :]
+            out += np.asarray(vals["b_fl"])[:, None] ** 2 * fl_unit_b[None, :]
         return out
 
     def family(kind: str) -> np.ndarray:
@@ -670,7 +672,7 @@ def candidate_hypotheses(
         if kind == "RW":
             extra = fam_rw[:, None] ** 2 / (4 * np.sin(om_b / 2) ** 2)
         elif kind == "FL":
-            extra = fam_fl[:, None] ** 2 * _spectrum("FL", (1.0, fl_taus), f, om_b)[None, :]
+            extra = fam_fl[:, None] ** 2 * fl_unit_b[None, :]
         else:
             extra = np.stack([_spectrum("GM", (a, t), f, om_b) for a in fam_s for t in fam_tau])
         return (white_p[:, None, :] + extra[None, :, :]).reshape(-1, om_b.size)
@@ -898,7 +900,7 @@ def identify(
     if hyps is None:
         hyps = candidate_hypotheses(y, f, structures, quantisation=q, grid=grid, notes=notes)
     names = [h.name for h in hyps]
-    fl_taus = _flicker_taus_of(hyps)
+    fl_taus = flicker_taus_of(hyps)
     save_every = max(1, n // max(1, n_saves))
     if chunk_size is None:
         chunk_size = save_every * 50
@@ -957,10 +959,8 @@ def identify(
     )
 
 
-def _flicker_taus_of(hyps) -> tuple:
+def flicker_taus_of(hyps) -> tuple:
     """The FL terms' correlation times of the first hypothesis that has a Flicker component."""
-    from ._models import Sum
-
     for h in hyps:
         comps = h.model.components if isinstance(h.model, Sum) else (h.model,)
         for c in comps:

@@ -52,15 +52,15 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
     weight, or the kept nodes of a hard-pruned grid). All truths use σ_wn = S_WN (between the
     WN nodes, which follow the data)."""
     y = np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (length,))) * S_WN
-    hyps = idn.candidate_hypotheses(y, RATE, structures, grid=grid)
+    # the single-component grids fix the truths, whether or not their structure is a candidate
+    built = list(dict.fromkeys([*structures, "WN+B+RW", "WN+B+GM", "WN+B+FL"]))
+    all_hyps = idn.candidate_hypotheses(y, RATE, built, grid=grid)
+    hyps = [h for h in all_hyps if h.name in structures]
     nodes = {}
-    for h in hyps:
+    for h in all_hyps:
         lp = np.asarray(h.log_prior)
         main = lp >= lp.max() - 1e-9  # soft-pruned grids: the look-alikes weigh less
         nodes[h.name] = {k: np.asarray(v)[main] for k, v in h.nodes().items()}
-    # the single-component grids fix the truths, whether or not their structure is a candidate
-    single = idn.candidate_hypotheses(y, RATE, ["WN+B+RW", "WN+B+GM", "WN+B+FL"], grid=grid)
-    nodes.update({h.name: {k: np.asarray(v) for k, v in h.nodes().items()} for h in single})
     rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
     rw_truth = rw[np.argmin(np.abs(np.log(rw / (2.5 * rw[0]))))]  # the node nearest 2.5× the lowest
     fl = np.unique(nodes["WN+B+FL"]["b_fl"])
@@ -95,7 +95,7 @@ def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None
     out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
     for s in truths:
         th = TRUTH[s]
-        model = idn.error_model(s, bias_sigma=0.5, flicker_taus=idn._flicker_taus_of(hyps))
+        model = idn.error_model(s, bias_sigma=0.5, flicker_taus=idn.flicker_taus_of(hyps))
         keys = jax.random.split(jax.random.PRNGKey(seed + SEED_OFFSET[s]), runs)
         ys = jax.vmap(lambda k, m=model, th=th: aj.simulate(m, th, k, ts)[1][:, 0])(keys)
         k_true = names.index(s)
