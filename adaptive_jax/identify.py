@@ -53,7 +53,8 @@ lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-rati
 - GM: τ ∈ [20/f, T/50] (a GM with τ < 20 samples is white to the bank; τ > T/50 puts the
   spectrum's knee below the 8th Fourier frequency, where a GM and a random walk look alike),
   log-spaced at ≤ ×2 (`n_tau` default); per τ node σ_gm from its detectability limit up
-  ×`gm_span` (6), `n_ratio` (3) nodes (explicit node list: uniform prior = log-uniform);
+  ×`gm_span` (6), `n_ratio` (5) nodes, ×1.57 apart like σ_w's ×1.6 (explicit node list: uniform
+  prior = log-uniform);
 - FL: B from its detectability limit up ×`fl_span` (30), `n_fl` (12) log-spaced nodes;
 - 2GM: τ₁ < τ₂ pairs from the same τ nodes with τ₂/τ₁ ≥ `tau2_min_ratio` (3.5), each GM's σ
   on the same per-τ σ nodes as GM (`n_ratio2` = 3), so a single-GM truth on a GM node has no
@@ -62,19 +63,19 @@ lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-rati
 Look-alikes and soft pruning. The GM+RW, 2GM and FL+RW nodes within `kl_min` nats of the
 nested WN+B+RW / WN+B+GM / WN+B+FL families (the bigger structure's look-alikes of a smaller
 one; for GM+RW the RW or GM family, for 2GM the GM one, for FL+RW the RW or FL one) make a
-smaller true structure saturate at 1/(1 + f) (uniform priors: GM+RW at 10⁴ samples has 853
-look-alikes of 945 nodes, 2GM 175 of 189). By default they stay in the grid but share,
-together, a small prior mass of their hypothesis — `lookalike_mass_gmrw` (0.01),
-`lookalike_mass_2gm` (0.001), `lookalike_mass_flrw` (0.001) — the other nodes the rest; so f
-shrinks in proportion to that mass, while a record whose likelihood favours a look-alike by
-more than log(1/mass-ratio) nats still reaches it. `GridSpec(prune=True)` leaves them out (hard
-pruning). The GM+RW mass is a trade-off that no value resolves at 2.8 h: the simulated RW
-truth wants ≤ 0.005 (≥ 95 % of runs above 0.99), one ADIS16405 record (imu1-z) wants ≥ 0.01
-(its best GM+RW nodes beat the best WN+B+RW node by 6 nats of log-likelihood, its
-uniform-prior evidence by 4.6 nats, all from look-alike nodes 3-7 nats from the RW family, the
-band the RW truth loses to; with less it is called WN+B+RW, whose Allan
-deviation is 45 % off at τ = 300 s); the default keeps the real record. The 2GM and FL+RW
-masses are set by the simulated GM and FL truths. `benchmarks/README.md` has the measurements.
+smaller true structure saturate at 1/(1 + f) (uniform priors: GM+RW at 10⁴ samples has 1425
+look-alikes of 1575 nodes, 2GM 175 of 189). By default they stay in the grid but share,
+together, a small prior mass of their hypothesis — `lookalike_mass_gmrw`, `lookalike_mass_2gm`,
+`lookalike_mass_flrw`, 0.001 each — the other nodes the rest; so f shrinks in proportion to that
+mass, while a record whose likelihood favours a look-alike by more than log(1/mass-ratio) nats
+still reaches it. `GridSpec(prune=True)` leaves them out (hard pruning). The masses are set by
+the simulated nested truths (RW, GM, FL). With 3 σ_gm nodes per τ (×2.45 apart) the GM+RW mass
+was a trade-off: the ADIS16405 record imu1-z fitted GM+RW only on look-alike nodes (at
+τ = 20 s its GM, 30 deg/h, fell between a look-alike node at 19 deg/h and a detectable one at
+47 deg/h, too strong), so it needed a mass of 0.01, at which the simulated RW truth passed 0.99
+in 91 % of runs, not 95 %. With 5 nodes the detectable node at 30 deg/h fits it (GM+RW
+decided, P = 0.993, the same at masses 0.001 and 0.005), and the trade-off is gone.
+`benchmarks/README.md` has the measurements.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
 ``--hypotheses``), not by default. With WN+B+FL in the set most ADIS16405 records are called
@@ -446,7 +447,7 @@ class GridSpec:
     rw_crossover: tuple = (1e-3, 0.1)  # legacy (grids before the detectability rule); unused
     n_tau: int | None = None  # GM τ nodes; default: spacing ≤ ×2 over tau_range
     tau_range: tuple = (20.0, 0.02)  # (samples, fraction of the record)
-    n_ratio: int = 3  # GM σ nodes per τ
+    n_ratio: int = 5  # GM σ nodes per τ
     ratio_range: tuple = (1.0, 10.0)  # legacy; unused
     n_tau2: int = 3  # legacy; 2GM uses the GM τ nodes
     n_ratio2: int = 3  # σ nodes per GM of 2GM
@@ -458,7 +459,7 @@ class GridSpec:
     # Soft pruning (default): the look-alikes of a hypothesis hold, together, this prior mass
     # of it (GM+RW / 2GM), the other nodes the rest. None or 0: uniform priors. `prune=True`:
     # leave them out (hard pruning). Why these values: the module docstring.
-    lookalike_mass_gmrw: float | None = 0.01
+    lookalike_mass_gmrw: float | None = 1e-3
     lookalike_mass_2gm: float | None = 1e-3
     prune: bool = False
     # flicker (FL): terms from fl_tau_min samples to the record length, fl_per_decade per

@@ -67,7 +67,8 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
     gm = nodes["WN+B+GM"]
     taus = np.unique(gm["tau_gm"])
     t_mid = taus[len(taus) // 2]
-    s_mid = np.unique(gm["sigma_gm"][gm["tau_gm"] == t_mid])[1]
+    s_gm = np.unique(gm["sigma_gm"][gm["tau_gm"] == t_mid])
+    s_mid = s_gm[len(s_gm) // 2]
 
     def surviving(name):  # the middle of the main nodes, WN at S_WN
         v = nodes[name]

@@ -334,3 +334,18 @@ def test_identifies_flicker_and_its_bias_instability():
     est, sd = r.theta["WN+B+FL"]["b_fl"], r.theta_sd["WN+B+FL"]["b_fl"]
     assert abs(est - b) < 3 * sd + 0.2 * b  # nodes ×1.36 apart: at most half a cell off
     assert r.physical["WN+B+FL"]["bias_instability_deg_h"] == pytest.approx(est * 3600)
+
+
+def test_real_record_imu1z_full_default_set():
+    """The ADIS16405 record that set the old GM+RW look-alike trade-off: on the default grids
+    its GM+RW fit sits on a detectable node, so it is decided at the low look-alike mass and
+    the identified model's Allan deviation is within 25 % of the data's over τ 0.1-300 s."""
+    folder = idn.data_folder()
+    if folder is None:
+        pytest.skip("ADIS16405 data absent (../shared/data/adis16405 or $ADAPTIVE_JAX_DATA)")
+    y = np.load(folder / "imu1_gyro.npz")["gyro"][:, 2]
+    r = idn.identify(y, 100.0, decimate_by=100, quantisation=0.05, n_saves=20)
+    assert r.decided == "WN+B+GM+RW", r.probabilities[-1]
+    taus = np.geomspace(0.1, 300, 25)
+    _, ad, _ = idn.allan_deviation(y, 100.0, taus)
+    assert np.max(np.abs(idn.model_adev(r, taus) / ad - 1)) < 0.25
