@@ -78,13 +78,13 @@ decided, P = 0.993, the same at masses 0.001 and 0.005), and the trade-off is go
 `benchmarks/README.md` has the measurements.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
-``--hypotheses``), not by default. With WN+B+FL in the set most ADIS16405 records are called
-flicker (the floor the data README describes), but the simulated truths lose to it: the GM truth
-falls from ≥ 95 % to 77 % of runs above 0.99 at 10⁴ s (a weak GM and a weak flicker share the
-band where either shows above the white noise), WN+B to 94 %, RW to 89 %. With WN+B+FL+RW
-too, it and WN+B+GM+RW cannot be told apart on 10⁴ samples when the random walk is strong
-(the walk hides the flicker's long-τ part, where FL and a GM differ): FL+RW and GM+RW truths
-34 % and 51 %. `benchmarks/README.md` has the measurements.
+``--hypotheses``), not by default. With WN+B+FL in the set 7 of the 18 ADIS16405 records are
+called flicker (the floor the data README describes), but the simulated GM truth falls from
+99 % to 72 % of runs above 0.99 at 10⁴ s (a weak GM and a weak flicker share the band where
+either shows above the white noise), and the FL truth itself reaches 92 %. With WN+B+FL+RW too
+(measured on the 3-node σ_gm grid), it and WN+B+GM+RW cannot be told apart on 10⁴ samples when
+the random walk is strong (the walk hides the flicker's long-τ part, where FL and a GM differ):
+FL+RW and GM+RW truths 34 % and 51 %. `benchmarks/README.md` has the measurements.
 
 With these limits a grid sized for a record of T is sized for T: at a fraction of the record
 the lowest nodes are not yet detectable and the nesting shows again (the study reports
