@@ -74,7 +74,7 @@ was a trade-off: the ADIS16405 record imu1-z fitted GM+RW only on look-alike nod
 τ = 20 s its GM, 30 deg/h, fell between a look-alike node at 19 deg/h and a detectable one at
 47 deg/h, too strong), so it needed a mass of 0.01, at which the simulated RW truth passed 0.99
 in 91 % of runs, not 95 %. With 5 nodes the detectable node at 30 deg/h fits it (GM+RW
-decided, P = 0.993, the same at masses 0.001 and 0.005), and the trade-off is gone.
+decided, P = 0.993, the same at masses 0.001, 0.005 and 0.01), and the trade-off is gone.
 `benchmarks/README.md` has the measurements.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
