@@ -63,12 +63,6 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
         nodes[h.name] = {k: np.asarray(v)[main] for k, v in h.nodes().items()}
     rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
     rw_truth = rw[np.argmin(np.abs(np.log(rw / (2.5 * rw[0]))))]  # the node nearest 2.5× the lowest
-    fl = np.unique(nodes["WN+B+FL"]["b_fl"])
-    gm = nodes["WN+B+GM"]
-    taus = np.unique(gm["tau_gm"])
-    t_mid = taus[len(taus) // 2]
-    s_gm = np.unique(gm["sigma_gm"][gm["tau_gm"] == t_mid])
-    s_mid = s_gm[len(s_gm) // 2]
 
     def surviving(name):  # the middle of the main nodes, WN at S_WN
         v = nodes[name]
@@ -78,9 +72,17 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
     truth = {
         "WN+B": {"sigma_wn": S_WN},
         "WN+B+RW": {"sigma_wn": S_WN, "sigma_rw": float(rw_truth)},
-        "WN+B+GM": {"sigma_wn": S_WN, "sigma_gm": float(s_mid), "tau_gm": float(t_mid)},
-        "WN+B+FL": {"sigma_wn": S_WN, "b_fl": float(fl[len(fl) // 2])},
     }
+    if "WN+B+GM" in nodes:  # left out when the record is too short for a τ range
+        gm = nodes["WN+B+GM"]
+        taus = np.unique(gm["tau_gm"])
+        t_mid = taus[len(taus) // 2]
+        s_gm = np.unique(gm["sigma_gm"][gm["tau_gm"] == t_mid])
+        s_mid = s_gm[len(s_gm) // 2]
+        truth["WN+B+GM"] = {"sigma_wn": S_WN, "sigma_gm": float(s_mid), "tau_gm": float(t_mid)}
+    if "WN+B+FL" in nodes:
+        fl = np.unique(nodes["WN+B+FL"]["b_fl"])
+        truth["WN+B+FL"] = {"sigma_wn": S_WN, "b_fl": float(fl[len(fl) // 2])}
     for name in ("WN+B+GM+RW", "WN+B+2GM", "WN+B+FL+RW"):
         if name in nodes:
             truth[name] = surviving(name)
@@ -92,6 +94,10 @@ def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None
     ts = jnp.arange(1, length + 1) / RATE
     hyps, TRUTH = design_grid(length, grid=grid, structures=structures or STRUCTURES)
     names = [h.name for h in hyps]
+    left_out = [s for s in truths if s not in TRUTH]
+    if left_out:
+        print(f"truths left out (no grid for a {length}-sample record): {left_out}", flush=True)
+        truths = [s for s in truths if s in TRUTH]
     print("nodes", {h.name: h.num_nodes for h in hyps}, flush=True)
     out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
     for s in truths:
@@ -127,7 +133,10 @@ def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None
                 "within_2sd": float(np.mean(np.abs(err[ok]) <= 2 * sdv[ok])) if ok.any() else None,
             }
             if ok.any() and calib[k]["rms_sd"] > 0:
-                calib[k]["ratio"] = calib[k]["rmse"] / calib[k]["rms_sd"]
+                ratio = calib[k]["rmse"] / calib[k]["rms_sd"]
+                half = 1.96 / np.sqrt(2 * ok.sum())  # Monte Carlo interval, as montecarlo's
+                calib[k]["ratio"] = ratio
+                calib[k]["ratio_interval"] = [ratio * (1 - half), ratio * (1 + half)]
         marks = [m for m in (300, 1000, 2000, 3000, 5000, 10000, 20000, 30000) if m <= length]
         out[s] = {
             "fraction_correct_end": float(ok.mean()),
