@@ -235,6 +235,13 @@ def chi2_quantile(p: float, k: float) -> float:
     return 0.5 * (lo + hi)
 
 
+def ratio_interval(ratio, n):
+    """95 % Monte Carlo interval of an RMSE / RMS-SD ratio over n runs:
+    ratio × (1 ± 1.96 / sqrt(2n)), the lower end clipped at 0."""
+    half = _Z95 / np.sqrt(2.0 * np.asarray(n, dtype=float))
+    return ratio * np.maximum(1 - half, 0.0), ratio * (1 + half)
+
+
 def _chi2_interval_over_n(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     lo = np.full(counts.shape, np.nan)
     hi = np.full(counts.shape, np.nan)
@@ -318,9 +325,7 @@ class _Reducer:
                 if q.sd is not None:
                     st["rms_sd"] = np.sqrt(self.sums[f"{name}/sd2"] / cnt)
                     st["ratio"] = st["rmse"] / st["rms_sd"]
-                    half = _Z95 / np.sqrt(2.0 * cnt)
-                    st["ratio_lo"] = st["ratio"] * np.maximum(1 - half, 0.0)
-                    st["ratio_hi"] = st["ratio"] * (1 + half)
+                    st["ratio_lo"], st["ratio_hi"] = ratio_interval(st["ratio"], cnt)
                     st["nees"] = self.sums[f"{name}/nees"] / cnt
                     st["nees_lo"], st["nees_hi"] = _chi2_interval_over_n(cnt)
                 quantities[name] = st

@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 
 import adaptive_jax as aj  # noqa: E402
 from adaptive_jax import identify as idn  # noqa: E402
+from adaptive_jax.montecarlo import ratio_interval  # noqa: E402
 
 RATE = 1.0
 S_WN = 0.04  # deg/s per sample at 1 Hz: ARW 2.4 deg/√h
@@ -134,9 +135,9 @@ def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None
             }
             if ok.any() and calib[k]["rms_sd"] > 0:
                 ratio = calib[k]["rmse"] / calib[k]["rms_sd"]
-                half = 1.96 / np.sqrt(2 * ok.sum())  # Monte Carlo interval, as montecarlo's
                 calib[k]["ratio"] = ratio
-                calib[k]["ratio_interval"] = [ratio * (1 - half), ratio * (1 + half)]
+                lo, hi = ratio_interval(ratio, ok.sum())
+                calib[k]["ratio_interval"] = [float(lo), float(hi)]
         marks = [m for m in (300, 1000, 2000, 3000, 5000, 10000, 20000, 30000) if m <= length]
         out[s] = {
             "fraction_correct_end": float(ok.mean()),
