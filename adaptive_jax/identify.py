@@ -48,13 +48,15 @@ over the record's Fourier frequencies 2πk/n, k ≥ 1 — k = 0 is the bias's). 
 lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-ratio SD ≈ √(2·KL)).
 
 - σ_wn: σ̂ · exp(±w), w = max(4/√n, 0.02), `n_wn` (7) log-spaced nodes;
-- σ_w (RW): from the detectability limit up ×`rw_span` (40), `n_rw` (9) log-spaced nodes
-  (at 1 Hz, n = 10⁴: RW's Allan deviation at T/3 is then ≈ 10× the white noise's there);
+- σ_w (RW): from the detectability limit up ×`rw_span` (40), `n_rw` (17) log-spaced nodes,
+  ×1.26 apart (at 1 Hz, n = 10⁴: RW's Allan deviation at T/3 is then ≈ 10× the white noise's
+  there). With 9 nodes (×1.6) the grid, not the record, set σ_w's error: a simulated RW truth's
+  σ_w errors were 1.2× their computed SDs; with 17 they match them;
 - GM: τ ∈ [20/f, T/50] (a GM with τ < 20 samples is white to the bank; τ > T/50 puts the
   spectrum's knee below the 8th Fourier frequency, where a GM and a random walk look alike),
   log-spaced at ≤ ×2 (`n_tau` default); per τ node σ_gm from its detectability limit up
-  ×`gm_span` (6), `n_ratio` (5) nodes, ×1.57 apart like σ_w's ×1.6 (explicit node list: uniform
-  prior = log-uniform);
+  ×`gm_span` (6), `n_ratio` (5) nodes, ×1.57 apart (explicit node list: uniform prior =
+  log-uniform);
 - FL: B from its detectability limit up ×`fl_span` (30), `n_fl` (12) log-spaced nodes;
 - 2GM: τ₁ < τ₂ pairs from the same τ nodes with τ₂/τ₁ ≥ `tau2_min_ratio` (3.5), each GM's σ
   on the same per-τ σ nodes as GM (`n_ratio2` = 3), so a single-GM truth on a GM node has no
@@ -63,8 +65,8 @@ lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-rati
 Look-alikes and soft pruning. The GM+RW, 2GM and FL+RW nodes within `kl_min` nats of the
 nested WN+B+RW / WN+B+GM / WN+B+FL families (the bigger structure's look-alikes of a smaller
 one; for GM+RW the RW or GM family, for 2GM the GM one, for FL+RW the RW or FL one) make a
-smaller true structure saturate at 1/(1 + f) (uniform priors: GM+RW at 10⁴ samples has 1425
-look-alikes of 1575 nodes, 2GM 175 of 189). By default they stay in the grid but share,
+smaller true structure saturate at 1/(1 + f) (uniform priors: GM+RW at 10⁴ samples has 2693
+look-alikes of 2975 nodes, 2GM 175 of 189). By default they stay in the grid but share,
 together, a small prior mass of their hypothesis — `lookalike_mass_gmrw`, `lookalike_mass_2gm`,
 `lookalike_mass_flrw`, 0.001 each — the other nodes the rest; so f shrinks in proportion to that
 mass, while a record whose likelihood favours a look-alike by more than log(1/mass-ratio) nats
@@ -443,7 +445,7 @@ class GridSpec:
 
     n_wn: int = 7
     wn_halfwidth: float | None = None  # log half-width; default max(4/√n, 0.02)
-    n_rw: int = 9
+    n_rw: int = 17
     rw_crossover: tuple = (1e-3, 0.1)  # legacy (grids before the detectability rule); unused
     n_tau: int | None = None  # GM τ nodes; default: spacing ≤ ×2 over tau_range
     tau_range: tuple = (20.0, 0.02)  # (samples, fraction of the record)
