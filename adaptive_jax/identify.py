@@ -76,14 +76,15 @@ was a trade-off: the ADIS16405 record imu1-z fitted GM+RW only on look-alike nod
 τ = 20 s its GM, 30 deg/h, fell between a look-alike node at 19 deg/h and a detectable one at
 47 deg/h, too strong), so it needed a mass of 0.01, at which the simulated RW truth passed 0.99
 in 91 % of runs, not 95 %. With 5 nodes the detectable node at 30 deg/h fits it (GM+RW
-decided, P = 0.993, the same at masses 0.001, 0.005 and 0.01), and the trade-off is gone.
+decided at masses 0.001, 0.005 and 0.01; P = 0.995 on the default grid), and the trade-off is
+gone.
 `benchmarks/README.md` has the measurements.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
 ``--hypotheses``), not by default. With WN+B+FL in the set 7 of the 18 ADIS16405 records are
 called flicker (the floor the data README describes), but the simulated GM truth falls from
-99 % to 72 % of runs above 0.99 at 10⁴ s (a weak GM and a weak flicker share the band where
-either shows above the white noise), and the FL truth itself reaches 92 %. With WN+B+FL+RW too
+100 % to 72 % of runs above 0.99 at 10⁴ s (a weak GM and a weak flicker share the band where
+either shows above the white noise), and the FL truth itself reaches 91 %. With WN+B+FL+RW too
 (measured on the 3-node σ_gm grid), it and WN+B+GM+RW cannot be told apart on 10⁴ samples when
 the random walk is strong (the walk hides the flicker's long-τ part, where FL and a GM differ):
 FL+RW and GM+RW truths 34 % and 51 %. `benchmarks/README.md` has the measurements.
