@@ -50,8 +50,8 @@ lowest node's likelihood ratio below e⁻³ in ≥ 95 % of records (its log-rati
 - σ_wn: σ̂ · exp(±w), w = max(4/√n, 0.02), `n_wn` (7) log-spaced nodes;
 - σ_w (RW): from the detectability limit up ×`rw_span` (40), `n_rw` (17) log-spaced nodes,
   ×1.26 apart (at 1 Hz, n = 10⁴: RW's Allan deviation at T/3 is then ≈ 10× the white noise's
-  there). With 9 nodes (×1.6) the grid, not the record, set σ_w's error: a simulated RW truth's
-  σ_w errors were 1.2× their computed SDs; with 17 they match them;
+  there). With 9 nodes (×1.6) the grid, not the record, set σ_w's posterior SD: a simulated
+  RW truth's σ_w errors were 1.2× their computed SDs; with 17 they match them;
 - GM: τ ∈ [20/f, T/50] (a GM with τ < 20 samples is white to the bank; τ > T/50 puts the
   spectrum's knee below the 8th Fourier frequency, where a GM and a random walk look alike),
   log-spaced at ≤ ×2 (`n_tau` default); per τ node σ_gm from its detectability limit up
