@@ -43,7 +43,26 @@ SEED_OFFSET = {
 }
 
 
-def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
+def between_nodes(truth, nodes):
+    """`truth` (on a node of `nodes`) moved, on every axis but σ_wn, to the geometric midpoint
+    between its node and the next node up that axis (τ: the τ nodes; amplitudes: the nodes that
+    share the truth's other coordinates, look-alikes included; the next node down at the top
+    of an axis): the truth farthest from the grid."""
+    keys = [k for k in truth if k != "sigma_wn"]
+    out = dict(truth)
+    for k in keys:
+        same = np.ones(len(nodes[k]), bool)
+        for o in keys:  # τ axes are shared by all σ nodes: their nodes are all the τ values
+            if o != k and not k.startswith("tau"):
+                same &= np.isclose(nodes[o], truth[o], rtol=1e-9)
+        axis = np.unique(nodes[k][same])
+        up, down = axis[axis > truth[k] * (1 + 1e-9)], axis[axis < truth[k] * (1 - 1e-9)]
+        if up.size or down.size:
+            out[k] = float(np.sqrt(truth[k] * (up.min() if up.size else down.max())))
+    return out
+
+
+def design_grid(length, seed=12345, grid=None, structures=STRUCTURES, between=False):
     """The candidate grids for a `length`-sample 1 Hz record of white noise S_WN (the data's
     scale and rate fix every extent) and the study's truths placed on nodes shared by all the
     structures that hold that component: RW σ_w on the node nearest 2.5× its lowest; GM on the
@@ -57,11 +76,12 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
     built = list(dict.fromkeys([*structures, "WN+B+RW", "WN+B+GM", "WN+B+FL"]))
     all_hyps = idn.candidate_hypotheses(y, RATE, built, grid=grid)
     hyps = [h for h in all_hyps if h.name in structures]
-    nodes = {}
+    nodes, every = {}, {}
     for h in all_hyps:
         lp = np.asarray(h.log_prior)
         main = lp >= lp.max() - 1e-9  # soft-pruned grids: the look-alikes weigh less
-        nodes[h.name] = {k: np.asarray(v)[main] for k, v in h.nodes().items()}
+        every[h.name] = {k: np.asarray(v) for k, v in h.nodes().items()}
+        nodes[h.name] = {k: v[main] for k, v in every[h.name].items()}
     rw = np.unique(nodes["WN+B+RW"]["sigma_rw"])
     rw_truth = rw[np.argmin(np.abs(np.log(rw / (2.5 * rw[0]))))]  # the node nearest 2.5× the lowest
 
@@ -88,17 +108,31 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES):
         if name in nodes:
             truth[name] = surviving(name)
     truth = {k: truth[k] for k in [h.name for h in hyps] if k in truth}
+    if between:
+        truth = {k: between_nodes(v, every[k]) for k, v in truth.items()}
     return hyps, truth
 
 
-def simulated(runs, length, seed=0, save_every=100, truths=STRUCTURES, grid=None, structures=None):
+def simulated(
+    runs,
+    length,
+    seed=0,
+    save_every=100,
+    truths=STRUCTURES,
+    grid=None,
+    structures=None,
+    between=False,
+):
     ts = jnp.arange(1, length + 1) / RATE
-    hyps, TRUTH = design_grid(length, grid=grid, structures=structures or STRUCTURES)
+    hyps, TRUTH = design_grid(
+        length, grid=grid, structures=structures or STRUCTURES, between=between
+    )
     names = [h.name for h in hyps]
     left_out = [s for s in truths if s not in TRUTH]
     if left_out:
         print(f"truths left out (no grid for a {length}-sample record): {left_out}", flush=True)
         truths = [s for s in truths if s in TRUTH]
+    print("truths", json.dumps(TRUTH), flush=True)
     print("nodes", {h.name: h.num_nodes for h in hyps}, flush=True)
     out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
     for s in truths:
@@ -224,6 +258,11 @@ def main():
         metavar=("GMRW", "TWOGM", "FLRW"),
         help="GridSpec.lookalike_mass_gmrw, _2gm and _flrw (soft)",
     )
+    p.add_argument(
+        "--between-nodes",
+        action="store_true",
+        help="truths halfway (geometric) between nodes on every axis but σ_wn, not on them",
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     res = {}
@@ -247,7 +286,12 @@ def main():
     print("grid", grid, flush=True)
     if a.part in ("sim", "both"):
         res["simulated"] = simulated(
-            a.runs, a.length, truths=a.truths or a.structures, grid=grid, structures=a.structures
+            a.runs,
+            a.length,
+            truths=a.truths or a.structures,
+            grid=grid,
+            structures=a.structures,
+            between=a.between_nodes,
         )
     if a.part in ("real", "both"):
         res["real"] = real(a.decimate, grid=grid, structures=a.structures)
