@@ -52,9 +52,10 @@ def between_nodes(truth, nodes):
     out = dict(truth)
     for k in keys:
         same = np.ones(len(nodes[k]), bool)
-        for o in keys:  # τ axes are shared by all σ nodes: their nodes are all the τ values
-            if o != k and not k.startswith("tau"):
-                same &= np.isclose(nodes[o], truth[o], rtol=1e-9)
+        if not k.startswith("tau"):  # τ axes are shared by all σ nodes: every τ value counts
+            for o in keys:
+                if o != k:
+                    same &= np.isclose(nodes[o], truth[o], rtol=1e-9)
         axis = np.unique(nodes[k][same])
         up, down = axis[axis > truth[k] * (1 + 1e-9)], axis[axis < truth[k] * (1 - 1e-9)]
         if up.size or down.size:
