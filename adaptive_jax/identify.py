@@ -108,6 +108,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 from ._grid import Hypothesis, Nodes
@@ -798,6 +800,132 @@ def _hypothesis(structure, axes: dict, bias_sigma, q_sd, fl_taus=()) -> Hypothes
 
 
 # --------------------------------------------------------------------------------------------
+# Continuous posterior of the parameters (refinement)
+
+
+class GridPrior(eqx.Module):
+    """The continuous prior a candidate grid stands for (`grid_prior`): log-uniform on every
+    parameter over its nodes' span widened by half a node step at each end, the GM σ span
+    depending on its τ (the per-τ σ nodes' span, interpolated linearly in log τ), and τ₂ > τ₁
+    for 2GM. θ → log pdf in θ (−∞ outside the support). The look-alike masses of the soft
+    pruning are not in it: it is the structure's prior for its parameters once it is the one
+    decided, where the posterior lies on its main nodes."""
+
+    lo: dict  # name -> log lower edge (scalar, or per τ node)
+    hi: dict
+    log_tau: dict  # name -> log τ nodes its edges refer to (σ_gm*), else a dummy
+    tau_of: dict = eqx.field(static=True)  # name -> its τ parameter's name, or None
+    ordered: tuple = eqx.field(static=True)  # (τ₁, τ₂) name pairs with τ₂ > τ₁
+
+    def __call__(self, theta):
+        out = jnp.zeros(())
+        inside = jnp.asarray(True)
+        for k in self.lo:
+            x = jnp.log(theta[k])
+            lo, hi = self.lo[k], self.hi[k]
+            if self.tau_of[k] is not None:
+                lt = jnp.log(theta[self.tau_of[k]])
+                lo = jnp.interp(lt, self.log_tau[k], lo)
+                hi = jnp.interp(lt, self.log_tau[k], hi)
+            inside = inside & (x >= lo) & (x <= hi)
+            out = out - x - jnp.log(hi - lo)
+        for a, b in self.ordered:
+            inside = inside & (theta[b] > theta[a])
+        return jnp.where(inside, out, -jnp.inf)
+
+
+def _log_span(values) -> tuple:
+    u = np.unique(np.log(np.asarray(values, dtype=float)))
+    step = float(np.median(np.diff(u))) if u.size > 1 else 0.1
+    return float(u[0] - step / 2), float(u[-1] + step / 2)
+
+
+def grid_prior(h: Hypothesis) -> GridPrior:
+    """The `GridPrior` of a candidate hypothesis (from its node list)."""
+    nodes = {k: np.asarray(v, dtype=float) for k, v in h.nodes().items()}
+    if any(np.any(v <= 0) for v in nodes.values()):
+        raise ValueError(f"{h.name}: grid_prior needs positive parameters")
+    lo, hi, log_tau, tau_of = {}, {}, {}, {}
+    for k, v in nodes.items():
+        tk = "tau_gm" + k[len("sigma_gm") :] if k.startswith("sigma_gm") else None
+        if tk is not None and tk in nodes:
+            taus = np.unique(nodes[tk])
+            e = np.array([_log_span(v[nodes[tk] == t]) for t in taus])
+            lo[k], hi[k] = jnp.asarray(e[:, 0]), jnp.asarray(e[:, 1])
+            log_tau[k], tau_of[k] = jnp.asarray(np.log(taus)), tk
+        else:
+            a, b = _log_span(v)
+            lo[k], hi[k], log_tau[k], tau_of[k] = jnp.asarray(a), jnp.asarray(b), jnp.zeros(1), None
+    ordered = (("tau_gm", "tau_gm2"),) if "tau_gm2" in nodes else ()
+    return GridPrior(lo, hi, log_tau, tau_of, ordered)
+
+
+@dataclasses.dataclass
+class ParameterRefinement:
+    """The refined (continuous) posterior of one structure's parameters (`refine_parameters`).
+    status: "refined", or why the grid's posterior stands (refine's statuses)."""
+
+    structure: str
+    status: str
+    message: str
+    theta: dict | None  # posterior mean (per sample), refined grid
+    theta_sd: dict | None
+    bias: dict | None  # posterior mean and SD of the bias state, deg/s
+    map_theta: dict | None
+    laplace_sd: dict | None
+    num_nodes: int
+    wall_s: float
+
+    @property
+    def refined(self) -> bool:
+        return self.status == "refined"
+
+
+def refine_parameters(
+    h: Hypothesis, y, rate_hz: float, *, log_weights=None, num_nodes: int | None = None
+) -> ParameterRefinement:
+    """The posterior of a structure's parameters off its grid: `adaptive_jax.refine` lays a
+    Gauss–Hermite grid (`num_nodes` per axis: 5 up to 4 parameters, 3 beyond) over the Laplace
+    approximation of p(θ | record) under the `grid_prior`, and the bank re-run on it gives the
+    posterior mean and SD. A grid node spacing wider than the posterior leaves the grid's
+    posterior on the nearest node, with the grid's SD, not the record's; the refined one is
+    the record's. `log_weights`: the coarse run's final node log-weights (else evaluated)."""
+    from ._bank import run_bank
+    from .refine import refine
+
+    t0 = time.perf_counter()
+    y = jnp.asarray(y, dtype=float)
+    n = y.shape[0]
+    ts = jnp.arange(1, n + 1) / rate_hz
+    d = len(h.names)
+    nn = num_nodes or (5 if d <= 4 else 3)
+    prior = grid_prior(h)
+    new, rep = refine(
+        [h], y, ts, priors=[prior], num_nodes=nn,
+        coarse=None if log_weights is None else [log_weights],
+    )  # fmt: skip
+    e = rep[0]
+    if not e.refined:
+        return ParameterRefinement(
+            h.name, e.status, e.message, None, None, None, e.map_theta, e.laplace_sd,
+            e.num_nodes, time.perf_counter() - t0,
+        )  # fmt: skip
+    r = run_bank(new, y, ts, save_every=n)[h.name]
+    theta = {k: float(v[-1]) for k, v in r["theta_mean"].items()}
+    theta_sd = {k: float(v[-1]) for k, v in r["theta_sd"].items()}
+    xm, xc = np.asarray(r["x_mean"][-1]), np.asarray(r["x_cov"][-1])
+    bias = (
+        {"bias_deg_s": float(xm[0]), "bias_sd_deg_s": float(math.sqrt(max(xc[0, 0], 0)))}
+        if "B" in _parse(h.name)
+        else {}
+    )
+    return ParameterRefinement(
+        h.name, "refined", e.message, theta, theta_sd, bias, e.map_theta, e.laplace_sd,
+        e.num_nodes, time.perf_counter() - t0,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------
 # Identification
 
 
@@ -826,6 +954,12 @@ class Identification:
     first_crossing: str | None = None  # the first structure to pass the threshold (may lose)
     first_crossing_time_s: float | None = None
     flicker_taus: tuple = ()  # correlation times (s) of the FL terms, when FL is a candidate
+    # the decided (else best) structure's parameters off the grid (`refine_parameters`): when
+    # refined, theta / theta_sd / physical / bias of that structure are the refined ones and
+    # the grid's are kept here
+    refinement: ParameterRefinement | None = None
+    grid_theta: dict | None = None
+    grid_theta_sd: dict | None = None
 
     def message(self) -> str:
         p_best = self.probabilities[-1, self.structures.index(self.best)]
@@ -874,6 +1008,7 @@ def identify(
     n_saves: int = 200,
     chunk_size: int | None = None,
     hypotheses: Sequence[Hypothesis] | None = None,
+    refine: bool = True,
 ) -> Identification:
     """Run the bank of candidate error structures over a static record.
 
@@ -881,6 +1016,9 @@ def identify(
     first. `quantisation`: the raw LSB (its q²/12 enters as a fixed white term, scaled 1/N by
     the averaging). About `n_saves` summaries are kept; long records go through the bank in
     time chunks of `chunk_size` steps (default: 50 saves' worth, a multiple of save_every).
+    `refine` (default): the decided structure's parameters (the most probable one's when none
+    is decided) come from its refined, continuous posterior (`refine_parameters`), not from
+    the grid's nodes; the structure probabilities are the grid's.
     """
     import jax.numpy as jnp
 
@@ -911,7 +1049,13 @@ def identify(
     chunk_size = max(save_every, chunk_size // save_every * save_every)
     ts = jnp.arange(1, n + 1) / f
     res = run_bank(
-        hyps, jnp.asarray(y), ts, save_every=save_every, threshold=threshold, chunk_size=chunk_size
+        hyps,
+        jnp.asarray(y),
+        ts,
+        save_every=save_every,
+        threshold=threshold,
+        chunk_size=chunk_size,
+        save_nodes=refine,
     )
     probs = np.asarray(res.probabilities)
     saved = np.asarray(res.saved_steps)
@@ -931,6 +1075,25 @@ def identify(
             else {}
         )
     best = names[int(np.argmax(probs[-1]))]
+    refinement = grid_theta = grid_theta_sd = None
+    target = final_decision(probs, saved, names, threshold, f)[0] or best
+    if refine and structure_params(target):
+        k = names.index(target)
+        refinement = refine_parameters(
+            hyps[k], y, f, log_weights=np.asarray(res.log_weights[k][-1])
+        )
+        if refinement.refined:
+            grid_theta, grid_theta_sd = theta[target], theta_sd[target]
+            theta[target], theta_sd[target] = refinement.theta, refinement.theta_sd
+            p = to_physical(refinement.theta, f)
+            psd = {k2 + "_sd": v for k2, v in to_physical(refinement.theta_sd, f).items()}
+            phys[target] = {**p, **psd}
+            bias[target] = refinement.bias
+        else:
+            notes.append(
+                f"{target}: parameters from the grid (refinement: {refinement.status}; "
+                f"{refinement.message})"
+            )
     first = names[dec] if dec >= 0 else None
     first_t = float((int(res.decision_step) + 1) / f) if dec >= 0 else None
     decided, decided_t = final_decision(probs, saved, names, threshold, f)
@@ -960,6 +1123,9 @@ def identify(
         first_crossing=first,
         first_crossing_time_s=first_t,
         flicker_taus=fl_taus,
+        refinement=refinement,
+        grid_theta=grid_theta,
+        grid_theta_sd=grid_theta_sd,
     )
 
 
@@ -1127,6 +1293,12 @@ def identify_command(args) -> int:
         ph = ident.physical[s]
         txt = ", ".join(f"{a} {ph[a]:.4g} ± {ph[a + '_sd']:.2g}" for a in ph if a + "_sd" in ph)
         print(f"{s:>12} {ident.probabilities[-1, k]:8.4f}  {txt}")
+    rf = ident.refinement
+    if rf is not None and rf.refined:
+        print(
+            f"{rf.structure}: parameters from its refined posterior ({rf.num_nodes} "
+            f"Gauss–Hermite nodes over the Laplace region, {rf.wall_s:.1f} s)"
+        )
     print(ident.message())
     taus, adev, _ = allan_deviation(y, args.rate)
     s = ident.decided or ident.best

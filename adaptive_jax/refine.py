@@ -827,7 +827,7 @@ def refine(
     newton_tol: float = 1e-2,
     mode_threshold: float = 1e-3,
     structure: str = "auto",
-    coarse: BankResult | None = None,
+    coarse: BankResult | Sequence | None = None,
     exact_hessian: bool = False,
 ) -> tuple[list[Hypothesis], RefineReport]:
     """Refine each hypothesis' grid over its covariance parameters onto its Laplace region.
@@ -858,8 +858,9 @@ def refine(
             this fraction of the top node's; the optimiser then also starts from it (up to 3
             more starts), and distinct optima mean several modes: the coarse grid is kept.
         structure: passed to `run_bank`.
-        coarse: a `run_bank(hypotheses, ys, ts, save_nodes=True)` result to reuse for step 1;
-            by default the coarse posterior over the covariance nodes comes from one batched
+        coarse: a `run_bank(hypotheses, ys, ts, save_nodes=True)` result to reuse for step 1,
+            or one array per hypothesis of its final node log-weights (None: evaluate); by
+            default the coarse posterior over the covariance nodes comes from one batched
             evaluation of the objective at those nodes (marginalised over the mean nodes).
         exact_hessian: with `LatticeNewton`, replace the fitted Laplace Hessian by the autodiff
             one at the mode (forward over forward mode: about 8 passes over the record).
@@ -888,12 +889,27 @@ def refine(
     ys_a = jnp.asarray(ys)
     ts_a = jnp.asarray(ts)
     T = ts_a.shape[0]
-    if coarse is not None and coarse.log_weights[0] is None:
-        raise ValueError("coarse must come from run_bank(..., save_nodes=True)")
+    if isinstance(coarse, BankResult):
+        if coarse.log_weights[0] is None:
+            raise ValueError("coarse must come from run_bank(..., save_nodes=True)")
+        coarse_lw = [lw[-1] for lw in coarse.log_weights]
+    elif coarse is not None:
+        coarse_lw = list(coarse)
+        if len(coarse_lw) != len(hyps):
+            raise ValueError(
+                f"coarse must have one entry per hypothesis ({len(hyps)}), got {len(coarse_lw)}"
+            )
+    else:
+        coarse_lw = [None] * len(hyps)
     plans = _make_plans(hyps, structure, jnp.result_type(float))
     out_h, entries = [], []
     for k, (h, plan) in enumerate(zip(hyps, plans, strict=True)):
-        logw = None if coarse is None else np.asarray(coarse.log_weights[k][-1], dtype=float)
+        logw = None if coarse_lw[k] is None else np.asarray(coarse_lw[k], dtype=float)
+        if logw is not None and logw.shape != (h.num_nodes,):
+            raise ValueError(
+                f"coarse log-weights of {h.name or k} must have shape ({h.num_nodes},), "
+                f"got {logw.shape}"
+            )
         nh, entry = _refine_one(
             h, plan, logw, priors[k], ys_a, ts_a,
             num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
@@ -1015,7 +1031,13 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         j = int(np.argmax(logw))
         start = {n: float(nodes[n][j]) for n in cov_names}
         at_edge, modes = False, [(start, 1.0)]
-        spacing = np.ones(len(cov_names))
+        # the lattice starts at the list's typical step along each parameter
+        spacing = np.array(
+            [
+                _median_step(np.unique(nodes[n]), k) if k != "angle" else 1.0
+                for n, k in zip(cov_names, kinds, strict=True)
+            ]
+        )
     base.update(start_theta=start, at_edge=at_edge, modes=tuple(modes), multimodal=len(modes) > 1)
 
     # 2. optimise in u

@@ -114,6 +114,24 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES, between=Fa
     return hyps, truth
 
 
+def _calibration(mean, sd, truth, ok):
+    """RMSE, RMS SD, their ratio with its interval, fraction within 2 SD, over the runs `ok`."""
+    if not ok.any():
+        return {"truth": truth, "rmse": None, "rms_sd": None, "within_2sd": None}
+    err, sdv = mean[ok] - truth, sd[ok]
+    out = {
+        "truth": truth,
+        "rmse": float(np.sqrt(np.mean(err**2))),
+        "rms_sd": float(np.sqrt(np.mean(sdv**2))),
+        "within_2sd": float(np.mean(np.abs(err) <= 2 * sdv)),
+    }
+    if out["rms_sd"] > 0:
+        out["ratio"] = out["rmse"] / out["rms_sd"]
+        lo, hi = ratio_interval(out["ratio"], int(ok.sum()))
+        out["ratio_interval"] = [float(lo), float(hi)]
+    return out
+
+
 def simulated(
     runs,
     length,
@@ -123,11 +141,17 @@ def simulated(
     grid=None,
     structures=None,
     between=False,
+    refine=True,
+    truths_from=None,
 ):
     ts = jnp.arange(1, length + 1) / RATE
     hyps, TRUTH = design_grid(
         length, grid=grid, structures=structures or STRUCTURES, between=between
     )
+    if truths_from is not None:  # the truths of another record length's grid (fixed truths)
+        TRUTH = design_grid(
+            truths_from, grid=grid, structures=structures or STRUCTURES, between=between
+        )[1]
     names = [h.name for h in hyps]
     left_out = [s for s in truths if s not in TRUTH]
     if left_out:
@@ -146,33 +170,43 @@ def simulated(
         @eqx.filter_jit
         def run(ys, hyps=hyps, k_true=k_true):
             def one(y):
-                r = aj.run_bank(hyps, y, ts, save_every=save_every)
-                return r.probabilities, r.theta_mean[k_true], r.theta_sd[k_true]
+                r = aj.run_bank(hyps, y, ts, save_every=save_every, save_nodes=refine)
+                lw = r.log_weights[k_true][-1] if refine else None
+                return r.probabilities, r.theta_mean[k_true], r.theta_sd[k_true], lw
 
             return jax.lax.map(one, ys)
 
         t0 = time.perf_counter()
-        probs, mean, sd = run(ys)
+        probs, mean, sd, logw = run(ys)
         probs = np.asarray(probs)
         wall = time.perf_counter() - t0
         t = (np.arange(save_every - 1, length, save_every) + 1) / RATE
         correct = probs[:, :, k_true] > 0.99  # (R, S)
         ok = correct[:, -1]
+        grid_mean = {k: np.asarray(v)[:, -1] for k, v in mean.items()}
+        grid_sd = {k: np.asarray(v)[:, -1] for k, v in sd.items()}
+        # the reported estimates (`identify`): the refined posterior of the decided structure,
+        # the grid's where the refinement keeps the grid
+        est_mean = {k: v.copy() for k, v in grid_mean.items()}
+        est_sd = {k: v.copy() for k, v in grid_sd.items()}
+        statuses = {}
+        t1 = time.perf_counter()
+        if refine:
+            h_true = hyps[k_true]
+            for i in np.flatnonzero(ok):
+                pr = idn.refine_parameters(h_true, ys[i], RATE, log_weights=logw[i])
+                statuses[pr.status] = statuses.get(pr.status, 0) + 1
+                if pr.refined:
+                    for k in th:
+                        est_mean[k][i], est_sd[k][i] = pr.theta[k], pr.theta_sd[k]
+                if i % 10 == 0:
+                    print(f"  {s}: refined run {i} ({pr.status}, {pr.wall_s:.1f} s)", flush=True)
+        wall_refine = time.perf_counter() - t1
         calib = {}
         for k in th:
-            err = np.asarray(mean[k])[:, -1] - th[k]
-            sdv = np.asarray(sd[k])[:, -1]
-            calib[k] = {
-                "truth": th[k],
-                "rmse": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
-                "rms_sd": float(np.sqrt(np.mean(sdv[ok] ** 2))) if ok.any() else None,
-                "within_2sd": float(np.mean(np.abs(err[ok]) <= 2 * sdv[ok])) if ok.any() else None,
-            }
-            if ok.any() and calib[k]["rms_sd"] > 0:
-                ratio = calib[k]["rmse"] / calib[k]["rms_sd"]
-                calib[k]["ratio"] = ratio
-                lo, hi = ratio_interval(ratio, ok.sum())
-                calib[k]["ratio_interval"] = [float(lo), float(hi)]
+            calib[k] = _calibration(est_mean[k], est_sd[k], th[k], ok)
+            if refine:
+                calib[k]["grid"] = _calibration(grid_mean[k], grid_sd[k], th[k], ok)
         marks = [m for m in (300, 1000, 2000, 3000, 5000, 10000, 20000, 30000) if m <= length]
         out[s] = {
             "fraction_correct_end": float(ok.mean()),
@@ -184,8 +218,10 @@ def simulated(
             ),
             "min_final_p_true": float(probs[:, -1, k_true].min()),
             "calibration": calib,
+            "refinement_status": statuses,
             "runs": runs,
             "wall_s": wall,
+            "wall_refine_s": wall_refine,
         }
         print(s, json.dumps(out[s]), flush=True)
     return out
@@ -264,6 +300,19 @@ def main():
         action="store_true",
         help="truths halfway (geometric) between nodes on every axis but σ_wn, not on them",
     )
+    p.add_argument(
+        "--truths-from",
+        type=int,
+        default=None,
+        metavar="N",
+        help="take the truths from the grid of an N-sample record (default: --length's)",
+    )
+    p.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="parameters from the grid's nodes (default: the decided structure's refined "
+        "posterior, as `identify` reports them)",
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     res = {}
@@ -293,6 +342,8 @@ def main():
             grid=grid,
             structures=a.structures,
             between=a.between_nodes,
+            refine=not a.no_refine,
+            truths_from=a.truths_from,
         )
     if a.part in ("real", "both"):
         res["real"] = real(a.decimate, grid=grid, structures=a.structures)

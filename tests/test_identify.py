@@ -135,6 +135,10 @@ def test_identifies_structure_short_record(truth, th):
     assert abs(est - 0.04) < 3 * sd + 0.01 * 0.04
     assert r.physical[truth]["arw_deg_sqrt_h"] == pytest.approx(60 * est)
     assert r.bias[truth]["bias_sd_deg_s"] > 0
+    # the decided/best structure's parameters are its refined posterior's; the grid's are kept
+    assert r.refinement.structure == truth and r.refinement.refined, r.refinement
+    assert r.theta[truth] == r.refinement.theta and r.grid_theta is not None
+    assert json.loads(json.dumps(r.to_dict()))["refinement"]["status"] == "refined"
 
 
 def test_decimation_gives_same_physical_parameters():
@@ -150,6 +154,85 @@ def test_decimation_gives_same_physical_parameters():
     truth = idn.to_physical(th, 10.0)
     assert a["arw_deg_sqrt_h"] == pytest.approx(truth["arw_deg_sqrt_h"], rel=0.03)
     assert a["rrw_deg_h_sqrt_h"] == pytest.approx(truth["rrw_deg_h_sqrt_h"], rel=0.6)
+
+
+# ------------------------------------------------------------------------------------------
+# Continuous posterior of the parameters (refinement)
+
+
+def _white_record(n, seed=7, sd=0.04):
+    return np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (n,))) * sd
+
+
+def test_grid_prior_is_a_normalised_log_uniform_density_on_the_grid():
+    y = _white_record(4000)
+    gm, two = idn.candidate_hypotheses(y, 1.0, ["WN+B+GM", "WN+B+2GM"])
+    prior = idn.grid_prior(gm)
+    nodes = {k: np.asarray(v) for k, v in gm.nodes().items()}
+    lp_nodes = np.asarray(jax.vmap(prior)({k: jnp.asarray(v) for k, v in nodes.items()}))
+    assert np.all(np.isfinite(lp_nodes))
+    # brute-force quadrature in u = log θ over a box holding the support: ∫ p(θ) dθ = 1
+    def box(v):  # the nodes' log span widened by half a step (σ_gm: over all its τ)
+        u = np.unique(np.log(v))
+        half = 0.5 * np.median(np.diff(u)) if v is not nodes["sigma_gm"] else 0.6
+        return u[0] - half, u[-1] + half
+
+    edges = {k: box(v) for k, v in nodes.items()}
+    m = 64
+    axes = {k: a + (np.arange(m) + 0.5) * (b - a) / m for k, (a, b) in edges.items()}
+    mesh = np.meshgrid(*axes.values(), indexing="ij")
+    U = {k: jnp.asarray(g.reshape(-1)) for k, g in zip(axes, mesh, strict=True)}
+    lp = np.asarray(jax.vmap(prior)({k: jnp.exp(u) for k, u in U.items()}))
+    du = np.prod([(b - a) / m for a, b in edges.values()])
+    jac = sum(np.asarray(u) for u in U.values())
+    assert np.sum(np.exp(lp + jac)) * du == pytest.approx(1.0, abs=0.03)
+    # σ_gm's support follows its τ: half a step below the lowest σ node of that τ is outside
+    t0 = float(nodes["tau_gm"][0])
+    s_t0 = np.unique(nodes["sigma_gm"][nodes["tau_gm"] == t0])
+    step = s_t0[1] / s_t0[0]
+    th = {"sigma_wn": float(np.median(nodes["sigma_wn"])), "tau_gm": t0}
+    assert np.isfinite(float(prior({**th, "sigma_gm": s_t0[0] / step**0.4})))
+    assert float(prior({**th, "sigma_gm": s_t0[0] / step**0.6})) == -np.inf
+    # 2GM: τ₂ > τ₁
+    p2 = idn.grid_prior(two)
+    n2 = {k: float(np.asarray(v)[0]) for k, v in two.nodes().items()}
+    assert np.isfinite(float(p2(n2)))
+    swap = {**n2, "tau_gm": n2["tau_gm2"], "tau_gm2": n2["tau_gm"]}
+    assert float(p2(swap)) == -np.inf
+    # float32: the same density
+    th32 = {k: jnp.asarray(v[3], jnp.float32) for k, v in nodes.items()}
+    assert float(prior(th32)) == pytest.approx(float(lp_nodes[3]), rel=1e-5)
+
+
+def test_refined_parameters_match_dense_grid_quadrature():
+    """The refined posterior (Laplace region, 5×5 Gauss–Hermite nodes) against brute force: a
+    dense 41×41 product grid over the same prior density (cell volumes × pdf)."""
+    f, n = 1.0, 3000
+    y0 = _white_record(n)
+    (h,) = idn.candidate_hypotheses(y0, f, ["WN+B+RW"])
+    s_rw = 3.0 * float(np.min(np.asarray(h.nodes()["sigma_rw"])))
+    th = {"sigma_wn": 0.04, "sigma_rw": s_rw}
+    y = _simulate("WN+B+RW", th, f, n, seed=11)
+    (h,) = idn.candidate_hypotheses(y, f, ["WN+B+RW"])
+    pr = idn.refine_parameters(h, y, f)
+    assert pr.refined, pr
+    prior = idn.grid_prior(h)
+    axes = {
+        k: np.exp(np.linspace(-5, 5, 41) * pr.laplace_sd[k] / pr.map_theta[k]) * pr.map_theta[k]
+        for k in ("sigma_wn", "sigma_rw")
+    }
+    dense = aj.Hypothesis(h.model, axes, prior=prior)
+    ts = jnp.arange(1, n + 1) / f
+    ref = aj.run_bank([dense], jnp.asarray(y), ts, save_every=n)
+    for k in axes:
+        m_ref, sd_ref = float(ref.theta_mean[0][k][-1]), float(ref.theta_sd[0][k][-1])
+        assert abs(pr.theta[k] - m_ref) < 0.03 * sd_ref, (k, pr.theta[k], m_ref, sd_ref)
+        assert pr.theta_sd[k] == pytest.approx(sd_ref, rel=0.03), k
+    # the grid's own posterior SD of σ_w is not the record's when its nodes are coarse
+    coarse = aj.run_bank([h], jnp.asarray(y), ts, save_every=n)
+    assert abs(float(coarse.theta_mean[0]["sigma_rw"][-1]) - pr.theta["sigma_rw"]) < (
+        3 * pr.theta_sd["sigma_rw"]
+    )
 
 
 # ------------------------------------------------------------------------------------------

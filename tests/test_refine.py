@@ -83,6 +83,28 @@ def test_1d_refined_beats_ten_times_finer_fixed_grid(problem_1d, rule):
     assert np.all(err_ref < tol), err_ref
 
 
+def test_coarse_node_weights_given_and_explicit_node_lists(problem_1d):
+    """A coarse run's node log-weights (the BankResult, or the final arrays) give the same
+    refinement as evaluating the objective at the nodes; an explicit node list (with its
+    prior pdf) refines to the same posterior as the product grid."""
+    model, ys, ts, exact = problem_1d
+    grid = ref.log_midpoints(LO1, HI1, 9)
+    h = aj.Hypothesis(model, {"sigma": grid}, prior=PRIOR1)
+    res = aj.run_bank([h], ys, ts, save_every=len(ts), save_nodes=True)
+    runs = [
+        refine([h], ys, ts, priors=[PRIOR1], coarse=c)
+        for c in (None, res, [np.asarray(res.log_weights[0][-1])])
+    ]
+    maps = [r[1][0].map_theta["sigma"] for r in runs]
+    assert maps[0] == pytest.approx(maps[1], rel=1e-6) and maps[1] == pytest.approx(maps[2])
+    listed = aj.Hypothesis(model, aj.Nodes({"sigma": grid}))
+    hyps, rep = refine([listed], ys, ts, priors=[PRIOR1])
+    assert rep[0].status == "refined", rep
+    _, mom = bank_moments(hyps, ys, ts, ["sigma"])
+    m0, s0 = exact[1]["sigma"]
+    assert abs(mom["sigma"][0] - m0) < 1e-3 * s0 and mom["sigma"][1] == pytest.approx(s0, rel=1e-3)
+
+
 # --------------------------------------------------------------------------------------------
 # 2-D: Gauss–Markov (σ, τ) + white noise
 
@@ -385,3 +407,7 @@ def test_bad_arguments_raise_value_error(problem_1d):
         refine([h], ys, ts, priors=[None, None])
     with pytest.raises(ValueError, match="width"):
         refine([h], ys, ts, width=0.0)
+    with pytest.raises(ValueError, match="one entry per hypothesis"):
+        refine([h], ys, ts, coarse=[None, None])
+    with pytest.raises(ValueError, match="shape"):
+        refine([h], ys, ts, coarse=[np.zeros(3)])
