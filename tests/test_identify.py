@@ -171,6 +171,7 @@ def test_grid_prior_is_a_normalised_log_uniform_density_on_the_grid():
     nodes = {k: np.asarray(v) for k, v in gm.nodes().items()}
     lp_nodes = np.asarray(jax.vmap(prior)({k: jnp.asarray(v) for k, v in nodes.items()}))
     assert np.all(np.isfinite(lp_nodes))
+
     # brute-force quadrature in u = log θ over a box holding the support: ∫ p(θ) dθ = 1
     def box(v):  # the nodes' log span widened by half a step (σ_gm: over all its τ)
         u = np.unique(np.log(v))
