@@ -80,6 +80,16 @@ decided at masses 0.001, 0.005 and 0.01; P = 0.995 on the default grid), and the
 gone.
 `benchmarks/README.md` has the measurements.
 
+Parameters off the grid. The structure probabilities are the grid's; the parameters of the
+decided structure (of the most probable one when none is decided) come from its refined,
+continuous posterior (`refine_parameters`): `adaptive_jax.refine` finds the mode and Laplace
+covariance of p(θ | record) under the `grid_prior` (log-uniform over the grid's extents), lays
+Gauss–Hermite nodes over that region and the bank, re-run on them, gives the posterior mean and
+SD. Where the likelihood is narrower than a node cell (a GM's σ and τ, and a walk beside a GM,
+at 10⁴ samples) the grid's posterior sits on the nearest node and its SD is the grid's, not the
+record's: with simulated truths halfway between nodes the errors were 1.3–2.3× the grid's SDs.
+`identify(..., refine=False)` reports the grid's.
+
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
 ``--hypotheses``), not by default. With WN+B+FL in the set 7 of the 18 ADIS16405 records are
 called flicker (the floor the data README describes), but the simulated GM truth falls from

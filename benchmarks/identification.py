@@ -159,7 +159,11 @@ def simulated(
         truths = [s for s in truths if s in TRUTH]
     print("truths", json.dumps(TRUTH), flush=True)
     print("nodes", {h.name: h.num_nodes for h in hyps}, flush=True)
-    out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}}
+    dist = family_distances(
+        {k: v for k, v in TRUTH.items() if k in truths}, length, idn.flicker_taus_of(hyps)
+    )
+    print("distances (nats) to the closest member of the other families", dist, flush=True)
+    out = {"truths": TRUTH, "nodes": {h.name: h.num_nodes for h in hyps}, "distances": dist}
     for s in truths:
         th = TRUTH[s]
         model = idn.error_model(s, bias_sigma=0.5, flicker_taus=idn.flicker_taus_of(hyps))
@@ -224,6 +228,49 @@ def simulated(
             "wall_refine_s": wall_refine,
         }
         print(s, json.dumps(out[s]), flush=True)
+    return out
+
+
+def family_distances(truth, length, flicker_taus=()):
+    """Whittle divergence (nats over a `length`-sample record) from each truth's spectrum to the
+    closest member of each family WN+B, WN+B+RW, WN+B+GM, WN+B+GM+RW that does not hold the
+    truth (fine brute-force grids, σ_wn within ±3 % of S_WN): the expected log-likelihood
+    ratio of the truth against that structure's best fit. A few nats cannot give P > 0.99 in
+    most records (its SD is about √(2·KL)), whatever the grid."""
+    om, w = idn._kl_bins(length)
+    wn = S_WN * np.exp(np.linspace(-0.03, 0.03, 7))
+    rw = np.geomspace(1e-5, 1e-2, 40)[:, None] ** 2 / (4 * np.sin(om / 2) ** 2)
+    sg, tg = np.geomspace(1e-3, 0.1, 45), np.geomspace(5.0, length / 5.0, 60)
+    gm = np.array([[idn._spectrum("GM", (a, t), RATE, om) for t in tg] for a in sg])
+    gm = gm.reshape(-1, om.size)
+
+    def spec(th):
+        out = np.full(om.shape, th["sigma_wn"] ** 2)
+        if "sigma_rw" in th:
+            out = out + th["sigma_rw"] ** 2 / (4 * np.sin(om / 2) ** 2)
+        for a, b in (("sigma_gm", "tau_gm"), ("sigma_gm2", "tau_gm2")):
+            if a in th:
+                out = out + idn._spectrum("GM", (th[a], th[b]), RATE, om)
+        if "b_fl" in th:
+            out = out + idn._spectrum("FL", (th["b_fl"], flicker_taus), RATE, om)
+        return out
+
+    def kl(st, q):
+        r = st / q
+        return np.sum(w * (r - 1 - np.log(r)), -1)
+
+    out = {}
+    for name, th in truth.items():
+        st = spec(th)
+        d = {"WN+B": min(float(kl(st, np.full(om.shape, c * c))) for c in wn)}
+        d["WN+B+RW"] = min(float(kl(st, c * c + rw).min()) for c in wn)
+        d["WN+B+GM"] = min(float(kl(st, c * c + gm).min()) for c in wn)
+        d["WN+B+GM+RW"] = min(
+            float(kl(st, c * c + g[None, :] + rw).min()) for c in wn for g in gm[::2]
+        )
+        own = set(idn.structure_params(name))
+        # families that hold the truth (nested in them) are at 0 by construction: left out
+        out[name] = {k: v for k, v in d.items() if not own <= set(idn.structure_params(k))}
     return out
 
 
