@@ -310,6 +310,7 @@ def real(decimate, files=range(1, 7), axes=range(3), grid=None, structures=STRUC
                 "arw_vs_adev1s": arw_tot / float(ad1[0] * 60) - 1,
                 "max_adev_rel_err": float(np.max(np.abs(ma / ad - 1))),
                 "physical": r.physical[s],
+                "refinement": r.refinement.status if r.refinement is not None else None,
                 "wall_s": wall,
             }
             out[f"imu{i}-{'xyz'[c]}"] = row
