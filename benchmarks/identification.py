@@ -7,7 +7,9 @@ Simulated: each structure of the candidate set as truth at 1 Hz (parameters belo
 grids), `--runs` records of `--length` samples; the grids are built once per truth from run 0's
 record (`candidate_hypotheses`) and shared by all its runs (one compiled, vmapped bank). Reports
 the fraction of runs whose true structure has probability > 0.99 at the end and at earlier
-times, and per parameter RMSE / RMS computed SD (in the decided-true runs).
+times, and per parameter RMSE / RMS computed SD (in the decided-true runs) of the refined
+estimates (`refine_parameters`, what `identify` reports; `--no-refine` skips them) and of the
+grid's, and each truth's Whittle distance to the other families (`family_distances`).
 Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation.
 Both parts use the default grids (`GridSpec()`: look-alike GM+RW / 2GM / FL+RW nodes
 soft-pruned to a small share of their hypothesis's prior); `--prune on` / `off` and
