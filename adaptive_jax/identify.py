@@ -1262,6 +1262,12 @@ def add_identify_parser(subparsers):
     p.add_argument("--max-samples", type=int, default=None, help="use the first N raw samples")
     p.add_argument("--quantisation", type=float, default=None, help="LSB, same unit as data")
     p.add_argument("--threshold", type=float, default=0.99, help="decision threshold (0.99)")
+    p.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="parameters from the grid's nodes (default: the decided structure's refined, "
+        "continuous posterior)",
+    )
     p.add_argument("--json", default=None, help="summary JSON path")
     p.add_argument("--plot", default=None, help="figure path")
     p.set_defaults(handler=identify_command)
@@ -1288,6 +1294,7 @@ def identify_command(args) -> int:
             decimate_by=args.decimate,
             quantisation=args.quantisation,
             threshold=args.threshold,
+            refine=not args.no_refine,
         )
     except ValueError as err:
         raise SystemExit(f"error: {err}") from err

@@ -281,10 +281,13 @@ def test_cli_nan_record_and_short_record(npz, tmp_path, capsys):
     assert set(out["final_probabilities"]) == {"WN+B", "WN+B+GM"}
     assert "arw_deg_sqrt_h" in out["physical"]["WN+B"] and fig.stat().st_size > 0
     assert all(np.isfinite(v) for v in out["final_probabilities"].values())
-    capsys.readouterr()
+    first = capsys.readouterr().out  # the parameters' source is said: refined, or why not
+    assert "parameters from its refined posterior" in first or "(refinement: " in first
+    assert out["refinement"]["structure"] in ("WN+B", "WN+B+GM")
     # too short for any decision: said, not crashed (and GM left out, with a note)
-    assert cli.main([*argv, "WN+B+RW", "--max-samples", "40"]) == 0
+    assert cli.main([*argv, "WN+B+RW", "--max-samples", "40", "--no-refine"]) == 0
     text = capsys.readouterr().out
+    assert "refined posterior" not in text
     # (the RW grid starts at the 40-sample record's detectability limit, so WN+B may win)
     assert ("no decision" in text or "decided" in text) and "WN+B+GM left out" in text
 
