@@ -554,6 +554,26 @@ def _min_detectable(spec_of, base, wn_alts, kl_min, lo, hi):
     return math.exp(b)
 
 
+def node_spectra(vals: dict, rate_hz: float, om, q_var: float = 0.0, fl_unit=None) -> np.ndarray:
+    """(M, F) per-sample spectral densities at angular frequencies `om` of M parameter sets
+    (`vals`: {name: (M,)} of grid parameters, per sample at `rate_hz`): WN (+ RW) (+ GM, 2GM)
+    (+ FL, whose spectrum is B² × `fl_unit`) + a fixed white `q_var` (quantisation)."""
+    m = len(next(iter(vals.values())))
+    out = np.full((m, np.size(om)), q_var)
+    out += np.asarray(vals["sigma_wn"])[:, None] ** 2
+    if "sigma_rw" in vals:
+        out += np.asarray(vals["sigma_rw"])[:, None] ** 2 / (4 * np.sin(om / 2) ** 2)
+    for a, b in (("sigma_gm", "tau_gm"), ("sigma_gm2", "tau_gm2")):
+        if a in vals:
+            for j, (sg, tg) in enumerate(zip(vals[a], vals[b], strict=True)):
+                out[j] += _spectrum("GM", (sg, tg), rate_hz, om)
+    if "b_fl" in vals:
+        if fl_unit is None:
+            raise ValueError("spectra with FL need its unit spectrum (fl_unit)")
+        out += np.asarray(vals["b_fl"])[:, None] ** 2 * np.asarray(fl_unit)[None, :]
+    return out
+
+
 def lookalike_nodes(node_specs, family_specs, wts, kl_min: float) -> np.ndarray:
     """(M,) bool: the nodes (rows of `node_specs`, binned spectra) within `kl_min` nats
     (Whittle, weights `wts`) of some member of any of the smaller families (`family_specs`,
@@ -669,20 +689,6 @@ def candidate_hypotheses(
         fam_fl = np.geomspace(fl_axis[0], fl_axis[-1], 20)
     white_p = fam_wn[:, None] ** 2 + q_var
 
-    def spec_nodes(vals: dict) -> np.ndarray:
-        m = len(next(iter(vals.values())))
-        out = np.full((m, om_b.size), q_var)
-        out += np.asarray(vals["sigma_wn"])[:, None] ** 2
-        if "sigma_rw" in vals:
-            out += np.asarray(vals["sigma_rw"])[:, None] ** 2 / (4 * np.sin(om_b / 2) ** 2)
-        for a, b in (("sigma_gm", "tau_gm"), ("sigma_gm2", "tau_gm2")):
-            if a in vals:
-                for j, (sg, tg) in enumerate(zip(vals[a], vals[b], strict=True)):
-                    out[j] += _spectrum("GM", (sg, tg), f, om_b)
-        if "b_fl" in vals:
-            out += np.asarray(vals["b_fl"])[:, None] ** 2 * fl_unit_b[None, :]
-        return out
-
     def family(kind: str) -> np.ndarray:
         """Spectra of a smaller structure's (continuous) family: WN+RW, WN+GM or WN+FL."""
         if kind == "RW":
@@ -747,7 +753,12 @@ def candidate_hypotheses(
         mass = masses[mass_key] if smaller else 0.0
         if smaller and (g.prune or mass > 0):
             vals = {k: np.asarray(v) for k, v in h.nodes().items()}
-            look = lookalike_nodes(spec_nodes(vals), [family(k) for k in smaller], wts, g.kl_min)
+            look = lookalike_nodes(
+                node_spectra(vals, f, om_b, q_var, fl_unit_b if fl_taus else None),
+                [family(k) for k in smaller],
+                wts,
+                g.kl_min,
+            )
             fams = " or ".join("WN+B+" + k for k in smaller)
             n_look = int(look.sum())
             if g.prune:
@@ -845,9 +856,12 @@ class GridPrior(eqx.Module):
 
 
 def _log_span(values) -> tuple:
-    u = np.unique(np.log(np.asarray(values, dtype=float)))
-    step = float(np.median(np.diff(u))) if u.size > 1 else 0.1
-    return float(u[0] - step / 2), float(u[-1] + step / 2)
+    """log of the outer cell edges of log-spaced nodes (`refine`'s cells; ±5 % for one node)."""
+    from .refine import _cell_edges
+
+    xs = np.unique(np.asarray(values, dtype=float))
+    lo, hi = _cell_edges(xs) if xs.size > 1 else (xs[0] / 1.05, xs[0] * 1.05)
+    return math.log(lo), math.log(hi)
 
 
 def grid_prior(h: Hypothesis) -> GridPrior:
@@ -1085,8 +1099,9 @@ def identify(
             else {}
         )
     best = names[int(np.argmax(probs[-1]))]
+    decided, decided_t = final_decision(probs, saved, names, threshold, f)
     refinement = grid_theta = grid_theta_sd = None
-    target = final_decision(probs, saved, names, threshold, f)[0] or best
+    target = decided or best
     if refine and structure_params(target):
         k = names.index(target)
         refinement = refine_parameters(
@@ -1106,7 +1121,6 @@ def identify(
             )
     first = names[dec] if dec >= 0 else None
     first_t = float((int(res.decision_step) + 1) / f) if dec >= 0 else None
-    decided, decided_t = final_decision(probs, saved, names, threshold, f)
     if decided is not None and decided == first:
         k = names.index(first)
         later = saved >= int(res.decision_step)

@@ -246,16 +246,7 @@ def family_distances(truth, length, flicker_taus=()):
     gm = np.array([[idn._spectrum("GM", (a, t), RATE, om) for t in tg] for a in sg])
     gm = gm.reshape(-1, om.size)
 
-    def spec(th):
-        out = np.full(om.shape, th["sigma_wn"] ** 2)
-        if "sigma_rw" in th:
-            out = out + th["sigma_rw"] ** 2 / (4 * np.sin(om / 2) ** 2)
-        for a, b in (("sigma_gm", "tau_gm"), ("sigma_gm2", "tau_gm2")):
-            if a in th:
-                out = out + idn._spectrum("GM", (th[a], th[b]), RATE, om)
-        if "b_fl" in th:
-            out = out + idn._spectrum("FL", (th["b_fl"], flicker_taus), RATE, om)
-        return out
+    fl_unit = idn._spectrum("FL", (1.0, flicker_taus), RATE, om) if flicker_taus else None
 
     def kl(st, q):
         r = st / q
@@ -263,7 +254,7 @@ def family_distances(truth, length, flicker_taus=()):
 
     out = {}
     for name, th in truth.items():
-        st = spec(th)
+        st = idn.node_spectra({k: [v] for k, v in th.items()}, RATE, om, fl_unit=fl_unit)[0]
         d = {"WN+B": min(float(kl(st, np.full(om.shape, c * c))) for c in wn)}
         d["WN+B+RW"] = min(float(kl(st, c * c + rw).min()) for c in wn)
         d["WN+B+GM"] = min(float(kl(st, c * c + gm).min()) for c in wn)

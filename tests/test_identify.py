@@ -207,7 +207,8 @@ def test_grid_prior_is_a_normalised_log_uniform_density_on_the_grid():
 
 def test_refined_parameters_match_dense_grid_quadrature():
     """The refined posterior (Laplace region, 5×5 Gauss–Hermite nodes) against brute force: a
-    dense 41×41 product grid over the same prior density (cell volumes × pdf)."""
+    dense 41×81 product grid over the whole support of the same prior density (cell volumes ×
+    pdf), laid out without the refinement's results."""
     f, n = 1.0, 3000
     y0 = _white_record(n)
     (h,) = idn.candidate_hypotheses(y0, f, ["WN+B+RW"])
@@ -218,10 +219,12 @@ def test_refined_parameters_match_dense_grid_quadrature():
     pr = idn.refine_parameters(h, y, f)
     assert pr.refined, pr
     prior = idn.grid_prior(h)
-    axes = {
-        k: np.exp(np.linspace(-5, 5, 41) * pr.laplace_sd[k] / pr.map_theta[k]) * pr.map_theta[k]
-        for k in ("sigma_wn", "sigma_rw")
-    }
+    nodes = {k: np.unique(np.asarray(v)) for k, v in h.nodes().items()}
+    axes = {}  # midpoints of equal log-cells over the whole prior support (the grid's cells)
+    for k, m in (("sigma_wn", 41), ("sigma_rw", 81)):
+        r = math.sqrt(nodes[k][1] / nodes[k][0])
+        a, b = math.log(nodes[k][0] / r), math.log(nodes[k][-1] * r)
+        axes[k] = np.exp(a + (np.arange(m) + 0.5) * (b - a) / m)
     dense = aj.Hypothesis(h.model, axes, prior=prior)
     ts = jnp.arange(1, n + 1) / f
     ref = aj.run_bank([dense], jnp.asarray(y), ts, save_every=n)
@@ -229,7 +232,7 @@ def test_refined_parameters_match_dense_grid_quadrature():
         m_ref, sd_ref = float(ref.theta_mean[0][k][-1]), float(ref.theta_sd[0][k][-1])
         assert abs(pr.theta[k] - m_ref) < 0.03 * sd_ref, (k, pr.theta[k], m_ref, sd_ref)
         assert pr.theta_sd[k] == pytest.approx(sd_ref, rel=0.03), k
-    # the grid's own posterior SD of σ_w is not the record's when its nodes are coarse
+    # the coarse grid's mean agrees with the refined one within its SDs
     coarse = aj.run_bank([h], jnp.asarray(y), ts, save_every=n)
     assert abs(float(coarse.theta_mean[0]["sigma_rw"][-1]) - pr.theta["sigma_rw"]) < (
         3 * pr.theta_sd["sigma_rw"]
