@@ -887,7 +887,9 @@ def grid_prior(h: Hypothesis) -> GridPrior:
 @dataclasses.dataclass
 class ParameterRefinement:
     """The refined (continuous) posterior of one structure's parameters (`refine_parameters`).
-    status: "refined", or why the grid's posterior stands (refine's statuses)."""
+    status: "refined" (Laplace region), "truncated" (posterior on a local grid clipped to the
+    prior's support: mode on its edge or no positive-definite Hessian), or why the grid's
+    posterior stands (refine's statuses)."""
 
     structure: str
     status: str
@@ -902,18 +904,28 @@ class ParameterRefinement:
 
     @property
     def refined(self) -> bool:
-        return self.status == "refined"
+        return self.status in ("refined", "truncated")
 
 
 def refine_parameters(
-    h: Hypothesis, y, rate_hz: float, *, log_weights=None, num_nodes: int | None = None
+    h: Hypothesis,
+    y,
+    rate_hz: float,
+    *,
+    log_weights=None,
+    num_nodes: int | None = None,
+    fallback: str | None = "grid",
 ) -> ParameterRefinement:
     """The posterior of a structure's parameters off its grid: `adaptive_jax.refine` lays a
     Gauss–Hermite grid (`num_nodes` per axis: 5 up to 4 parameters, 3 beyond) over the Laplace
     approximation of p(θ | record) under the `grid_prior`, and the bank re-run on it gives the
     posterior mean and SD. A grid node spacing wider than the posterior leaves the grid's
     posterior on the nearest node, with the grid's SD, not the record's; the refined one is
-    the record's. `log_weights`: the coarse run's final node log-weights (else evaluated)."""
+    the record's. Where the posterior presses against the edge of the grid's support (a τ at
+    the end of its range) there is no Laplace region: with `fallback="grid"` (default) the
+    posterior is then followed on a local midpoint grid clipped to the support (5 cells per
+    axis up to 4 parameters, 4 beyond; status "truncated"); None keeps the grid's posterior.
+    `log_weights`: the coarse run's final node log-weights (else evaluated)."""
     from ._bank import run_bank
     from .refine import refine
 
@@ -927,6 +939,7 @@ def refine_parameters(
     new, rep = refine(
         [h], y, ts, priors=[prior], num_nodes=nn,
         coarse=None if log_weights is None else [log_weights],
+        fallback=fallback, fallback_nodes=5 if d <= 4 else 4,
     )  # fmt: skip
     e = rep[0]
     if not e.refined:
@@ -944,7 +957,7 @@ def refine_parameters(
         else {}
     )
     return ParameterRefinement(
-        h.name, "refined", e.message, theta, theta_sd, bias, e.map_theta, e.laplace_sd,
+        h.name, e.status, e.message, theta, theta_sd, bias, e.map_theta, e.laplace_sd,
         e.num_nodes, time.perf_counter() - t0,
     )  # fmt: skip
 

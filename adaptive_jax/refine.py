@@ -98,7 +98,11 @@ class HypothesisRefinement:
     coarse grid's outer cell edge with the grid-implied prior), "too_wide" (an angle's Laplace
     region spans more than a period),
     "no_covariance_axes" (only mean axes: nothing to refine), "no_prior_pdf" (an explicit node
-    list needs `priors=`).
+    list needs `priors=`). With `refine(..., fallback="grid")`, "truncated": no Laplace region
+    inside the support (mode on its edge, −∇² log p not positive definite even with the
+    autodiff Hessian, optimiser not converged, or Laplace nodes outside the support), so the
+    posterior was followed on a local midpoint grid in u clipped to the prior's support
+    (`message` says why and how many passes); it counts as refined.
     """
 
     name: str
@@ -126,7 +130,7 @@ class HypothesisRefinement:
 
     @property
     def refined(self) -> bool:
-        return self.status == "refined"
+        return self.status in ("refined", "truncated")
 
     @property
     def converged(self) -> bool:
@@ -829,6 +833,8 @@ def refine(
     structure: str = "auto",
     coarse: BankResult | Sequence | None = None,
     exact_hessian: bool = False,
+    fallback: str | None = None,
+    fallback_nodes: int = 5,
 ) -> tuple[list[Hypothesis], RefineReport]:
     """Refine each hypothesis' grid over its covariance parameters onto its Laplace region.
 
@@ -864,6 +870,15 @@ def refine(
             evaluation of the objective at those nodes (marginalised over the mean nodes).
         exact_hessian: with `LatticeNewton`, replace the fitted Laplace Hessian by the autodiff
             one at the mode (forward over forward mode: about 8 passes over the record).
+        fallback: None (default): where no Laplace region exists the coarse grid is kept.
+            "grid": where the mode lies on the edge of the prior's support, where −∇² log p is
+            not positive definite (after a retry with the autodiff Hessian), where the
+            optimiser did not converge, or where Laplace nodes fall outside the support, lay a
+            product midpoint grid of `fallback_nodes` cells per covariance axis in u over ±3
+            SDs of the posterior, clipped to the support's bounding box, and move it to the
+            grid posterior's mean and SDs until they settle (up to 6 batched passes): the
+            truncated posterior, status "truncated".
+        fallback_nodes: cells per covariance axis of that grid.
 
     Returns (hypotheses, report): a refined hypothesis where the refinement succeeded and the
     input hypothesis (unchanged) where it did not, with the reason in the report. Hypotheses
@@ -881,6 +896,10 @@ def refine(
         raise ValueError(f"width must be > 0, got {width}")
     if rule not in ("regular", "gauss-hermite"):
         raise ValueError(f"rule must be 'regular' or 'gauss-hermite', got {rule!r}")
+    if fallback not in (None, "grid"):
+        raise ValueError(f"fallback must be None or 'grid', got {fallback!r}")
+    if int(fallback_nodes) != fallback_nodes or fallback_nodes < 2:
+        raise ValueError(f"fallback_nodes must be an integer ≥ 2, got {fallback_nodes}")
     # (BFGS: tolerances of 1e-5 in the whitened coordinates = 1e-5 posterior SDs; the objective,
     # a sum over the whole record, is noisy at ~1e-8 in log p, and tighter tolerances make the
     # Armijo line search spend tens of steps on noise after BFGS has converged)
@@ -914,7 +933,8 @@ def refine(
             h, plan, logw, priors[k], ys_a, ts_a,
             num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
             max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
-            structure=structure, exact_hessian=exact_hessian,
+            structure=structure, exact_hessian=exact_hessian, fallback=fallback,
+            fallback_nodes=int(fallback_nodes),
         )  # fmt: skip
         out_h.append(nh)
         entries.append(entry)
@@ -922,7 +942,8 @@ def refine(
 
 
 def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotate, solver,
-                max_steps, newton_tol, mode_threshold, structure, exact_hessian):  # fmt: skip
+                max_steps, newton_tol, mode_threshold, structure, exact_hessian, fallback,
+                fallback_nodes):  # fmt: skip
     names = h.names
     cov_axes, mean_axes = plan.cov_axes, plan.mean_axes
     if not h.product and mean_axes:
@@ -1050,10 +1071,13 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
             f"{len(cov_names)}: pass solver=optx.BFGS(...)"
         )
 
-    def fit_from(th):
-        u0 = jnp.asarray(
+    def u_of(th):
+        return np.asarray(
             [float(_to_u(k, jnp.asarray(th[n]))) for n, k in zip(cov_names, kinds, strict=True)]
         )
+
+    def fit_from(th):
+        u0 = jnp.asarray(u_of(th))
         if not lattice:
             return jax.device_get(_fit(problem, u0, spacing, ys, ts, solver, int(max_steps)))
         out = jax.device_get(
@@ -1088,7 +1112,49 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     base.update(
         map_theta=theta_map, map_u=u, result=result, steps=steps, log_target=float(fit["value"])
     )
+    mean_first = {names[a]: float(np.asarray(h.axis_values[a])[0]) for a in mean_axes}
+
+    def truncated(c, cov, reason):
+        """The local midpoint grid clipped to the support (fallback="grid")."""
+        rot = len(cov_names) >= 2 and not mean_axes
+        out = _local_grid(
+            problem, mean_first, c, cov, ys, ts, fallback_nodes, 3.0, 6, rotate and rot
+        )
+        if out is None:
+            return keep("nonfinite", f"{reason}; no finite posterior on the local grid")
+        U, logvol, axes_u, passes, settled, cut = out
+        base["message"] = (
+            f"{reason}: local {fallback_nodes}^{len(cov_names)} midpoint grid"
+            + (" on the posterior's principal axes" if axes_u is None and rot else "")
+            + f", {passes} pass(es), "
+            + ("settled" if settled else "mean and covariance still moving")
+            + ("; cut by the prior's support" if cut else "")
+        )
+        if axes_u is None:
+            new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, np.full(len(U), logvol))
+        else:
+            du = [np.log(ax[1] - ax[0]) if ax.size > 1 else 0.0 for ax in axes_u]
+            new = _product_hypothesis(
+                h,
+                problem,
+                cov_axes,
+                axes_u,
+                [np.full(ax.size, v) for ax, v in zip(axes_u, du, strict=True)],
+            )
+        if not np.any(np.isfinite(np.asarray(new.log_prior))):
+            return keep("nonfinite", "every local grid node lies outside the prior's support")
+        base["num_nodes"] = new.num_nodes
+        return new, HypothesisRefinement(**{**base, "status": "truncated"})
+
+    def diag_cov(H):
+        """Conditional variances 1/H_ii where positive, else the coarse node step's square."""
+        dg = np.diag(H) if H is not None and np.all(np.isfinite(H)) else np.zeros(len(spacing))
+        return np.diag(np.where(dg > 0, 1.0 / np.maximum(dg, 1e-300), spacing**2))
+
     if lattice and bool(fit["boundary"]):
+        if fallback == "grid":
+            c = u if np.all(np.isfinite(u)) else u_of(start)
+            return truncated(c, diag_cov(H), "mode on the support's edge")
         return keep(
             "at_boundary",
             "the posterior's mode lies on the edge of the prior's support (the optimiser's "
@@ -1099,7 +1165,18 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     eig = np.linalg.eigvalsh(H)
     # curvature below 1e-8 (a Laplace SD in u above 1e4) counts as flat, not as a mode
     pd = bool(eig[0] > 1e-8 * max(abs(eig[-1]), 1.0))
+    if not pd and fallback == "grid" and lattice and not exact_hessian:
+        # a lattice fit with points outside the support can leave a direction unfitted
+        _, g2, H2 = jax.device_get(_derivatives(problem, jnp.asarray(u), ys, ts))
+        g2, H2 = np.asarray(g2, dtype=float), np.asarray(H2, dtype=float)
+        if np.all(np.isfinite(H2)) and np.all(np.isfinite(g2)):
+            e2 = np.linalg.eigvalsh(H2)
+            if e2[0] > 1e-8 * max(abs(e2[-1]), 1.0):
+                H, grad, eig, pd, exact_hessian = H2, g2, e2, True, True
+                base["message"] = "lattice Hessian not positive definite: autodiff Hessian"
     base["hessian_pd"] = pd
+    if not pd and fallback == "grid":
+        return truncated(u, diag_cov(H), "−∇² log p not positive definite")
     if not pd:
         dec = float(np.linalg.norm(grad))
         base["newton_decrement"] = dec
@@ -1118,6 +1195,8 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         laplace_cov=Ct,
         laplace_sd={n: float(math.sqrt(Ct[i, i])) for i, n in enumerate(cov_names)},
     )
+    if (result != "successful" or dec > newton_tol) and fallback == "grid":
+        return truncated(u, C, f"optimiser: {result}, Newton decrement {dec:.3g} SD")
     if result != "successful" or dec > newton_tol:
         return keep(
             "not_converged",
@@ -1143,21 +1222,35 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     else:
         sd_u = np.sqrt(np.diag(C))
         axes_u = [u[i] + sd_u[i] * rules[i][0] for i in range(d)]
-        mesh = np.meshgrid(*axes_u, indexing="ij")
-        U = np.stack([m.reshape(-1) for m in mesh], -1)
+        U = np.stack([m.reshape(-1) for m in np.meshgrid(*axes_u, indexing="ij")], -1)
     logs = [i for i, k in enumerate(kinds) if k == "log"]
     if not np.all(np.isfinite(U)) or (logs and np.max(np.abs(U[:, logs])) > 700):
         return keep("too_wide", "the Laplace region overflows the parametrisation")
-    if not rotated:
-        logq = sum(
-            np.meshgrid(*[rules[i][1] + math.log(sd_u[i]) for i in range(d)], indexing="ij")[
-                i
-            ].reshape(-1)
-            for i in range(d)
+    if rotated:
+        new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq)
+    else:
+        new = _product_hypothesis(
+            h, problem, cov_axes, axes_u, [rules[i][1] + math.log(sd_u[i]) for i in range(d)]
         )
+    lp_new = np.asarray(new.log_prior)
+    if fallback == "grid" and not np.all(np.isfinite(lp_new)):
+        return truncated(u, C, "Laplace nodes outside the prior's support")
+    if not np.any(np.isfinite(lp_new)):
+        return keep("nonfinite", "every refined node lies outside the prior's support")
+    base["num_nodes"] = new.num_nodes
+    entry = HypothesisRefinement(**{**base, "status": "refined"})
+    return new, entry
+
+
+def _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u=None):
+    """The refined hypothesis on covariance nodes U (rows in u) with log quadrature weights
+    logq in u: an explicit node list, or with `axes_u` the product of those axes (U their mesh)
+    and of the untouched mean axes. Node weights = prior pdf × quadrature weight × |dθ/du|."""
+    names, kinds, cov_names = h.names, problem.kinds, problem.cov_names
+    if axes_u is not None:
         axes_theta = [np.asarray(_from_u(k, jnp.asarray(axes_u[i]))) for i, k in enumerate(kinds)]
         vols = [_log_cell_volume(ax, None) for ax in axes_theta]
-        vol_hyp = sum(np.meshgrid(*vols, indexing="ij")[i].reshape(-1) for i in range(d))
+        vol_hyp = sum(np.meshgrid(*vols, indexing="ij")[i].reshape(-1) for i in range(len(vols)))
     else:
         vol_hyp = np.zeros(U.shape[0])
     logjac = (
@@ -1166,14 +1259,17 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         else np.zeros(U.shape[0])
     )
     correction = logq + logjac - vol_hyp
-    qprior = _QuadraturePrior(log_pdf, jnp.asarray(U), jnp.asarray(correction), cov_names, kinds)
-    theta_nodes = {
-        n: np.asarray(_from_u(k, jnp.asarray(U[:, i])))
-        for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
-    }
+    qprior = _QuadraturePrior(
+        problem.log_pdf, jnp.asarray(U), jnp.asarray(correction), cov_names, kinds
+    )
     circ = {names[a]: h.periods[a] for a in mean_axes if h.periods[a] is not None}
-    if rotated:
-        grid = Nodes(theta_nodes)
+    if axes_u is None:
+        grid = Nodes(
+            {
+                n: np.asarray(_from_u(k, jnp.asarray(U[:, i])))
+                for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
+            }
+        )
     else:
         grid = {}
         for a, n in enumerate(names):
@@ -1182,12 +1278,122 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
                 grid[n] = np.asarray(_from_u(kinds[i], jnp.asarray(axes_u[i])))
             else:
                 grid[n] = np.asarray(h.axis_values[a])
-    new = Hypothesis(h.model, grid, prior=qprior, name=h.name, fixed=dict(h.fixed), circular=circ)
-    if not np.any(np.isfinite(np.asarray(new.log_prior))):
-        return keep("nonfinite", "every refined node lies outside the prior's support")
-    base["num_nodes"] = new.num_nodes
-    entry = HypothesisRefinement(**{**base, "status": "refined"})
-    return new, entry
+    return Hypothesis(h.model, grid, prior=qprior, name=h.name, fixed=dict(h.fixed), circular=circ)
+
+
+def _product_hypothesis(h, problem, cov_axes, axes_u, logq_axes):
+    """`_new_hypothesis` on the product of the 1-D axes in u with per-axis log weights."""
+    mesh = np.meshgrid(*axes_u, indexing="ij")
+    U = np.stack([m.reshape(-1) for m in mesh], -1)
+    logq = sum(m.reshape(-1) for m in np.meshgrid(*logq_axes, indexing="ij"))
+    mean_axes = tuple(a for a in range(len(h.names)) if a not in cov_axes)
+    return _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u)
+
+
+def _support_box(problem, mean_first, c, L, lo, hi, max_points=20000, passes=3):
+    """The bounding box, inside [lo, hi] (in z, u = c + L z), of the cells of a trial product
+    grid whose midpoints lie in the prior's support; None if none does."""
+    d = lo.size
+    m = max(3, int(max_points ** (1.0 / d)))
+    for _ in range(passes):
+        dz = (hi - lo) / m
+        axes = [lo[i] + (np.arange(m) + 0.5) * dz[i] for i in range(d)]
+        Z = np.stack([g.reshape(-1) for g in np.meshgrid(*axes, indexing="ij")], -1)
+        lp = np.asarray(_prior_at(problem, jnp.asarray(c[None, :] + Z @ L.T), mean_first))
+        fin = np.isfinite(lp).reshape((m,) * d)
+        if not fin.any():
+            return None
+        new_lo, new_hi = lo.copy(), hi.copy()
+        for i in range(d):
+            along = np.flatnonzero(np.any(fin, axis=tuple(j for j in range(d) if j != i)))
+            new_lo[i] = lo[i] + along[0] * dz[i]
+            new_hi[i] = lo[i] + (along[-1] + 1) * dz[i]
+        if np.allclose(new_lo, lo) and np.allclose(new_hi, hi):
+            break
+        lo, hi = new_lo, new_hi
+    return lo, hi
+
+
+@eqx.filter_jit
+def _prior_at(problem: _Problem, U, mean_first):
+    """log prior pdf at the covariance points U (rows in u), mean parameters at `mean_first`."""
+
+    def one(u):
+        th = {**problem.fixed, **problem.theta_c(u), **mean_first}
+        return jnp.asarray(problem.log_pdf(th))
+
+    return jax.vmap(one)(U)
+
+
+def _frame(cov, rotate):
+    """L with L Lᵀ = cov (principal axes) or its diagonal part (axis-aligned)."""
+    if rotate:
+        lam, V = np.linalg.eigh(0.5 * (cov + cov.T))
+        return V * np.sqrt(np.maximum(lam, 1e-24 * max(lam.max(), 1e-300)))[None, :]
+    return np.diag(np.sqrt(np.maximum(np.diag(cov), 1e-24)))
+
+
+def _local_grid(problem, mean_first, c, cov, ys, ts, m, width, max_passes, rotate):
+    """Follow the posterior on a product midpoint grid of m cells per axis in z, u = c + L z
+    (L Lᵀ = cov: along its principal axes with `rotate`, else axis-aligned), over ±width,
+    clipped to the prior's support (a side cut by the support: the other side reaches 2·width
+    from the cut, where a pressed posterior has its tail), then moved to the grid posterior's
+    mean and covariance (plus a quarter cell of resolution) until they settle. Where an outer
+    cell on a side the support does not cut holds more than 15 % of the mass, the posterior
+    runs on past the grid: the next grid is centred on that side's edge instead. Returns
+    (U, log cell volume in u, axes in u or None when rotated, passes, settled, cut) of the
+    last grid evaluated, or None without a finite posterior."""
+    c = np.asarray(c, dtype=float)
+    cov = np.asarray(cov, dtype=float)
+    d = c.size
+    out = None
+    for p in range(1, max_passes + 1):
+        L = _frame(cov, rotate)
+        lo0, hi0 = np.full(d, -width), np.full(d, width)
+        box = _support_box(problem, mean_first, c, L, lo0, hi0)
+        if box is None:
+            return out
+        one_lo = (box[0] > lo0 + 1e-12) & ~(box[1] < hi0 - 1e-12)
+        one_hi = (box[1] < hi0 - 1e-12) & ~(box[0] > lo0 + 1e-12)
+        if one_lo.any() or one_hi.any():
+            lo0 = np.where(one_hi, box[1] - 2 * width, lo0)
+            hi0 = np.where(one_lo, box[0] + 2 * width, hi0)
+            box = _support_box(problem, mean_first, c, L, lo0, hi0)
+            if box is None:
+                return out
+        lo, hi = box
+        cut_lo, cut_hi = lo > lo0 + 1e-12, hi < hi0 - 1e-12
+        dz = (hi - lo) / m
+        axes = [lo[i] + (np.arange(m) + 0.5) * dz[i] for i in range(d)]
+        Z = np.stack([g.reshape(-1) for g in np.meshgrid(*axes, indexing="ij")], -1)
+        U = c[None, :] + Z @ L.T
+        lt = np.asarray(_node_log_targets(problem, jnp.asarray(U), ys, ts), dtype=float)
+        fin = np.isfinite(lt)
+        if not fin.any():
+            return out
+        w = np.where(fin, np.exp(lt - np.max(lt[fin])), 0.0)
+        w = w / w.sum()
+        mz = w @ Z
+        Sz = (Z - mz).T @ (w[:, None] * (Z - mz)) + np.diag((dz / 4) ** 2)
+        W = w.reshape((m,) * d)
+        run_on = np.zeros(d, bool)
+        for i in range(d):
+            marg = np.sum(W, axis=tuple(j for j in range(d) if j != i))
+            for side, cut, edge in ((0, cut_lo[i], lo[i]), (-1, cut_hi[i], hi[i])):
+                if not cut and marg[side] > 0.15 and not run_on[i]:
+                    run_on[i] = True
+                    mz[i], Sz[i, i] = edge, max(Sz[i, i], 1.0)
+        ev = np.linalg.eigvalsh(0.5 * (Sz + Sz.T))
+        settled = bool(
+            not run_on.any() and np.all(np.abs(mz) <= 0.5) and ev[0] >= 0.56 and ev[-1] <= 1.56
+        )
+        logvol = float(np.sum(np.log(dz)) + np.linalg.slogdet(L)[1])
+        axes_u = None if rotate else [c[i] + L[i, i] * axes[i] for i in range(d)]
+        out = (U, logvol, axes_u, p, settled, bool(cut_lo.any() or cut_hi.any()))
+        if settled:
+            break
+        c, cov = c + L @ mz, L @ Sz @ L.T
+    return out
 
 
 def _lengths(T: int, refine_at) -> list[int]:

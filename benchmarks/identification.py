@@ -145,6 +145,7 @@ def simulated(
     between=False,
     refine=True,
     truths_from=None,
+    true_only=False,
 ):
     ts = jnp.arange(1, length + 1) / RATE
     hyps, TRUTH = design_grid(
@@ -172,9 +173,12 @@ def simulated(
         keys = jax.random.split(jax.random.PRNGKey(seed + SEED_OFFSET[s]), runs)
         ys = jax.vmap(lambda k, m=model, th=th: aj.simulate(m, th, k, ts)[1][:, 0])(keys)
         k_true = names.index(s)
+        # --true-only: the true structure's bank alone (its node weights, hence its grid and
+        # refined posteriors, are those of the full bank; the identification is not measured)
+        hyps_run, k_run = ([hyps[k_true]], 0) if true_only else (hyps, k_true)
 
         @eqx.filter_jit
-        def run(ys, hyps=hyps, k_true=k_true):
+        def run(ys, hyps=hyps_run, k_true=k_run):
             def one(y):
                 r = aj.run_bank(hyps, y, ts, save_every=save_every, save_nodes=refine)
                 lw = r.log_weights[k_true][-1] if refine else None
@@ -187,8 +191,8 @@ def simulated(
         probs = np.asarray(probs)
         wall = time.perf_counter() - t0
         t = (np.arange(save_every - 1, length, save_every) + 1) / RATE
-        correct = probs[:, :, k_true] > 0.99  # (R, S)
-        ok = correct[:, -1]
+        correct = probs[:, :, k_run] > 0.99  # (R, S)
+        ok = correct[:, -1]  # --true-only: every run (P = 1 by construction)
         grid_mean = {k: np.asarray(v)[:, -1] for k, v in mean.items()}
         grid_sd = {k: np.asarray(v)[:, -1] for k, v in sd.items()}
         # the reported estimates (`identify`): the refined posterior of the decided structure,
@@ -215,14 +219,15 @@ def simulated(
                 calib[k]["grid"] = _calibration(grid_mean[k], grid_sd[k], th[k], ok)
         marks = [m for m in (300, 1000, 2000, 3000, 5000, 10000, 20000, 30000) if m <= length]
         out[s] = {
-            "fraction_correct_end": float(ok.mean()),
-            "fraction_correct_vs_time": {
-                f"{m:g}": float(correct[:, int(np.searchsorted(t, m))].mean()) for m in marks
-            },
-            "mean_final_probabilities": dict(
-                zip(names, probs[:, -1].mean(0).tolist(), strict=True)
-            ),
-            "min_final_p_true": float(probs[:, -1, k_true].min()),
+            "true_structure_only": bool(true_only),
+            "fraction_correct_end": None if true_only else float(ok.mean()),
+            "fraction_correct_vs_time": None
+            if true_only
+            else {f"{m:g}": float(correct[:, int(np.searchsorted(t, m))].mean()) for m in marks},
+            "mean_final_probabilities": None
+            if true_only
+            else dict(zip(names, probs[:, -1].mean(0).tolist(), strict=True)),
+            "min_final_p_true": None if true_only else float(probs[:, -1, k_true].min()),
             "calibration": calib,
             "refinement_status": statuses,
             "runs": runs,
@@ -354,6 +359,13 @@ def main():
         help="parameters from the grid's nodes (default: the decided structure's refined "
         "posterior, as `identify` reports them)",
     )
+    p.add_argument(
+        "--true-only",
+        action="store_true",
+        help="run each truth's own structure alone: the parameters' calibration in every run, "
+        "at a fraction of the cost (the identification, which needs the whole set, is not "
+        "measured: use where a full run has shown it)",
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     res = {}
@@ -385,6 +397,7 @@ def main():
             between=a.between_nodes,
             refine=not a.no_refine,
             truths_from=a.truths_from,
+            true_only=a.true_only,
         )
     if a.part in ("real", "both"):
         res["real"] = real(a.decimate, grid=grid, structures=a.structures)

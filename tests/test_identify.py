@@ -239,6 +239,46 @@ def test_refined_parameters_match_dense_grid_quadrature():
     )
 
 
+def test_posterior_pressed_on_the_grid_edge_is_the_truncated_one():
+    """A RW σ_w 1.5× the grid's top node: the posterior presses against the support's upper
+    edge, with no Laplace region. refine_parameters follows it on a local grid on its
+    principal axes cut by the support ("truncated"), against brute force: a dense 61×61
+    product grid over the whole support of the same prior, then one over its own mean ± 8 SD
+    (within the support)."""
+    f, n = 1.0, 3000
+    (h0,) = idn.candidate_hypotheses(_white_record(n), f, ["WN+B+RW"])
+    th = {"sigma_wn": 0.04, "sigma_rw": 1.5 * float(np.max(np.asarray(h0.nodes()["sigma_rw"])))}
+    y = _simulate("WN+B+RW", th, f, n, seed=5)
+    (h,) = idn.candidate_hypotheses(y, f, ["WN+B+RW"])
+    pr = idn.refine_parameters(h, y, f)
+    assert pr.status == "truncated" and pr.refined, pr
+    assert "cut by the prior's support" in pr.message, pr.message
+    kept = idn.refine_parameters(h, y, f, fallback=None)
+    assert not kept.refined and kept.theta is None, kept
+    prior = idn.grid_prior(h)
+    nodes = {k: np.unique(np.asarray(v)) for k, v in h.nodes().items()}
+    ts = jnp.arange(1, n + 1) / f
+    box = {}  # the whole support (the grid's cells), in log
+    for k in nodes:
+        r = math.sqrt(nodes[k][1] / nodes[k][0])
+        box[k] = (math.log(nodes[k][0] / r), math.log(nodes[k][-1] * r))
+    for _ in range(2):  # dense, then dense again over its own mean ± 8 SD within the support
+        axes = {k: np.exp(a + (np.arange(61) + 0.5) * (b - a) / 61) for k, (a, b) in box.items()}
+        dense = aj.Hypothesis(h.model, axes, prior=prior)
+        ref = aj.run_bank([dense], jnp.asarray(y), ts, save_every=n)
+        mom = {k: (float(ref.theta_mean[0][k][-1]), float(ref.theta_sd[0][k][-1])) for k in box}
+        for k, (a, b) in box.items():  # half-width ≥ 3 of the previous cells (log)
+            c, half = math.log(mom[k][0]), max(8 * mom[k][1] / mom[k][0], 3 * (b - a) / 61)
+            box[k] = (max(a, c - half), min(b, c + half))
+    # (5 cells per axis on the principal axes, cut obliquely by the edge: means 0.1-0.3 SD off)
+    for k, (m_ref, sd_ref) in mom.items():
+        assert abs(pr.theta[k] - m_ref) < 0.35 * sd_ref, (k, pr.theta[k], m_ref, sd_ref)
+        assert pr.theta_sd[k] == pytest.approx(sd_ref, rel=0.15), (k, pr.theta_sd[k], sd_ref)
+    # pressed: the posterior of σ_w sits within a few SDs of the support's upper edge
+    edge = nodes["sigma_rw"][-1] * math.sqrt(nodes["sigma_rw"][-1] / nodes["sigma_rw"][-2])
+    assert edge - 4 * pr.theta_sd["sigma_rw"] < pr.theta["sigma_rw"] < edge
+
+
 # ------------------------------------------------------------------------------------------
 # Bad input and the CLI
 

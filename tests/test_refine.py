@@ -325,6 +325,34 @@ def test_mode_on_the_edge_of_the_prior_support_is_reported(problem_1d):
     assert e.map_theta["sigma"] == pytest.approx(edge, rel=0.05)
 
 
+@pytest.mark.parametrize("cells, tol_sd", [(5, 0.15), (9, 0.08)])
+def test_mode_on_the_edge_with_the_grid_fallback_gives_the_truncated_posterior(
+    problem_1d, cells, tol_sd
+):
+    """The same data and grid with fallback="grid": the posterior truncated to the support
+    (pressed against its edge, an exponential-like tail inward) on a local midpoint grid,
+    against the dense Gaussian likelihood integrated over that support (numpy). The pressed
+    posterior's SD is resolved to the grid's cells: 12 % low on 5 cells, 7 % on 9."""
+    model, ys, ts, _ = problem_1d
+    h = aj.Hypothesis(model, {"sigma": aj.log_axis(0.01, 0.2, 5)})
+    hyps, rep = refine([h], ys, ts, fallback="grid", fallback_nodes=cells)
+    e = rep[0]
+    assert e.status == "truncated" and e.refined and "support's edge" in e.message, rep
+    assert hyps[0] is not h and hyps[0].num_nodes == cells
+    r = math.sqrt((0.2 / 0.01) ** (1 / 4))
+    logZ, mean, sd = ref.white_sigma_quadrature(model, ys, ts, 0.01 / r, 0.2 * r, 40000)
+    z, mom = bank_moments(hyps, ys, ts, ["sigma"])
+    assert abs(mom["sigma"][0] - mean) < 0.1 * sd, (mom, mean, sd)
+    assert mom["sigma"][1] == pytest.approx(sd, rel=tol_sd)
+    assert z == pytest.approx(logZ, abs=0.1)
+    # an interior mode is untouched by the fallback: the Laplace region as without it
+    h2 = aj.Hypothesis(model, {"sigma": aj.log_axis(0.01, 100.0, 9)}, prior=PRIOR1)
+    (a,), ra = refine([h2], ys, ts, priors=[PRIOR1], fallback="grid")
+    (b,), rb = refine([h2], ys, ts, priors=[PRIOR1])
+    assert ra[0].status == rb[0].status == "refined"
+    np.testing.assert_allclose(a.nodes()["sigma"], b.nodes()["sigma"], rtol=1e-12)
+
+
 # --------------------------------------------------------------------------------------------
 # Mean axes (regression path) are kept as they are
 
@@ -411,3 +439,7 @@ def test_bad_arguments_raise_value_error(problem_1d):
         refine([h], ys, ts, coarse=[None, None])
     with pytest.raises(ValueError, match="shape"):
         refine([h], ys, ts, coarse=[np.zeros(3)])
+    with pytest.raises(ValueError, match="fallback must be"):
+        refine([h], ys, ts, fallback="laplace")
+    with pytest.raises(ValueError, match="fallback_nodes"):
+        refine([h], ys, ts, fallback="grid", fallback_nodes=1)
