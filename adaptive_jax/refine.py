@@ -26,6 +26,15 @@ each hypothesis by one laid over its Laplace approximation:
    volume of each node in the original parameter space, so re-running the bank gives the
    posterior and a log-evidence that is a quadrature of ∫ L(θ) p(θ) dθ over the refined region.
 
+No Laplace region. Where the mode lies on the edge of the prior's support (a grid-implied
+prior's outer cell edge, a τ at the end of its range), where −∇² log p is not positive definite,
+or where the optimiser stops short, there is no Gaussian to lay nodes on, and by default the
+coarse grid is kept (with the reason). `fallback="grid"` follows the posterior instead on a
+local product midpoint grid in u along its principal axes (from the Hessian, or the conditional
+SDs), cut to the bounding box of the prior's support, and moved to that grid's posterior mean
+and covariance until they settle (a few batched passes): the truncated posterior, with the
+resolution of its cells (a posterior pressed against an edge: SDs 5-12 % low on 5 cells).
+
 Mean axes. Parameters that enter only χ and x0 (e.g. a heading K in a `Harmonic`) are not
 refined: their axes are kept node for node. The objective for θ_c is the log of the marginal
 over the mean grid, log Σ_j p(θ_c, m_j) vol_j L(θ_c, m_j), which the bank computes exactly for all
