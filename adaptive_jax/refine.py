@@ -110,7 +110,7 @@ class HypothesisRefinement:
     list needs `priors=`). With `refine(..., fallback="grid")`, "truncated": no Laplace region
     inside the support (mode on its edge, −∇² log p not positive definite even with the
     autodiff Hessian, optimiser not converged, or Laplace nodes outside the support), so the
-    posterior was followed on a local midpoint grid in u clipped to the prior's support
+    posterior was followed on a local midpoint grid in u cut to the prior's support
     (`message` says why and how many passes); it counts as refined.
     """
 
@@ -883,10 +883,11 @@ def refine(
             "grid": where the mode lies on the edge of the prior's support, where −∇² log p is
             not positive definite (after a retry with the autodiff Hessian), where the
             optimiser did not converge, or where Laplace nodes fall outside the support, lay a
-            product midpoint grid of `fallback_nodes` cells per covariance axis in u over ±3
-            SDs of the posterior, clipped to the support's bounding box, and move it to the
-            grid posterior's mean and SDs until they settle (up to 6 batched passes): the
-            truncated posterior, status "truncated".
+            product midpoint grid of `fallback_nodes` cells per covariance axis over ±3 SDs of
+            the posterior in u (along its principal axes where `rotate` applies), cut to the
+            bounding box of the support, and move it to the grid posterior's mean and
+            covariance until they settle (up to 6 batched passes): the truncated posterior,
+            status "truncated".
         fallback_nodes: cells per covariance axis of that grid.
 
     Returns (hypotheses, report): a refined hypothesis where the refinement succeeded and the
