@@ -1339,9 +1339,14 @@ def identify_command(args) -> int:
         print(f"{s:>12} {ident.probabilities[-1, k]:8.4f}  {txt}")
     rf = ident.refinement
     if rf is not None and rf.refined:
+        how = (
+            "Gauss–Hermite nodes over the Laplace region"
+            if rf.status == "refined"
+            else "midpoint nodes of a local grid cut to the grid's support: " + rf.message
+        )
         print(
-            f"{rf.structure}: parameters from its refined posterior ({rf.num_nodes} "
-            f"Gauss–Hermite nodes over the Laplace region, {rf.wall_s:.1f} s)"
+            f"{rf.structure}: parameters from its refined posterior ({rf.num_nodes} {how}, "
+            f"{rf.wall_s:.1f} s)"
         )
     print(ident.message())
     taus, adev, _ = allan_deviation(y, args.rate)
