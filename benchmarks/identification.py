@@ -10,6 +10,8 @@ the fraction of runs whose true structure has probability > 0.99 at the end and 
 times, and per parameter RMSE / RMS computed SD (in the decided-true runs) of the refined
 estimates (`refine_parameters`, what `identify` reports; `--no-refine` skips them) and of the
 grid's, and each truth's Whittle distance to the other families (`family_distances`).
+`--true-only` runs each truth's own structure alone: the calibration over every run at a
+fraction of the cost (its node weights are those of the full bank), no identification.
 Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation.
 Both parts use the default grids (`GridSpec()`: look-alike GM+RW / 2GM / FL+RW nodes
 soft-pruned to a small share of their hypothesis's prior); `--prune on` / `off` and
