@@ -88,7 +88,10 @@ Gauss–Hermite nodes over that region and the bank, re-run on them, gives the p
 SD. Where the likelihood is narrower than a node cell (a GM's σ and τ, and a walk beside a GM,
 at 10⁴ samples) the grid's posterior sits on the nearest node and its SD is the grid's, not the
 record's: with simulated truths halfway between nodes the errors were 1.3–2.3× the grid's SDs.
-`identify(..., refine=False)` reports the grid's.
+Where the posterior presses against the edge of the grid's extents (a τ at the bottom of its
+range, real records' posteriors), there is no Laplace region inside them: the posterior is then
+followed on a local midpoint grid cut to the extents (`refine(..., fallback="grid")`, status
+"truncated"). `identify(..., refine=False)` reports the grid's.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
 ``--hypotheses``), not by default. With WN+B+FL in the set 7 of the 18 ADIS16405 records are
@@ -887,9 +890,9 @@ def grid_prior(h: Hypothesis) -> GridPrior:
 @dataclasses.dataclass
 class ParameterRefinement:
     """The refined (continuous) posterior of one structure's parameters (`refine_parameters`).
-    status: "refined" (Laplace region), "truncated" (posterior on a local grid clipped to the
-    prior's support: mode on its edge or no positive-definite Hessian), or why the grid's
-    posterior stands (refine's statuses)."""
+    status: "refined" (Laplace region), "truncated" (no Laplace region inside the prior's
+    support: the posterior on a local grid cut to it), or why the grid's posterior stands
+    (refine's statuses)."""
 
     structure: str
     status: str
