@@ -907,7 +907,9 @@ class ParameterRefinement:
 
     @property
     def refined(self) -> bool:
-        return self.status in ("refined", "truncated")
+        from .refine import REFINED_STATUSES
+
+        return self.status in REFINED_STATUSES
 
 
 def refine_parameters(

@@ -76,6 +76,9 @@ __all__ = [
     "run_refined",
 ]
 
+# statuses of a refinement that replaced the coarse grid (Laplace region, or the local grid)
+REFINED_STATUSES = ("refined", "truncated")
+
 _RESULT_NAMES = (
     "successful",
     "max_steps_reached",
@@ -139,7 +142,7 @@ class HypothesisRefinement:
 
     @property
     def refined(self) -> bool:
-        return self.status in ("refined", "truncated")
+        return self.status in REFINED_STATUSES
 
     @property
     def converged(self) -> bool:
@@ -1140,17 +1143,7 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
             + ("settled" if settled else "mean and covariance still moving")
             + ("; cut by the prior's support" if cut else "")
         )
-        if axes_u is None:
-            new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, np.full(len(U), logvol))
-        else:
-            du = [np.log(ax[1] - ax[0]) if ax.size > 1 else 0.0 for ax in axes_u]
-            new = _product_hypothesis(
-                h,
-                problem,
-                cov_axes,
-                axes_u,
-                [np.full(ax.size, v) for ax, v in zip(axes_u, du, strict=True)],
-            )
+        new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, np.full(len(U), logvol), axes_u)
         if not np.any(np.isfinite(np.asarray(new.log_prior))):
             return keep("nonfinite", "every local grid node lies outside the prior's support")
         base["num_nodes"] = new.num_nodes
@@ -1158,7 +1151,7 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
 
     def diag_cov(H):
         """Conditional variances 1/H_ii where positive, else the coarse node step's square."""
-        dg = np.diag(H) if H is not None and np.all(np.isfinite(H)) else np.zeros(len(spacing))
+        dg = np.diag(H) if np.all(np.isfinite(H)) else np.zeros(len(spacing))
         return np.diag(np.where(dg > 0, 1.0 / np.maximum(dg, 1e-300), spacing**2))
 
     if lattice and bool(fit["boundary"]):
@@ -1239,9 +1232,9 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
     if rotated:
         new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq)
     else:
-        new = _product_hypothesis(
-            h, problem, cov_axes, axes_u, [rules[i][1] + math.log(sd_u[i]) for i in range(d)]
-        )
+        logq_axes = [rules[i][1] + math.log(sd_u[i]) for i in range(d)]
+        logq = sum(m.reshape(-1) for m in np.meshgrid(*logq_axes, indexing="ij"))
+        new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u)
     lp_new = np.asarray(new.log_prior)
     if fallback == "grid" and not np.all(np.isfinite(lp_new)):
         return truncated(u, C, "Laplace nodes outside the prior's support")
@@ -1289,15 +1282,6 @@ def _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u=None):
             else:
                 grid[n] = np.asarray(h.axis_values[a])
     return Hypothesis(h.model, grid, prior=qprior, name=h.name, fixed=dict(h.fixed), circular=circ)
-
-
-def _product_hypothesis(h, problem, cov_axes, axes_u, logq_axes):
-    """`_new_hypothesis` on the product of the 1-D axes in u with per-axis log weights."""
-    mesh = np.meshgrid(*axes_u, indexing="ij")
-    U = np.stack([m.reshape(-1) for m in mesh], -1)
-    logq = sum(m.reshape(-1) for m in np.meshgrid(*logq_axes, indexing="ij"))
-    mean_axes = tuple(a for a in range(len(h.names)) if a not in cov_axes)
-    return _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u)
 
 
 def _support_box(problem, mean_first, c, L, lo, hi, max_points=20000, passes=3):
