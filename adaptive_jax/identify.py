@@ -122,6 +122,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -605,13 +606,15 @@ def candidate_hypotheses(
     quantisation: float | None = None,
     grid: GridSpec | None = None,
     notes: list | None = None,
+    lookalikes: dict | None = None,
 ) -> list[Hypothesis]:
     """The candidate error structures with log-spaced grids from the data's scale and rate.
 
     `data`: the record the bank will see (already decimated), NaN = missing. `quantisation`:
     LSB of the (decimated) record's white quantisation, given as its per-sample SD² =
     q²/12 (pass q; for a record decimated by N pass q/√N). Structures whose grid cannot be
-    built are left out, with a line in `notes`.
+    built are left out, with a line in `notes`. `lookalikes` (a dict), when given, receives
+    the soft-pruned structures' `LookalikeDensity` (name → density), for `grid_prior`.
     """
     g = grid or GridSpec()
     y = np.asarray(data, dtype=float)
@@ -756,9 +759,10 @@ def candidate_hypotheses(
         mass = masses[mass_key] if smaller else 0.0
         if smaller and (g.prune or mass > 0):
             vals = {k: np.asarray(v) for k, v in h.nodes().items()}
+            fam_specs = [family(k) for k in smaller]
             look = lookalike_nodes(
                 node_spectra(vals, f, om_b, q_var, fl_unit_b if fl_taus else None),
-                [family(k) for k in smaller],
+                fam_specs,
                 wts,
                 g.kl_min,
             )
@@ -789,6 +793,11 @@ def candidate_hypotheses(
                     f"{s}: {n_look} of {look.size} nodes within {g.kl_min:g} nats of {fams} "
                     f"share prior mass {mass:g}"
                 )
+                if lookalikes is not None:
+                    lookalikes[s] = lookalike_density(
+                        h, mass, fam_specs, om_b, wts, q_var, f, g.kl_min,
+                        fl_unit_b if fl_taus else None,
+                    )  # fmt: skip
             elif n_look:
                 notes.append(f"{s}: every node is within {g.kl_min:g} nats of {fams} (uniform)")
         hyps.append(h)
@@ -827,6 +836,105 @@ def _hypothesis(structure, axes: dict, bias_sigma, q_sd, fl_taus=()) -> Hypothes
 # Continuous posterior of the parameters (refinement)
 
 
+class LookalikeDensity(eqx.Module):
+    """The soft pruning as a continuous prior factor (`grid_prior(h, lookalike)`): θ → log of
+    the factor by which a structure's log-uniform prior density is lowered where its spectrum
+    lies within `kl_min` nats (Whittle, binned Fourier frequencies) of a member of a nested
+    smaller family, and raised elsewhere, so that the look-alike region holds `mass` of the
+    prior, as the look-alike nodes do on the grid, and the density stays normalised. The
+    region's edge is smoothed over `width` nats of divergence, s(θ) = logistic((kl_min −
+    min KL)/width), and the factor is (1 − s) e^rest + s e^look, with e^look = mass / A,
+    e^rest = (1 − mass) / (1 − A) and A = E[s] under the log-uniform prior
+    (`lookalike_density` draws it), so the optimiser of the refined posterior sees a slope,
+    not a cliff."""
+
+    families: tuple  # arrays (F, B): binned spectra of the nested families' members
+    om: jnp.ndarray  # (B,) binned angular frequencies (rad per sample)
+    wts: jnp.ndarray  # (B,) Fourier frequencies per bin
+    fl_unit: jnp.ndarray | None  # (B,) FL's spectrum per unit B², when the structure has FL
+    log_look: jnp.ndarray  # log(mass / A)
+    log_rest: jnp.ndarray  # log((1 − mass) / (1 − A))
+    q_var: float = eqx.field(static=True)
+    rate_hz: float = eqx.field(static=True)
+    kl_min: float = eqx.field(static=True)
+    width: float = eqx.field(static=True, default=1.0)
+
+    def spectrum(self, theta):
+        """(B,) per-sample spectral density of the structure at θ (jnp: differentiable)."""
+        om = self.om
+        s = jnp.full(om.shape, self.q_var) + theta["sigma_wn"] ** 2
+        if "sigma_rw" in theta:
+            s = s + theta["sigma_rw"] ** 2 / (4 * jnp.sin(om / 2) ** 2)
+        for a, b in (("sigma_gm", "tau_gm"), ("sigma_gm2", "tau_gm2")):
+            if a in theta:
+                phi = jnp.exp(-1.0 / (self.rate_hz * theta[b]))
+                s = s + theta[a] ** 2 * (1 - phi**2) / (1 - 2 * phi * jnp.cos(om) + phi**2)
+        if "b_fl" in theta:
+            s = s + theta["b_fl"] ** 2 * self.fl_unit
+        return s
+
+    def min_kl(self, theta):
+        """min over the nested families' members p of KL(p ‖ structure at θ), nats."""
+        q = self.spectrum(theta)
+        out = jnp.inf
+        for fam in self.families:
+            r = fam / q
+            out = jnp.minimum(out, jnp.min(jnp.sum(self.wts * (r - 1 - jnp.log(r)), -1)))
+        return out
+
+    def share(self, theta):
+        """s(θ) in [0, 1]: how far θ is inside the look-alike region (smoothed edge)."""
+        return jax.nn.sigmoid((self.kl_min - self.min_kl(theta)) / self.width)
+
+    def __call__(self, theta):
+        s = self.share(theta)
+        return jnp.logaddexp(jnp.log1p(-s) + self.log_rest, jnp.log(s) + self.log_look)
+
+
+def lookalike_density(
+    h: Hypothesis, mass: float, families, om, wts, q_var, rate_hz, kl_min, fl_unit=None,
+    n_draws: int = 16384, seed: int = 0,
+) -> LookalikeDensity:  # fmt: skip
+    """The `LookalikeDensity` of candidate `h`, its look-alikes (of the nested `families`'
+    binned spectra) holding `mass` of its prior. A = E[s] under `grid_prior(h)` is drawn by
+    `n_draws` uniform points in log θ over the box of its support (self-normalised weights:
+    the prior pdf × the log-θ Jacobian), seeded, so the density is reproducible."""
+    if not 0 < mass < 1:
+        raise ValueError(f"need 0 < mass < 1, got {mass}")
+    dens = LookalikeDensity(
+        families=tuple(jnp.asarray(f) for f in families),
+        om=jnp.asarray(om),
+        wts=jnp.asarray(wts),
+        fl_unit=None if fl_unit is None else jnp.asarray(fl_unit),
+        log_look=jnp.asarray(0.0),
+        log_rest=jnp.asarray(0.0),
+        q_var=float(q_var),
+        rate_hz=float(rate_hz),
+        kl_min=float(kl_min),
+    )
+    base = grid_prior(h)
+    rng = np.random.default_rng(seed)
+    box = {}
+    for k, v in h.nodes().items():
+        lo, hi = _log_span(np.asarray(v, dtype=float))
+        if k.startswith("sigma_gm"):  # its span follows τ: the union over the τ nodes
+            lo, hi = float(np.min(base.lo[k])), float(np.max(base.hi[k]))
+        box[k] = (lo, hi)
+    U = {k: rng.uniform(a, b, n_draws) for k, (a, b) in box.items()}
+    th = {k: jnp.asarray(np.exp(u)) for k, u in U.items()}
+    lp = np.asarray(jax.vmap(base)(th)) + sum(U.values())
+    w = np.exp(lp - np.max(lp))  # 0 outside the support
+    s = np.asarray(jax.lax.map(dens.share, th, batch_size=512))
+    a = float(np.sum(w * s) / np.sum(w))
+    if not 0 < a < 1:
+        raise ValueError(f"{h.name}: the look-alike region holds {a:g} of the prior")
+    return eqx.tree_at(
+        lambda d: (d.log_look, d.log_rest),
+        dens,
+        (jnp.asarray(math.log(mass / a)), jnp.asarray(math.log1p(-mass) - math.log1p(-a))),
+    )
+
+
 class GridPrior(eqx.Module):
     """The continuous prior a candidate grid stands for (`grid_prior`): log-uniform on every
     parameter over its nodes' span widened by half a node step at each end, the GM σ span
@@ -840,8 +948,10 @@ class GridPrior(eqx.Module):
     log_tau: dict  # name -> log τ nodes its edges refer to (σ_gm*), else a dummy
     tau_of: dict = eqx.field(static=True)  # name -> its τ parameter's name, or None
     ordered: tuple = eqx.field(static=True)  # (τ₁, τ₂) name pairs with τ₂ > τ₁
+    lookalike: LookalikeDensity | None = None  # the soft pruning's factor, when asked
 
-    def __call__(self, theta):
+    def _log_uniform(self, theta):
+        """(log pdf of the log-uniform part, inside the support)."""
         out = jnp.zeros(())
         inside = jnp.asarray(True)
         for k in self.lo:
@@ -855,6 +965,16 @@ class GridPrior(eqx.Module):
             out = out - x - jnp.log(hi - lo)
         for a, b in self.ordered:
             inside = inside & (theta[b] > theta[a])
+        return out, inside
+
+    def support(self, theta):
+        """Whether θ lies in the support (without the look-alike factor's cost)."""
+        return self._log_uniform(theta)[1]
+
+    def __call__(self, theta):
+        out, inside = self._log_uniform(theta)
+        if self.lookalike is not None:
+            out = out + self.lookalike(theta)
         return jnp.where(inside, out, -jnp.inf)
 
 
@@ -867,8 +987,10 @@ def _log_span(values) -> tuple:
     return math.log(lo), math.log(hi)
 
 
-def grid_prior(h: Hypothesis) -> GridPrior:
-    """The `GridPrior` of a candidate hypothesis (from its node list)."""
+def grid_prior(h: Hypothesis, lookalike: LookalikeDensity | None = None) -> GridPrior:
+    """The `GridPrior` of a candidate hypothesis (from its node list); with `lookalike` (from
+    `candidate_hypotheses(..., lookalikes=)`) the soft pruning's factor is in it, so that the
+    look-alikes of a nested structure hold the same small mass as on the grid."""
     nodes = {k: np.asarray(v, dtype=float) for k, v in h.nodes().items()}
     if any(np.any(v <= 0) for v in nodes.values()):
         raise ValueError(f"{h.name}: grid_prior needs positive parameters")
@@ -884,7 +1006,7 @@ def grid_prior(h: Hypothesis) -> GridPrior:
             a, b = _log_span(v)
             lo[k], hi[k], log_tau[k], tau_of[k] = jnp.asarray(a), jnp.asarray(b), jnp.zeros(1), None
     ordered = (("tau_gm", "tau_gm2"),) if "tau_gm2" in nodes else ()
-    return GridPrior(lo, hi, log_tau, tau_of, ordered)
+    return GridPrior(lo, hi, log_tau, tau_of, ordered, lookalike)
 
 
 @dataclasses.dataclass
@@ -904,6 +1026,7 @@ class ParameterRefinement:
     laplace_sd: dict | None
     num_nodes: int
     wall_s: float
+    log_evidence: float | None = None  # log p(record | structure) on the refined nodes
 
     @property
     def refined(self) -> bool:
@@ -920,6 +1043,7 @@ def refine_parameters(
     log_weights=None,
     num_nodes: int | None = None,
     fallback: str | None = "grid",
+    lookalike: LookalikeDensity | None = None,
 ) -> ParameterRefinement:
     """The posterior of a structure's parameters off its grid: `adaptive_jax.refine` lays a
     Gauss–Hermite grid (`num_nodes` per axis: 5 up to 4 parameters, 3 beyond) over the Laplace
@@ -930,7 +1054,8 @@ def refine_parameters(
     the end of its range) there is no Laplace region: with `fallback="grid"` (default) the
     posterior is then followed on a local midpoint grid clipped to the support (5 cells per
     axis up to 4 parameters, 4 beyond; status "truncated"); None keeps the grid's posterior.
-    `log_weights`: the coarse run's final node log-weights (else evaluated)."""
+    `log_weights`: the coarse run's final node log-weights (else evaluated). `lookalike`: the
+    soft pruning's factor in the prior (`grid_prior`), as the refined evidences use it."""
     from ._bank import run_bank
     from .refine import refine
 
@@ -940,7 +1065,7 @@ def refine_parameters(
     ts = jnp.arange(1, n + 1) / rate_hz
     d = len(h.names)
     nn = num_nodes or (5 if d <= 4 else 3)
-    prior = grid_prior(h)
+    prior = grid_prior(h, lookalike)
     new, rep = refine(
         [h], y, ts, priors=[prior], num_nodes=nn,
         coarse=None if log_weights is None else [log_weights],
@@ -952,7 +1077,8 @@ def refine_parameters(
             h.name, e.status, e.message, None, None, None, e.map_theta, e.laplace_sd,
             e.num_nodes, time.perf_counter() - t0,
         )  # fmt: skip
-    r = run_bank(new, y, ts, save_every=n)[h.name]
+    res = run_bank(new, y, ts, save_every=n)
+    r = res[h.name]
     theta = {k: float(v[-1]) for k, v in r["theta_mean"].items()}
     theta_sd = {k: float(v[-1]) for k, v in r["theta_sd"].items()}
     xm, xc = np.asarray(r["x_mean"][-1]), np.asarray(r["x_cov"][-1])
@@ -963,7 +1089,7 @@ def refine_parameters(
     )
     return ParameterRefinement(
         h.name, e.status, e.message, theta, theta_sd, bias, e.map_theta, e.laplace_sd,
-        e.num_nodes, time.perf_counter() - t0,
+        e.num_nodes, time.perf_counter() - t0, float(res.log_evidence[-1, 0]),
     )  # fmt: skip
 
 
@@ -1002,9 +1128,19 @@ class Identification:
     refinement: ParameterRefinement | None = None
     grid_theta: dict | None = None
     grid_theta_sd: dict | None = None
+    # where the end-of-record structure probabilities (the decision) came from: "grid" (the
+    # bank's nodes: `probabilities[-1]`) or "refined" (the close candidates' refined evidences)
+    evidence: str = "grid"
+    final_probabilities: np.ndarray | None = None  # (K,) the decision's; None: probabilities[-1]
+    log_evidence: np.ndarray | None = None  # (K,) the decision's log p(record | structure)
+
+    def p_end(self, structure: str) -> float:
+        """A structure's probability at the end of the record (the one the decision uses)."""
+        p = self.probabilities[-1] if self.final_probabilities is None else self.final_probabilities
+        return float(p[self.structures.index(structure)])
 
     def message(self) -> str:
-        p_best = self.probabilities[-1, self.structures.index(self.best)]
+        p_best = self.p_end(self.best)
         lost = ""
         if self.first_crossing is not None and (
             self.first_crossing != self.decided or self.first_crossing_time_s != self.decided_time_s
@@ -1013,16 +1149,17 @@ class Identification:
                 f" ({self.first_crossing} first passed it at t = "
                 f"{self.first_crossing_time_s:.4g} s but fell back)"
             )
+        how = "; end-of-record probabilities from refined evidences" * (self.evidence != "grid")
         if self.decided is not None:
             return (
                 f"decided: {self.decided} (probability > threshold from t = "
                 f"{self.decided_time_s:.4g} s to the end, {self.time_s[-1]:.4g} s; "
-                f"final probability {p_best:.4f}){lost}"
+                f"final probability {p_best:.4f}{how}){lost}"
             )
         return (
             f"no decision: no structure is above the threshold at the end of the record "
             f"({self.time_s[-1]:.4g} s){lost}; most probable {self.best} with probability "
-            f"{p_best:.3f}"
+            f"{p_best:.3f}{how}"
         )
 
     def to_dict(self) -> dict:
@@ -1031,9 +1168,12 @@ class Identification:
         d["probabilities"] = {
             s: self.probabilities[:, k].tolist() for k, s in enumerate(self.structures)
         }
-        d["final_probabilities"] = {
+        d["final_probabilities"] = {s: self.p_end(s) for s in self.structures}
+        d["grid_final_probabilities"] = {
             s: float(self.probabilities[-1, k]) for k, s in enumerate(self.structures)
         }
+        if self.log_evidence is not None:
+            d["log_evidence"] = dict(zip(self.structures, self.log_evidence.tolist(), strict=True))
         d["message"] = self.message()
         return d
 
@@ -1051,6 +1191,8 @@ def identify(
     chunk_size: int | None = None,
     hypotheses: Sequence[Hypothesis] | None = None,
     refine: bool = True,
+    evidence: str = "auto",
+    screen: float = 30.0,
 ) -> Identification:
     """Run the bank of candidate error structures over a static record.
 
@@ -1060,7 +1202,15 @@ def identify(
     time chunks of `chunk_size` steps (default: 50 saves' worth, a multiple of save_every).
     `refine` (default): the decided structure's parameters (the most probable one's when none
     is decided) come from its refined, continuous posterior (`refine_parameters`), not from
-    the grid's nodes; the structure probabilities are the grid's.
+    the grid's nodes. `evidence`: where the end-of-record structure probabilities, and so the
+    decision, come from. "grid": the bank's nodes. "refined": every candidate whose grid
+    log-evidence is within `screen` nats of the best is refined (`refined_log_evidence`:
+    `refine_parameters` under `grid_prior` with the soft pruning's look-alike factor) and its
+    evidence taken on the refined nodes; a coarse grid underestimates it where the posterior
+    is narrower than its cells (most for the five-parameter 2GM, by up to 9 nats on the
+    ADIS16405 records). "auto" (default): the grid's where they decide, the refined ones where
+    they do not (no structure above `threshold`), so a grid decision stands and the refinement
+    is paid for only on undecided records. The probabilities over time are the grid's.
     """
     import jax.numpy as jnp
 
@@ -1080,9 +1230,16 @@ def identify(
             f"{decimate_by} (need at least 10)"
         )
     q = quantisation / math.sqrt(decimate_by) if quantisation else None
+    if evidence not in ("grid", "refined", "auto"):
+        raise ValueError(f"evidence must be 'grid', 'refined' or 'auto', got {evidence!r}")
     hyps = list(hypotheses) if hypotheses is not None else None
+    lookalikes: dict = {}
     if hyps is None:
-        hyps = candidate_hypotheses(y, f, structures, quantisation=q, grid=grid, notes=notes)
+        hyps = candidate_hypotheses(
+            y, f, structures, quantisation=q, grid=grid, notes=notes, lookalikes=lookalikes
+        )
+    elif evidence != "grid":
+        notes.append("hypotheses given: refined evidences without look-alike factors")
     names = [h.name for h in hyps]
     fl_taus = flicker_taus_of(hyps)
     save_every = max(1, n // max(1, n_saves))
@@ -1097,7 +1254,7 @@ def identify(
         save_every=save_every,
         threshold=threshold,
         chunk_size=chunk_size,
-        save_nodes=refine,
+        save_nodes=refine or evidence != "grid",
     )
     probs = np.asarray(res.probabilities)
     saved = np.asarray(res.saved_steps)
@@ -1118,11 +1275,32 @@ def identify(
         )
     best = names[int(np.argmax(probs[-1]))]
     decided, decided_t = final_decision(probs, saved, names, threshold, f)
+    p_final = log_z = None
+    by_end = False  # decided by the refined end-of-record evidences alone
+    refined: dict = {}  # structure -> ParameterRefinement (evidence="refined")
+    if evidence == "refined" or (evidence == "auto" and decided is None):
+        log_z, refined = refined_log_evidence(
+            hyps, y, f, np.asarray(res.log_evidence[-1]),
+            [np.asarray(res.log_weights[k][-1]) for k in range(len(hyps))],
+            lookalikes=lookalikes, screen=screen, notes=notes,
+        )  # fmt: skip
+        p_final = np.exp(log_z - np.max(log_z))
+        p_final /= p_final.sum()
+        best = names[int(np.argmax(p_final))]
+        grid_decided, decided = decided, (best if p_final.max() > threshold else None)
+        if decided is not None and decided != grid_decided:
+            decided_t, by_end = float(n / f), True
+            notes.append(
+                f"{decided} decided by its refined evidence at the end of the record (the "
+                f"grid's probabilities over time do not end above the threshold for it)"
+            )
+        elif decided is None:
+            decided_t = None
     refinement = grid_theta = grid_theta_sd = None
     target = decided or best
     if refine and structure_params(target):
         k = names.index(target)
-        refinement = refine_parameters(
+        refinement = refined.get(target) or refine_parameters(
             hyps[k], y, f, log_weights=np.asarray(res.log_weights[k][-1])
         )
         if refinement.refined:
@@ -1139,7 +1317,7 @@ def identify(
             )
     first = names[dec] if dec >= 0 else None
     first_t = float((int(res.decision_step) + 1) / f) if dec >= 0 else None
-    if decided is not None and decided == first:
+    if decided is not None and decided == first and not by_end:
         k = names.index(first)
         later = saved >= int(res.decision_step)
         if np.all(probs[later, k] > threshold):  # the first crossing still holds
@@ -1168,7 +1346,37 @@ def identify(
         refinement=refinement,
         grid_theta=grid_theta,
         grid_theta_sd=grid_theta_sd,
+        evidence="grid" if p_final is None else "refined",
+        final_probabilities=p_final,
+        log_evidence=log_z,
     )
+
+
+def refined_log_evidence(
+    hyps, y, rate_hz, log_evidence, log_weights, *, lookalikes=None, screen=30.0, notes=None
+):
+    """Each candidate's log-evidence on its refined nodes (`refine_parameters`, prior
+    `grid_prior` with the structure's look-alike factor from `lookalikes`) where its grid
+    log-evidence (`log_evidence`, (K,)) is within `screen` nats of the best, the grid's
+    elsewhere and where the refinement keeps the grid (a line in `notes`). `log_weights`: the
+    grid's final node log-weights per hypothesis. Returns ((K,) log-evidences, {structure:
+    ParameterRefinement})."""
+    log_z = np.array(log_evidence, dtype=float)
+    top = float(np.max(log_z))
+    lookalikes = lookalikes or {}
+    refined = {}
+    for k, h in enumerate(hyps):
+        if not structure_params(h.name) or not log_z[k] >= top - screen:
+            continue
+        pr = refine_parameters(
+            h, y, rate_hz, log_weights=log_weights[k], lookalike=lookalikes.get(h.name)
+        )
+        refined[h.name] = pr
+        if pr.refined:
+            log_z[k] = pr.log_evidence
+        elif notes is not None:
+            notes.append(f"{h.name}: evidence from the grid (refinement: {pr.status})")
+    return log_z, refined
 
 
 def flicker_taus_of(hyps) -> tuple:
@@ -1239,7 +1447,9 @@ def identification_figure(path, ident: Identification, taus, adev, title: str = 
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), constrained_layout=True)
     ax = axes[0]
     for k, s in enumerate(ident.structures):
-        ax.plot(ident.time_s, ident.probabilities[:, k], label=s)
+        (line,) = ax.plot(ident.time_s, ident.probabilities[:, k], label=s)
+        if ident.final_probabilities is not None:  # the refined evidences' end point
+            ax.plot(ident.time_s[-1], ident.p_end(s), "o", color=line.get_color(), ms=6)
     if ident.decided_time_s is not None:
         ax.axvline(ident.decided_time_s, color="0.5", ls=":", lw=1)
     ax.set(xscale="log", ylim=(-0.02, 1.02), xlabel="t, s", ylabel="posterior probability")
@@ -1300,6 +1510,14 @@ def add_identify_parser(subparsers):
         help="parameters from the grid's nodes (default: the decided structure's refined, "
         "continuous posterior)",
     )
+    p.add_argument(
+        "--evidence",
+        choices=("auto", "grid", "refined"),
+        default="auto",
+        help="structure probabilities at the end of the record from the grid's nodes (grid), "
+        "from the close candidates' refined evidences (refined: slower), or the grid's where "
+        "they decide and the refined ones where they do not (auto, default)",
+    )
     p.add_argument("--json", default=None, help="summary JSON path")
     p.add_argument("--plot", default=None, help="figure path")
     p.set_defaults(handler=identify_command)
@@ -1327,6 +1545,7 @@ def identify_command(args) -> int:
             quantisation=args.quantisation,
             threshold=args.threshold,
             refine=not args.no_refine,
+            evidence=args.evidence,
         )
     except ValueError as err:
         raise SystemExit(f"error: {err}") from err
@@ -1337,11 +1556,12 @@ def identify_command(args) -> int:
     )
     for note in ident.notes:
         print(f"note: {note}")
-    print(f"{'structure':>12} {'P(end)':>8}  parameters (usual units, ± SD)")
-    for k, s in enumerate(ident.structures):
+    head = "P(end)" if ident.evidence == "grid" else "P(refined)"
+    print(f"{'structure':>12} {head:>10}  parameters (usual units, ± SD)")
+    for s in ident.structures:
         ph = ident.physical[s]
         txt = ", ".join(f"{a} {ph[a]:.4g} ± {ph[a + '_sd']:.2g}" for a in ph if a + "_sd" in ph)
-        print(f"{s:>12} {ident.probabilities[-1, k]:8.4f}  {txt}")
+        print(f"{s:>12} {ident.p_end(s):10.4f}  {txt}")
     rf = ident.refinement
     if rf is not None and rf.refined:
         how = (

@@ -48,7 +48,9 @@ hypothesis without one, the density implied by its grid is used: log weight − 
 interpolated linearly in u between the covariance nodes (extrapolated into the outer half-cells),
 −inf beyond the outer cell edges (the coarse grid's cells are the prior's support) and
 normalised to unit mass there. A uniform prior over a `log_axis` so implies the log-uniform
-density on its cells. Angle covariance axes and explicit node lists need `priors=`.
+density on its cells. Angle covariance axes and explicit node lists need `priors=`. A prior
+callable with a `support` method (θ -> bool) has it used where only the support matters (the
+fallback's bounding box of the support): cheaper than the density where that is costly.
 """
 
 from __future__ import annotations
@@ -1293,8 +1295,8 @@ def _support_box(problem, mean_first, c, L, lo, hi, max_points=20000, passes=3):
         dz = (hi - lo) / m
         axes = [lo[i] + (np.arange(m) + 0.5) * dz[i] for i in range(d)]
         Z = np.stack([g.reshape(-1) for g in np.meshgrid(*axes, indexing="ij")], -1)
-        lp = np.asarray(_prior_at(problem, jnp.asarray(c[None, :] + Z @ L.T), mean_first))
-        fin = np.isfinite(lp).reshape((m,) * d)
+        U = jnp.asarray(c[None, :] + Z @ L.T)
+        fin = np.asarray(_inside_at(problem, U, mean_first)).reshape((m,) * d)
         if not fin.any():
             return None
         new_lo, new_hi = lo.copy(), hi.copy()
@@ -1315,6 +1317,21 @@ def _prior_at(problem: _Problem, U, mean_first):
     def one(u):
         th = {**problem.fixed, **problem.theta_c(u), **mean_first}
         return jnp.asarray(problem.log_pdf(th))
+
+    return jax.vmap(one)(U)
+
+
+@eqx.filter_jit
+def _inside_at(problem: _Problem, U, mean_first):
+    """Whether the covariance points U lie in the prior's support: the prior's own `support`
+    (θ -> bool), when it has one (cheaper than its density), else a finite log pdf."""
+    support = getattr(problem.log_pdf, "support", None)
+
+    def one(u):
+        th = {**problem.fixed, **problem.theta_c(u), **mean_first}
+        if support is not None:
+            return jnp.asarray(support(th))
+        return jnp.isfinite(jnp.asarray(problem.log_pdf(th)))
 
     return jax.vmap(one)(U)
 

@@ -67,7 +67,9 @@ def between_nodes(truth, nodes):
     return out
 
 
-def design_grid(length, seed=12345, grid=None, structures=STRUCTURES, between=False):
+def design_grid(
+    length, seed=12345, grid=None, structures=STRUCTURES, between=False, lookalikes=None
+):
     """The candidate grids for a `length`-sample 1 Hz record of white noise S_WN (the data's
     scale and rate fix every extent) and the study's truths placed on nodes shared by all the
     structures that hold that component: RW σ_w on the node nearest 2.5× its lowest; GM on the
@@ -79,7 +81,7 @@ def design_grid(length, seed=12345, grid=None, structures=STRUCTURES, between=Fa
     y = np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (length,))) * S_WN
     # the single-component grids fix the truths, whether or not their structure is a candidate
     built = list(dict.fromkeys([*structures, "WN+B+RW", "WN+B+GM", "WN+B+FL"]))
-    all_hyps = idn.candidate_hypotheses(y, RATE, built, grid=grid)
+    all_hyps = idn.candidate_hypotheses(y, RATE, built, grid=grid, lookalikes=lookalikes)
     hyps = [h for h in all_hyps if h.name in structures]
     nodes, every = {}, {}
     for h in all_hyps:
@@ -148,10 +150,16 @@ def simulated(
     refine=True,
     truths_from=None,
     true_only=False,
+    evidence="grid",
 ):
     ts = jnp.arange(1, length + 1) / RATE
+    lookalikes = {}
     hyps, TRUTH = design_grid(
-        length, grid=grid, structures=structures or STRUCTURES, between=between
+        length,
+        grid=grid,
+        structures=structures or STRUCTURES,
+        between=between,
+        lookalikes=lookalikes,
     )
     if truths_from is not None:  # the truths of another record length's grid (fixed truths)
         TRUTH = design_grid(
@@ -194,7 +202,24 @@ def simulated(
         wall = time.perf_counter() - t0
         t = (np.arange(save_every - 1, length, save_every) + 1) / RATE
         correct = probs[:, :, k_run] > 0.99  # (R, S)
-        ok = correct[:, -1]  # --true-only: every run (P = 1 by construction)
+        # the decision's end-of-record probabilities (`identify(..., evidence=)`): the grid's,
+        # or the refined evidences' (every run, or with "auto" the runs the grid leaves open)
+        p_end = probs[:, -1, :].copy()
+        redo = []
+        if evidence != "grid" and not true_only:
+            redo = [i for i in range(runs) if evidence == "refined" or p_end[i].max() <= 0.99]
+        t2 = time.perf_counter()
+        for i in redo:
+            r = aj.run_bank(hyps, ys[i], ts, save_every=length, save_nodes=True)
+            lz, _ = idn.refined_log_evidence(
+                hyps, ys[i], RATE, np.asarray(r.log_evidence[-1]),
+                [np.asarray(w[-1]) for w in r.log_weights], lookalikes=lookalikes,
+            )  # fmt: skip
+            p = np.exp(lz - lz.max())
+            p_end[i] = p / p.sum()
+            print(f"  {s}: run {i} refined evidences, P {np.round(p_end[i], 4)}", flush=True)
+        wall_evidence = time.perf_counter() - t2
+        ok = p_end[:, k_run] > 0.99  # --true-only: every run (P = 1 by construction)
         grid_mean = {k: np.asarray(v)[:, -1] for k, v in mean.items()}
         grid_sd = {k: np.asarray(v)[:, -1] for k, v in sd.items()}
         # the reported estimates (`identify`): the refined posterior of the decided structure,
@@ -223,13 +248,18 @@ def simulated(
         out[s] = {
             "true_structure_only": bool(true_only),
             "fraction_correct_end": None if true_only else float(ok.mean()),
+            "evidence": evidence,
+            "grid_fraction_correct_end": None if true_only else float(correct[:, -1].mean()),
+            "refined_evidence_runs": len(redo),
+            "refined_evidence_correct": int(np.sum(ok[redo])) if redo else 0,
+            "wall_evidence_s": wall_evidence,
             "fraction_correct_vs_time": None
             if true_only
             else {f"{m:g}": float(correct[:, int(np.searchsorted(t, m))].mean()) for m in marks},
             "mean_final_probabilities": None
             if true_only
-            else dict(zip(names, probs[:, -1].mean(0).tolist(), strict=True)),
-            "min_final_p_true": None if true_only else float(probs[:, -1, k_true].min()),
+            else dict(zip(names, p_end.mean(0).tolist(), strict=True)),
+            "min_final_p_true": None if true_only else float(p_end[:, k_true].min()),
             "calibration": calib,
             "refinement_status": statuses,
             "runs": runs,
@@ -274,7 +304,9 @@ def family_distances(truth, length, flicker_taus=()):
     return out
 
 
-def real(decimate, files=range(1, 7), axes=range(3), grid=None, structures=STRUCTURES):
+def real(
+    decimate, files=range(1, 7), axes=range(3), grid=None, structures=STRUCTURES, evidence="auto"
+):
     folder = idn.data_folder()
     if folder is None:
         print(
@@ -289,7 +321,13 @@ def real(decimate, files=range(1, 7), axes=range(3), grid=None, structures=STRUC
             y = g[:, c]
             t0 = time.perf_counter()
             r = idn.identify(
-                y, 100.0, structures, decimate_by=decimate, quantisation=0.05, grid=grid
+                y,
+                100.0,
+                structures,
+                decimate_by=decimate,
+                quantisation=0.05,
+                grid=grid,
+                evidence=evidence,
             )
             wall = time.perf_counter() - t0
             _, ad, _ = idn.allan_deviation(y, 100.0, taus)
@@ -303,7 +341,10 @@ def real(decimate, files=range(1, 7), axes=range(3), grid=None, structures=STRUC
                 "structure": s,
                 "decided": r.decided,
                 "decided_time_s": r.decided_time_s,
-                "p_end": float(r.probabilities[-1, r.structures.index(s)]),
+                "p_end": r.p_end(s),
+                "evidence": r.evidence,
+                "final_probabilities": {k: r.p_end(k) for k in r.structures},
+                "grid_p_end": float(r.probabilities[-1, r.structures.index(s)]),
                 "arw_deg_sqrt_h": r.physical[s]["arw_deg_sqrt_h"],
                 "arw_total_deg_sqrt_h": arw_tot,
                 "adev_1s_deg_sqrt_h": float(ad1[0] * 60),
@@ -368,6 +409,14 @@ def main():
         "at a fraction of the cost (the identification, which needs the whole set, is not "
         "measured: use where a full run has shown it)",
     )
+    p.add_argument(
+        "--evidence",
+        choices=("auto", "grid", "refined"),
+        default=None,
+        help="where the decision's end-of-record probabilities come from (identify's "
+        "evidence=): the grid's, the refined evidences', or the refined ones where the grid "
+        "leaves the record undecided (default: grid for sim, auto for real, as identify)",
+    )
     p.add_argument("--json", default=None)
     a = p.parse_args()
     res = {}
@@ -400,9 +449,12 @@ def main():
             refine=not a.no_refine,
             truths_from=a.truths_from,
             true_only=a.true_only,
+            evidence=a.evidence or "grid",
         )
     if a.part in ("real", "both"):
-        res["real"] = real(a.decimate, grid=grid, structures=a.structures)
+        res["real"] = real(
+            a.decimate, grid=grid, structures=a.structures, evidence=a.evidence or "auto"
+        )
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=1)

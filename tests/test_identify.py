@@ -479,3 +479,130 @@ def test_real_record_imu1z_full_default_set():
     taus = np.geomspace(0.1, 300, 25)
     _, ad, _ = idn.allan_deviation(y, 100.0, taus)
     assert np.max(np.abs(idn.model_adev(r, taus) / ad - 1)) < 0.25
+
+
+# --------------------------------------------------------------------------------------------
+# Refined evidences (structure probabilities off the grid)
+
+
+def _softmax(lz):
+    p = np.exp(np.asarray(lz) - np.max(lz))
+    return p / p.sum()
+
+
+def test_lookalike_density_is_the_soft_pruning_as_a_normalised_density():
+    """The continuous look-alike factor flags the grid's look-alike nodes exactly, its
+    divergence matches a numpy loop over the family, and under an exact sampler of the
+    log-uniform prior (not the construction's box draws) the factor keeps the prior normalised
+    with the look-alike region holding its set mass."""
+    y0 = _white_record(4000)
+    la = {}
+    (h,) = idn.candidate_hypotheses(y0, 1.0, ["WN+B+GM+RW"], lookalikes=la)
+    d = la["WN+B+GM+RW"]
+    nodes = {k: jnp.asarray(v) for k, v in h.nodes().items()}
+    lp = np.asarray(h.log_prior)
+    look = lp < lp.max() - 1e-9
+    assert 0 < look.sum() < look.size
+    mk = np.asarray(jax.lax.map(d.min_kl, nodes, batch_size=256))
+    np.testing.assert_array_equal(mk < d.kl_min, look)
+    # off the nodes: numpy spectra from the components, weighted Whittle divergence, a loop
+    th = {k: float(np.exp(np.mean(np.log(np.asarray(v))))) for k, v in h.nodes().items()}
+    om, wts = np.asarray(d.om), np.asarray(d.wts)
+    q = (
+        idn._spectrum("WN", th["sigma_wn"], 1.0, om)
+        + d.q_var
+        + idn._spectrum("RW", th["sigma_rw"], 1.0, om)
+        + idn._spectrum("GM", (th["sigma_gm"], th["tau_gm"]), 1.0, om)
+    )
+    best = np.inf
+    for fam in d.families:
+        for p_spec in np.asarray(fam):
+            r = p_spec / q
+            best = min(best, float(np.sum(wts * (r - 1 - np.log(r)))))
+    assert float(d.min_kl({k: jnp.asarray(v) for k, v in th.items()})) == pytest.approx(best)
+    # normalisation, by direct draws from the log-uniform prior: log τ, then log σ_gm on its
+    # τ's span, the others on theirs
+    pr = idn.grid_prior(h)
+    rng = np.random.default_rng(3)
+    N = 20000
+    U = {k: rng.uniform(float(pr.lo[k]), float(pr.hi[k]), N) for k in ("sigma_wn", "sigma_rw")}
+    U["tau_gm"] = rng.uniform(float(pr.lo["tau_gm"]), float(pr.hi["tau_gm"]), N)
+    lo = np.interp(U["tau_gm"], np.asarray(pr.log_tau["sigma_gm"]), np.asarray(pr.lo["sigma_gm"]))
+    hi = np.interp(U["tau_gm"], np.asarray(pr.log_tau["sigma_gm"]), np.asarray(pr.hi["sigma_gm"]))
+    U["sigma_gm"] = lo + rng.uniform(size=N) * (hi - lo)
+    draws = {k: jnp.asarray(np.exp(u)) for k, u in U.items()}
+    factor = np.exp(np.asarray(jax.lax.map(d, draws, batch_size=500)))
+    s = np.asarray(jax.lax.map(d.share, draws, batch_size=500))
+    assert np.mean(factor) == pytest.approx(1.0, abs=0.05)
+    assert np.mean(s) * math.exp(float(d.log_look)) == pytest.approx(1e-3, rel=0.1)  # its mass
+    # inside the support the prior with the factor is the log-uniform one times it
+    with_f = idn.grid_prior(h, d)
+    t0 = {k: v[5] for k, v in nodes.items()}
+    assert float(with_f(t0)) == pytest.approx(float(pr(t0)) + float(d(t0)), abs=1e-12)
+    # float32: the same factor
+    t32 = {k: jnp.asarray(v, jnp.float32) for k, v in t0.items()}
+    assert float(d(t32)) == pytest.approx(float(d(t0)), abs=2e-3)
+
+
+def test_refined_evidence_matches_dense_quadrature():
+    """WN+B (σ_wn alone) on a white record: the refined log-evidence against the midpoint rule
+    in log σ (20000 cells) over the exact Gaussian likelihood of y ~ N(0, σ² I + s_b² 11ᵀ)
+    under the same log-uniform prior."""
+    from adaptive_jax._bank import run_bank
+
+    n = 2000
+    y = _white_record(n, seed=11) + 0.3
+    (h,) = idn.candidate_hypotheses(y, 1.0, ["WN+B"])
+    ts = jnp.arange(1, n + 1) / 1.0
+    res = run_bank([h], jnp.asarray(y), ts, save_every=n, save_nodes=True)
+    lz_grid = np.asarray(res.log_evidence[-1])
+    lz, reps = idn.refined_log_evidence([h], y, 1.0, lz_grid, [np.asarray(res.log_weights[0][-1])])
+    assert reps["WN+B"].refined
+    s_b = 10.0 * (abs(float(np.mean(y))) + float(np.std(y))) + 1e-12  # the bias prior's SD
+    pr = idn.grid_prior(h)
+    a, b = float(pr.lo["sigma_wn"]), float(pr.hi["sigma_wn"])
+    u = a + (np.arange(20000) + 0.5) * (b - a) / 20000
+    v = np.exp(2 * u)[:, None]
+    ss, sy = float(np.sum(y**2)), float(np.sum(y))
+    quad = ss / v - s_b**2 * sy**2 / (v * (v + n * s_b**2))
+    logdet = (n - 1) * np.log(v) + np.log(v + n * s_b**2)
+    loglik = -0.5 * (quad + logdet + n * math.log(2 * math.pi))[:, 0]
+    top = loglik.max()
+    ref = top + math.log(np.mean(np.exp(loglik - top)))  # × du / (b − a): the prior's mass
+    assert lz[0] == pytest.approx(ref, abs=0.02)
+
+
+def test_identify_evidence_modes_and_nested_truth():
+    """The "auto" mode keeps a grid decision and refines an undecided record; with the look-alike
+    factor the refined evidences still decide a nested RW truth, without it the bigger
+    structure's look-alikes take probability from it (the reason for the factor)."""
+    from adaptive_jax._bank import run_bank
+
+    y = _white_record(3000, seed=5, sd=0.1)
+    both = ["WN+B", "WN+B+RW"]
+    r = idn.identify(y, 1.0, both, n_saves=10, evidence="auto")
+    assert r.decided == "WN+B" and r.evidence == "grid" and r.final_probabilities is None
+    r = idn.identify(y, 1.0, both, n_saves=10, evidence="auto", threshold=1 - 1e-12)
+    assert r.decided is None and r.evidence == "refined"
+    assert r.final_probabilities.sum() == pytest.approx(1.0)
+    d = json.loads(json.dumps(r.to_dict()))
+    assert set(d["final_probabilities"]) == set(d["grid_final_probabilities"]) == set(both)
+    assert r.p_end("WN+B") == pytest.approx(d["final_probabilities"]["WN+B"])
+    with pytest.raises(ValueError, match="evidence"):
+        idn.identify(y, 1.0, both, evidence="dense")
+    # a nested RW truth against GM+RW
+    n = 5000
+    y0 = _white_record(n)
+    (rw_h,) = idn.candidate_hypotheses(y0, 1.0, ["WN+B+RW"])
+    rw = float(np.unique(np.asarray(rw_h.nodes()["sigma_rw"]))[1])
+    y = _simulate("WN+B+RW", {"sigma_wn": 0.04, "sigma_rw": rw}, 1.0, n, seed=8)
+    la = {}
+    hyps = idn.candidate_hypotheses(y, 1.0, ["WN+B+RW", "WN+B+GM+RW"], lookalikes=la)
+    ts = jnp.arange(1, n + 1) / 1.0
+    res = run_bank(hyps, jnp.asarray(y), ts, save_every=n, save_nodes=True)
+    args = (hyps, y, 1.0, np.asarray(res.log_evidence[-1]))
+    lw = [np.asarray(w[-1]) for w in res.log_weights]
+    p_with = _softmax(idn.refined_log_evidence(*args, lw, lookalikes=la)[0])
+    p_without = _softmax(idn.refined_log_evidence(*args, lw)[0])
+    assert float(res.probabilities[-1, 0]) > 0.99
+    assert p_with[0] > 0.99 and p_without[0] < p_with[0], (p_with, p_without)
