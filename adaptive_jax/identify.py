@@ -80,11 +80,10 @@ decided at masses 0.001, 0.005 and 0.01; P = 0.995 on the default grid), and the
 gone.
 `benchmarks/README.md` has the measurements.
 
-Parameters off the grid. The structure probabilities are the grid's; the parameters of the
-decided structure (of the most probable one when none is decided) come from its refined,
-continuous posterior (`refine_parameters`): `adaptive_jax.refine` finds the mode and Laplace
-covariance of p(θ | record) under the `grid_prior` (log-uniform over the grid's extents), lays
-Gauss–Hermite nodes over that region and the bank, re-run on them, gives the posterior mean and
+Parameters off the grid. The parameters of the decided structure (of the most probable one
+when none is decided) come from its refined, continuous posterior (`refine_parameters`):
+`adaptive_jax.refine` finds the mode and Laplace covariance of p(θ | record) under the
+`grid_prior` (log-uniform over the grid's extents), lays Gauss–Hermite nodes over that region and the bank, re-run on them, gives the posterior mean and
 SD. Where the likelihood is narrower than a node cell (a GM's σ and τ, and a walk beside a GM,
 at 10⁴ samples) the grid's posterior sits on the nearest node and its SD is the grid's, not the
 record's: with simulated truths halfway between nodes the errors were 1.3–2.3× the grid's SDs.
@@ -92,6 +91,22 @@ Where the posterior presses against the edge of the grid's extents (a τ at the 
 range, real records' posteriors), there is no Laplace region inside them: the posterior is then
 followed on a local midpoint grid cut to the extents (`refine(..., fallback="grid")`, status
 "truncated"). `identify(..., refine=False)` reports the grid's.
+
+Evidences off the grid. A coarse grid underestimates a structure's evidence where its
+posterior is narrower than a cell: by 3 nats for GM+RW and 9 for 2GM (five parameters) on the
+ADIS16405 record imu4-z, whose grid evidences leave it undecided, a single GM most probable,
+whose Allan deviation misses the record's floor. `refined_log_evidence` takes each close
+candidate's evidence on its refined nodes instead, under `grid_prior` with the soft pruning
+carried over as a continuous factor (`LookalikeDensity`: the prior lowered where the spectrum
+is within `kl_min` of the nested family, so that region holds the same 0.001 of the prior as
+the look-alike nodes do). Without that factor the bigger structures' look-alike regions keep
+their full prior mass and take the nested truths: on 10 simulated records each, the GM truth
+was decided in 0 (2GM took up to 0.58) and the RW truth in 0 (GM+RW), against 10 and 10 with
+it. `identify(evidence="auto")` (the default) keeps the grid's decision where it has one, and
+refines the evidences of an undecided record: the grid decides most records at a fraction of
+the cost, and its decisions stand, so the simulated identification rates measured on the
+grid's probabilities are what "auto" gives, or less than it (an undecided run may be decided
+by the refined evidences). `evidence="refined"` refines every record.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
 ``--hypotheses``), not by default. With WN+B+FL in the set 7 of the 18 ADIS16405 records are
@@ -113,6 +128,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -614,7 +630,8 @@ def candidate_hypotheses(
     LSB of the (decimated) record's white quantisation, given as its per-sample SD² =
     q²/12 (pass q; for a record decimated by N pass q/√N). Structures whose grid cannot be
     built are left out, with a line in `notes`. `lookalikes` (a dict), when given, receives
-    the soft-pruned structures' `LookalikeDensity` (name → density), for `grid_prior`.
+    for each soft-pruned structure a zero-argument callable that builds its
+    `LookalikeDensity` (for `grid_prior`; built on demand, as it draws the prior: seconds).
     """
     g = grid or GridSpec()
     y = np.asarray(data, dtype=float)
@@ -793,9 +810,9 @@ def candidate_hypotheses(
                     f"{s}: {n_look} of {look.size} nodes within {g.kl_min:g} nats of {fams} "
                     f"share prior mass {mass:g}"
                 )
-                if lookalikes is not None:
-                    lookalikes[s] = lookalike_density(
-                        h, mass, fam_specs, om_b, wts, q_var, f, g.kl_min,
+                if lookalikes is not None:  # built on demand (it draws the prior)
+                    lookalikes[s] = functools.partial(
+                        lookalike_density, h, mass, fam_specs, om_b, wts, q_var, f, g.kl_min,
                         fl_unit_b if fl_taus else None,
                     )  # fmt: skip
             elif n_look:
@@ -843,17 +860,19 @@ class LookalikeDensity(eqx.Module):
     smaller family, and raised elsewhere, so that the look-alike region holds `mass` of the
     prior, as the look-alike nodes do on the grid, and the density stays normalised. The
     region's edge is smoothed over `width` nats of divergence, s(θ) = logistic((kl_min −
-    min KL)/width), and the factor is (1 − s) e^rest + s e^look, with e^look = mass / A,
-    e^rest = (1 − mass) / (1 − A) and A = E[s] under the log-uniform prior
-    (`lookalike_density` draws it), so the optimiser of the refined posterior sees a slope,
-    not a cliff."""
+    min KL)/width), so the optimiser of the refined posterior sees a slope, not a cliff: the
+    log factor is rest + s (look − rest), log-linear in s so that the edge stays at `kl_min`
+    (a factor linear in s would keep e^rest far into the region, to about kl_min −
+    width·(rest − look)). The two levels are the grid's (`lookalike_density`): look − rest =
+    log(mass / A) − log((1 − mass) / (1 − A)), A the region's share of the log-uniform
+    prior, and rest normalises the density."""
 
     families: tuple  # arrays (F, B): binned spectra of the nested families' members
     om: jnp.ndarray  # (B,) binned angular frequencies (rad per sample)
     wts: jnp.ndarray  # (B,) Fourier frequencies per bin
     fl_unit: jnp.ndarray | None  # (B,) FL's spectrum per unit B², when the structure has FL
-    log_look: jnp.ndarray  # log(mass / A)
-    log_rest: jnp.ndarray  # log((1 − mass) / (1 − A))
+    log_look: jnp.ndarray  # log factor deep inside the look-alike region
+    log_rest: jnp.ndarray  # log factor far from it
     q_var: float = eqx.field(static=True)
     rate_hz: float = eqx.field(static=True)
     kl_min: float = eqx.field(static=True)
@@ -887,18 +906,18 @@ class LookalikeDensity(eqx.Module):
         return jax.nn.sigmoid((self.kl_min - self.min_kl(theta)) / self.width)
 
     def __call__(self, theta):
-        s = self.share(theta)
-        return jnp.logaddexp(jnp.log1p(-s) + self.log_rest, jnp.log(s) + self.log_look)
+        return self.log_rest + self.share(theta) * (self.log_look - self.log_rest)
 
 
 def lookalike_density(
     h: Hypothesis, mass: float, families, om, wts, q_var, rate_hz, kl_min, fl_unit=None,
-    n_draws: int = 16384, seed: int = 0,
+    n_draws: int = 32768, seed: int = 0,
 ) -> LookalikeDensity:  # fmt: skip
     """The `LookalikeDensity` of candidate `h`, its look-alikes (of the nested `families`'
-    binned spectra) holding `mass` of its prior. A = E[s] under `grid_prior(h)` is drawn by
-    `n_draws` uniform points in log θ over the box of its support (self-normalised weights:
-    the prior pdf × the log-θ Jacobian), seeded, so the density is reproducible."""
+    binned spectra) holding `mass` of its prior. The expectations under `grid_prior(h)` that
+    set its two levels are taken over about `n_draws` draws of that prior, stratified: as many
+    in each node's cell (cells of equal prior mass tiling the support), seeded, so the
+    density is reproducible."""
     if not 0 < mass < 1:
         raise ValueError(f"need 0 < mass < 1, got {mass}")
     dens = LookalikeDensity(
@@ -914,24 +933,45 @@ def lookalike_density(
     )
     base = grid_prior(h)
     rng = np.random.default_rng(seed)
-    box = {}
-    for k, v in h.nodes().items():
-        lo, hi = _log_span(np.asarray(v, dtype=float))
-        if k.startswith("sigma_gm"):  # its span follows τ: the union over the τ nodes
-            lo, hi = float(np.min(base.lo[k])), float(np.max(base.hi[k]))
-        box[k] = (lo, hi)
-    U = {k: rng.uniform(a, b, n_draws) for k, (a, b) in box.items()}
-    th = {k: jnp.asarray(np.exp(u)) for k, u in U.items()}
-    lp = np.asarray(jax.vmap(base)(th)) + sum(U.values())
-    w = np.exp(lp - np.max(lp))  # 0 outside the support
-    s = np.asarray(jax.lax.map(dens.share, th, batch_size=512))
-    a = float(np.sum(w * s) / np.sum(w))
+    nodes = {k: np.log(np.asarray(v, dtype=float)) for k, v in h.nodes().items()}
+    reps = max(1, -(-n_draws // h.num_nodes))
+    # stratified: `reps` points in every node's cell. Each parameter is uniform in log θ on
+    # [lo, hi] (σ_gm's depending on its τ) cut in equal cells with the nodes at their middles:
+    # a node's relative position in its cell is jittered, then mapped onto [lo, hi] at the
+    # point's own (jittered) τ, so the strata tile the support with equal prior mass.
+    U, order = {}, sorted(nodes, key=lambda k: base.tau_of[k] is not None)
+    for k in order:
+        v = np.repeat(nodes[k], reps)
+        tk = base.tau_of[k]
+        if tk is None:
+            lo, hi = float(base.lo[k]), float(base.hi[k])
+            lo0, hi0 = lo, hi
+        else:
+            lt = np.asarray(base.log_tau[k])
+            lo0 = np.interp(np.repeat(nodes[tk], reps), lt, np.asarray(base.lo[k]))
+            hi0 = np.interp(np.repeat(nodes[tk], reps), lt, np.asarray(base.hi[k]))
+            lo = np.interp(U[tk], lt, np.asarray(base.lo[k]))
+            hi = np.interp(U[tk], lt, np.asarray(base.hi[k]))
+        one = np.unique(nodes[k] if tk is None else nodes[k][nodes[tk] == nodes[tk][0]])
+        cells = one.size  # equal cells, one per node, tile [lo, hi]
+        pos = (v - lo0) / (hi0 - lo0) + (rng.uniform(size=v.size) - 0.5) / cells
+        U[k] = lo + pos * (hi - lo)
+    th = {k: jnp.asarray(np.exp(U[k])) for k in nodes}
+    # the points are draws of the prior itself: equal weights (0 where a 2GM pair's jitter
+    # leaves τ₂ > τ₁ or a cell leaves the support)
+    w = np.isfinite(np.asarray(jax.vmap(base)(th))).astype(float)
+    mk = np.asarray(jax.lax.map(dens.min_kl, th, batch_size=512))
+    s = 1.0 / (1.0 + np.exp(-(dens.kl_min - mk) / dens.width))
+    w = w / np.sum(w)
+    a = float(np.sum(w * (mk < dens.kl_min)))
     if not 0 < a < 1:
         raise ValueError(f"{h.name}: the look-alike region holds {a:g} of the prior")
+    d = math.log(mass / a) - math.log1p(-mass) + math.log1p(-a)  # look − rest
+    rest = -math.log(float(np.sum(w * np.exp(s * d))))  # E[factor] = 1
     return eqx.tree_at(
-        lambda d: (d.log_look, d.log_rest),
+        lambda x: (x.log_look, x.log_rest),
         dens,
-        (jnp.asarray(math.log(mass / a)), jnp.asarray(math.log1p(-mass) - math.log1p(-a))),
+        (jnp.asarray(rest + d), jnp.asarray(rest)),
     )
 
 
@@ -1356,21 +1396,23 @@ def refined_log_evidence(
     hyps, y, rate_hz, log_evidence, log_weights, *, lookalikes=None, screen=30.0, notes=None
 ):
     """Each candidate's log-evidence on its refined nodes (`refine_parameters`, prior
-    `grid_prior` with the structure's look-alike factor from `lookalikes`) where its grid
+    `grid_prior` with the structure's look-alike factor from `lookalikes`, as filled by
+    `candidate_hypotheses`: built on first use and kept there) where its grid
     log-evidence (`log_evidence`, (K,)) is within `screen` nats of the best, the grid's
     elsewhere and where the refinement keeps the grid (a line in `notes`). `log_weights`: the
     grid's final node log-weights per hypothesis. Returns ((K,) log-evidences, {structure:
     ParameterRefinement})."""
     log_z = np.array(log_evidence, dtype=float)
     top = float(np.max(log_z))
-    lookalikes = lookalikes or {}
+    lookalikes = {} if lookalikes is None else lookalikes
     refined = {}
     for k, h in enumerate(hyps):
         if not structure_params(h.name) or not log_z[k] >= top - screen:
             continue
-        pr = refine_parameters(
-            h, y, rate_hz, log_weights=log_weights[k], lookalike=lookalikes.get(h.name)
-        )
+        la = lookalikes.get(h.name)
+        if la is not None and not isinstance(la, LookalikeDensity):
+            la = lookalikes[h.name] = la()  # build once, keep it for later records
+        pr = refine_parameters(h, y, rate_hz, log_weights=log_weights[k], lookalike=la)
         refined[h.name] = pr
         if pr.refined:
             log_z[k] = pr.log_evidence

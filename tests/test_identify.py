@@ -498,7 +498,7 @@ def test_lookalike_density_is_the_soft_pruning_as_a_normalised_density():
     y0 = _white_record(4000)
     la = {}
     (h,) = idn.candidate_hypotheses(y0, 1.0, ["WN+B+GM+RW"], lookalikes=la)
-    d = la["WN+B+GM+RW"]
+    d = la["WN+B+GM+RW"]()
     nodes = {k: jnp.asarray(v) for k, v in h.nodes().items()}
     lp = np.asarray(h.log_prior)
     look = lp < lp.max() - 1e-9
@@ -532,9 +532,21 @@ def test_lookalike_density_is_the_soft_pruning_as_a_normalised_density():
     U["sigma_gm"] = lo + rng.uniform(size=N) * (hi - lo)
     draws = {k: jnp.asarray(np.exp(u)) for k, u in U.items()}
     factor = np.exp(np.asarray(jax.lax.map(d, draws, batch_size=500)))
-    s = np.asarray(jax.lax.map(d.share, draws, batch_size=500))
-    assert np.mean(factor) == pytest.approx(1.0, abs=0.05)
-    assert np.mean(s) * math.exp(float(d.log_look)) == pytest.approx(1e-3, rel=0.1)  # its mass
+    in_region = np.asarray(jax.lax.map(d.min_kl, draws, batch_size=500)) < d.kl_min
+    # (2 % of this short record's prior is outside the region, so either estimate is noisy:
+    # SD 0.047 for these draws, about 0.04 for the construction's)
+    assert np.mean(factor) == pytest.approx(1.0, abs=0.15)
+    # the region holds about the set mass (more than 0.001: the smoothed edge lets some in)
+    assert 1e-3 < np.mean(in_region * factor) < 3e-3
+    # the region's edge stays at kl_min: 3 nats inside it the factor is within 5 % (of its
+    # log range) of the deep-inside level, 3 nats outside within 5 % of the far level
+    lo_f, hi_f = float(d.log_look), float(d.log_rest)
+    assert hi_f - lo_f > 6
+    inside, outside = mk < d.kl_min - 3, mk > d.kl_min + 3
+    f_nodes = np.asarray(jax.lax.map(d, nodes, batch_size=256))
+    assert inside.any() and outside.any()
+    assert np.all(f_nodes[inside] < lo_f + 0.05 * (hi_f - lo_f))
+    assert np.all(f_nodes[outside] > hi_f - 0.05 * (hi_f - lo_f))
     # inside the support the prior with the factor is the log-uniform one times it
     with_f = idn.grid_prior(h, d)
     t0 = {k: v[5] for k, v in nodes.items()}
