@@ -80,17 +80,18 @@ decided at masses 0.001, 0.005 and 0.01; P = 0.995 on the default grid), and the
 gone.
 `benchmarks/README.md` has the measurements.
 
-Parameters off the grid. The parameters of the decided structure (of the most probable one
-when none is decided) come from its refined, continuous posterior (`refine_parameters`):
+Parameters off the grid. The parameters of the decided structure (of the most probable one when
+none is decided) come from its refined, continuous posterior (`refine_parameters`):
 `adaptive_jax.refine` finds the mode and Laplace covariance of p(θ | record) under the
-`grid_prior` (log-uniform over the grid's extents), lays Gauss–Hermite nodes over that region and the bank, re-run on them, gives the posterior mean and
-SD. Where the likelihood is narrower than a node cell (a GM's σ and τ, and a walk beside a GM,
-at 10⁴ samples) the grid's posterior sits on the nearest node and its SD is the grid's, not the
-record's: with simulated truths halfway between nodes the errors were 1.3–2.3× the grid's SDs.
-Where the posterior presses against the edge of the grid's extents (a τ at the bottom of its
-range, real records' posteriors), there is no Laplace region inside them: the posterior is then
-followed on a local midpoint grid cut to the extents (`refine(..., fallback="grid")`, status
-"truncated"). `identify(..., refine=False)` reports the grid's.
+`grid_prior` (log-uniform over the grid's extents), lays Gauss–Hermite nodes over that region
+and the bank, re-run on them, gives the posterior mean and SD. Where the likelihood is narrower
+than a node cell (a GM's σ and τ, and a walk beside a GM, at 10⁴ samples) the grid's posterior
+sits on the nearest node and its SD is the grid's, not the record's: with simulated truths
+halfway between nodes the errors were 1.3–2.3× the grid's SDs. Where the posterior presses
+against the edge of the grid's extents (a τ at the bottom of its range, real records'
+posteriors), there is no Laplace region inside them: the posterior is then followed on a local
+midpoint grid cut to the extents (`refine(..., fallback="grid")`, status "truncated").
+`identify(..., refine=False)` reports the grid's.
 
 Evidences off the grid. A coarse grid underestimates a structure's evidence where its
 posterior is narrower than a cell: by 3 nats for GM+RW and 9 for 2GM (five parameters) on the
