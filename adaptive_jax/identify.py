@@ -958,8 +958,9 @@ def lookalike_density(
         pos = (v - lo0) / (hi0 - lo0) + (rng.uniform(size=v.size) - 0.5) / cells
         U[k] = lo + pos * (hi - lo)
     th = {k: jnp.asarray(np.exp(U[k])) for k in nodes}
-    # the points are draws of the prior itself: equal weights (0 where a 2GM pair's jitter
-    # leaves τ₂ > τ₁ or a cell leaves the support)
+    # the points are draws of the prior itself: equal weights (0 where one falls outside the
+    # support). For 2GM the cells tile its τ pairs' cells (τ₂ ≥ 3.5 τ₁), not the whole
+    # τ₂ > τ₁ support: pairs closer than that are a single GM's look-alikes, of ~0 factor.
     w = np.isfinite(np.asarray(jax.vmap(base)(th))).astype(float)
     mk = np.asarray(jax.lax.map(dens.min_kl, th, batch_size=512))
     s = 1.0 / (1.0 + np.exp(-(dens.kl_min - mk) / dens.width))
@@ -1356,6 +1357,12 @@ def identify(
                 f"{target}: parameters from the grid (refinement: {refinement.status}; "
                 f"{refinement.message})"
             )
+    for s, pr in refined.items():  # refined evidences: the others' refined parameters too
+        if s != target and pr.refined:
+            theta[s], theta_sd[s] = pr.theta, pr.theta_sd
+            p = to_physical(pr.theta, f)
+            psd = {k2 + "_sd": v for k2, v in to_physical(pr.theta_sd, f).items()}
+            phys[s], bias[s] = {**p, **psd}, pr.bias
     first = names[dec] if dec >= 0 else None
     first_t = float((int(res.decision_step) + 1) / f) if dec >= 0 else None
     if decided is not None and decided == first and not by_end:
@@ -1462,19 +1469,25 @@ def raw_theta(ident: Identification, structure: str | None = None) -> dict:
     return th
 
 
-def model_adev(ident: Identification, taus, structure: str | None = None):
-    """Allan deviation implied by an identified structure (default: decided, else best) at
-    `taus`, evaluated exactly at the raw rate (so τ may go below one decimated sample)."""
-    s = structure or ident.decided or ident.best
+def model_adev(ident: Identification, taus, structure: str | None = None, min_p: float = 1e-3):
+    """Allan deviation implied by the identified model at `taus`, evaluated exactly at the raw
+    rate (so τ may go below one decimated sample): a given `structure`'s; by default the
+    decided structure's, and where none is decided the posterior's model average, √(Σ_h P_h
+    AVAR_h) over the structures of end probability above `min_p` (renormalised): a record
+    that is structure h with probability P_h has that expected Allan variance."""
     q = ident.quantisation_sd * math.sqrt(12 * ident.decimate) if ident.quantisation_sd else 0.0
-    return theoretical_adev(
-        s,
-        raw_theta(ident, s),
-        ident.raw_rate_hz,
-        taus,
-        quantisation=q,
-        flicker_taus=ident.flicker_taus,
-    )
+
+    def one(s):
+        return theoretical_adev(
+            s, raw_theta(ident, s), ident.raw_rate_hz, taus, quantisation=q,
+            flicker_taus=ident.flicker_taus,
+        )  # fmt: skip
+
+    if structure is not None or ident.decided is not None:
+        return one(structure or ident.decided)
+    ps = {s: ident.p_end(s) for s in ident.structures if ident.p_end(s) > min_p}
+    tot = sum(ps.values())
+    return np.sqrt(sum(p / tot * one(s) ** 2 for s, p in ps.items()))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1503,7 +1516,11 @@ def identification_figure(path, ident: Identification, taus, adev, title: str = 
     ax.loglog(taus[ok], adev[ok], "k.", ms=4, label="data (overlapping ADEV)")
     s = ident.decided or ident.best
     tt = taus
-    ax.loglog(tt, model_adev(ident, tt), "C3-", lw=1.5, label=f"model {s}")
+    if ident.decided is None:  # the posterior's model average, and its most probable part
+        ax.loglog(tt, model_adev(ident, tt), "C3-", lw=1.5, label="model average (undecided)")
+        ax.loglog(tt, model_adev(ident, tt, s), "C1-", lw=1.0, label=f"most probable: {s}")
+    else:
+        ax.loglog(tt, model_adev(ident, tt), "C3-", lw=1.5, label=f"model {s}")
     th = raw_theta(ident, s)
     for comp in _parse(s):
         if comp == "B":

@@ -349,7 +349,11 @@ def real(
                 "arw_total_deg_sqrt_h": arw_tot,
                 "adev_1s_deg_sqrt_h": float(ad1[0] * 60),
                 "arw_vs_adev1s": arw_tot / float(ad1[0] * 60) - 1,
+                # the identified model: the decided structure, else the model average
                 "max_adev_rel_err": float(np.max(np.abs(ma / ad - 1))),
+                "max_adev_rel_err_most_probable": float(
+                    np.max(np.abs(idn.model_adev(r, taus, s) / ad - 1))
+                ),
                 "physical": r.physical[s],
                 "refinement": r.refinement.status if r.refinement is not None else None,
                 "wall_s": wall,
