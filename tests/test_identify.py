@@ -618,3 +618,30 @@ def test_identify_evidence_modes_and_nested_truth():
     p_without = _softmax(idn.refined_log_evidence(*args, lw)[0])
     assert float(res.probabilities[-1, 0]) > 0.99
     assert p_with[0] > 0.99 and p_without[0] < p_with[0], (p_with, p_without)
+
+
+def test_undecided_model_adev_is_the_posterior_model_average():
+    """No structure decided: the model's Allan variance is Σ_h P_h AVAR_h over the structures
+    above min_p (renormalised); decided: the decided structure's alone."""
+    names = ["WN+B", "WN+B+RW", "WN+B+GM"]
+    p_end = np.array([0.6, 0.3999, 1e-4])
+    theta = {
+        "WN+B": {"sigma_wn": 0.04},
+        "WN+B+RW": {"sigma_wn": 0.04, "sigma_rw": 1e-3},
+        "WN+B+GM": {"sigma_wn": 0.04, "sigma_gm": 0.05, "tau_gm": 30.0},
+    }
+    r = idn.Identification(
+        structures=names, rate_hz=1.0, raw_rate_hz=1.0, decimate=1, n_samples=100,
+        n_missing=0, time_s=np.array([100.0]), probabilities=p_end[None, :], decided=None,
+        decided_time_s=None, best="WN+B", theta=theta, theta_sd={}, physical={}, bias={},
+        quantisation_sd=0.0, notes=[],
+    )  # fmt: skip
+    taus = np.array([1.0, 10.0, 50.0])
+    # closed forms (per-sample σ at 1 Hz): WN σ²/τ, RW + σ_w² (2τ² + 1) / (6τ)
+    wn = 0.04**2 / taus
+    rw = wn + 1e-6 * (2 * taus**2 + 1) / (6 * taus)
+    want = np.sqrt((0.6 * wn + 0.3999 * rw) / 0.9999)  # GM's 1e-4 is below min_p
+    np.testing.assert_allclose(idn.model_adev(r, taus), want, rtol=1e-10)
+    np.testing.assert_allclose(idn.model_adev(r, taus, "WN+B"), np.sqrt(wn), rtol=1e-10)
+    r.decided = "WN+B+RW"
+    np.testing.assert_allclose(idn.model_adev(r, taus), np.sqrt(rw), rtol=1e-10)
