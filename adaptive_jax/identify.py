@@ -107,7 +107,9 @@ it. `identify(evidence="auto")` (the default) keeps the grid's decision where it
 refines the evidences of an undecided record: the grid decides most records at a fraction of
 the cost, and its decisions stand, so the simulated identification rates measured on the
 grid's probabilities are what "auto" gives, or less than it (an undecided run may be decided
-by the refined evidences). `evidence="refined"` refines every record.
+by the refined evidences). `evidence="refined"` refines every record. Where none is decided,
+the identified model (`model_adev`) is the posterior's model average, Σ_h P_h AVAR_h: where a
+single GM and GM+RW share the probability, the most probable one alone is a coin toss.
 
 Flicker. WN+B+FL and WN+B+FL+RW (`FLICKER`) are built on request (`structures`,
 ``--hypotheses``), not by default. With WN+B+FL in the set 7 of the 18 ADIS16405 records are
@@ -1358,7 +1360,7 @@ def identify(
                 f"{refinement.message})"
             )
     for s, pr in refined.items():  # refined evidences: the others' refined parameters too
-        if s != target and pr.refined:
+        if refine and s != target and pr.refined:
             theta[s], theta_sd[s] = pr.theta, pr.theta_sd
             p = to_physical(pr.theta, f)
             psd = {k2 + "_sd": v for k2, v in to_physical(pr.theta_sd, f).items()}
