@@ -1282,8 +1282,6 @@ def identify(
         hyps = candidate_hypotheses(
             y, f, structures, quantisation=q, grid=grid, notes=notes, lookalikes=lookalikes
         )
-    elif evidence != "grid":
-        notes.append("hypotheses given: refined evidences without look-alike factors")
     names = [h.name for h in hyps]
     fl_taus = flicker_taus_of(hyps)
     save_every = max(1, n // max(1, n_saves))
@@ -1323,6 +1321,8 @@ def identify(
     by_end = False  # decided by the refined end-of-record evidences alone
     refined: dict = {}  # structure -> ParameterRefinement (evidence="refined")
     if evidence == "refined" or (evidence == "auto" and decided is None):
+        if hypotheses is not None:
+            notes.append("hypotheses given: refined evidences without look-alike factors")
         log_z, refined = refined_log_evidence(
             hyps, y, f, np.asarray(res.log_evidence[-1]),
             [np.asarray(res.log_weights[k][-1]) for k in range(len(hyps))],
