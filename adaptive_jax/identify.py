@@ -904,9 +904,13 @@ class LookalikeDensity(eqx.Module):
             out = jnp.minimum(out, jnp.min(jnp.sum(self.wts * (r - 1 - jnp.log(r)), -1)))
         return out
 
+    def share_of(self, min_kl):
+        """s in [0, 1] at a divergence `min_kl`: how far inside the region (smoothed edge)."""
+        return jax.nn.sigmoid((self.kl_min - min_kl) / self.width)
+
     def share(self, theta):
         """s(θ) in [0, 1]: how far θ is inside the look-alike region (smoothed edge)."""
-        return jax.nn.sigmoid((self.kl_min - self.min_kl(theta)) / self.width)
+        return self.share_of(self.min_kl(theta))
 
     def __call__(self, theta):
         return self.log_rest + self.share(theta) * (self.log_look - self.log_rest)
@@ -965,7 +969,7 @@ def lookalike_density(
     # τ₂ > τ₁ support: pairs closer than that are a single GM's look-alikes, of ~0 factor.
     w = np.isfinite(np.asarray(jax.vmap(base)(th))).astype(float)
     mk = np.asarray(jax.lax.map(dens.min_kl, th, batch_size=512))
-    s = 1.0 / (1.0 + np.exp(-(dens.kl_min - mk) / dens.width))
+    s = np.asarray(dens.share_of(jnp.asarray(mk)))
     w = w / np.sum(w)
     a = float(np.sum(w * (mk < dens.kl_min)))
     if not 0 < a < 1:
@@ -1172,11 +1176,15 @@ class Identification:
     refinement: ParameterRefinement | None = None
     grid_theta: dict | None = None
     grid_theta_sd: dict | None = None
-    # where the end-of-record structure probabilities (the decision) came from: "grid" (the
-    # bank's nodes: `probabilities[-1]`) or "refined" (the close candidates' refined evidences)
-    evidence: str = "grid"
-    final_probabilities: np.ndarray | None = None  # (K,) the decision's; None: probabilities[-1]
-    log_evidence: np.ndarray | None = None  # (K,) the decision's log p(record | structure)
+    # the end-of-record probabilities the decision used, from the close candidates' refined
+    # evidences; None: the grid's, probabilities[-1]
+    final_probabilities: np.ndarray | None = None  # (K,)
+    log_evidence: np.ndarray | None = None  # (K,) the refined log p(record | structure)
+
+    @property
+    def evidence(self) -> str:
+        """Where the decision's end-of-record probabilities came from: "grid" or "refined"."""
+        return "grid" if self.final_probabilities is None else "refined"
 
     def p_end(self, structure: str) -> float:
         """A structure's probability at the end of the record (the one the decision uses)."""
@@ -1212,6 +1220,7 @@ class Identification:
         d["probabilities"] = {
             s: self.probabilities[:, k].tolist() for k, s in enumerate(self.structures)
         }
+        d["evidence"] = self.evidence
         d["final_probabilities"] = {s: self.p_end(s) for s in self.structures}
         d["grid_final_probabilities"] = {
             s: float(self.probabilities[-1, k]) for k, s in enumerate(self.structures)
@@ -1396,7 +1405,6 @@ def identify(
         refinement=refinement,
         grid_theta=grid_theta,
         grid_theta_sd=grid_theta_sd,
-        evidence="grid" if p_final is None else "refined",
         final_probabilities=p_final,
         log_evidence=log_z,
     )

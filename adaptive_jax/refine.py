@@ -1311,17 +1311,6 @@ def _support_box(problem, mean_first, c, L, lo, hi, max_points=20000, passes=3):
 
 
 @eqx.filter_jit
-def _prior_at(problem: _Problem, U, mean_first):
-    """log prior pdf at the covariance points U (rows in u), mean parameters at `mean_first`."""
-
-    def one(u):
-        th = {**problem.fixed, **problem.theta_c(u), **mean_first}
-        return jnp.asarray(problem.log_pdf(th))
-
-    return jax.vmap(one)(U)
-
-
-@eqx.filter_jit
 def _inside_at(problem: _Problem, U, mean_first):
     """Whether the covariance points U lie in the prior's support: the prior's own `support`
     (θ -> bool), when it has one (cheaper than its density), else a finite log pdf."""
