@@ -1,24 +1,126 @@
-"""Application-level setup: one XLA CPU device per core (called by the CLI and benchmarks only).
+"""Application-level setup: one XLA CPU device per core, and jax.distributed for studies over
+several processes or hosts (called by the CLI, benchmarks and `monte_carlo`'s distributed
+arguments; never on import).
 
 XLA:CPU runs a scan body on one thread, so a study whose runs are sharded over one CPU device
 leaves the other cores idle. Splitting the host into one device per core lets
-`adaptive_jax.monte_carlo` shard the runs axis over them (DESIGN.md §4e, §9). The library never
-calls this on import: it must run before JAX initialises its backends, and it is the
-application's choice.
+`adaptive_jax.monte_carlo` shard the runs axis over them. This must run before JAX initialises
+its backends, and it is the application's choice.
+
+Several processes (one per host, or several per host) join through jax.distributed
+(multi-controller JAX): each process drives its own local devices, and process 0 runs the
+coordination service that the others connect to. Under SLURM (`srun`) and Open MPI (`mpirun`)
+jax reads the coordinator, the process count and the process index from the environment
+(SLURM_JOB_ID, SLURM_STEP_NODELIST, SLURM_NTASKS, SLURM_PROCID, SLURM_LOCALID; Open MPI's
+OMPI_MCA_orte_hnp_uri, OMPI_COMM_WORLD_SIZE, OMPI_COMM_WORLD_RANK); the coordinator's port is
+then derived from the job id, or taken from JAX_COORDINATOR_PORT.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 
 _FLAG = "--xla_force_host_platform_device_count"
 
 
+def _usable_cores() -> int:
+    # the cores this process may run on (a SLURM task or a taskset), not the host's
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0)) or 1
+    return os.cpu_count() or 1
+
+
 def use_all_cpu_cores(count: int | None = None) -> None:
-    """Ask XLA for `count` (default: all cores) host devices, unless XLA_FLAGS already sets it."""
+    """Ask XLA for `count` (default: the cores this process may use) host devices, unless
+    XLA_FLAGS already sets it."""
     flags = os.environ.get("XLA_FLAGS", "")
     if _FLAG in flags:
         return
-    n = count if count is not None else (os.cpu_count() or 1)
+    n = count if count is not None else _usable_cores()
     if n > 1:
         os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+
+
+def _check_coordinator(coordinator) -> None:
+    if not isinstance(coordinator, str):
+        raise TypeError(f"coordinator must be a 'HOST:PORT' string, got {coordinator!r}")
+    host, sep, port = coordinator.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"coordinator must be 'HOST:PORT' (port 1..65535), got {coordinator!r}")
+
+
+def init_distributed(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    *,
+    timeout_s: int = 300,
+) -> tuple[int, int]:
+    """Start jax.distributed for this process unless it runs already; returns
+    (process_id, num_processes).
+
+    Args:
+        coordinator: "HOST:PORT" of process 0's coordination service (every process gives the
+            same; process 0 listens on PORT).
+        num_processes: processes in the job (>= 1).
+        process_id: this process' index, 0 <= process_id < num_processes.
+        timeout_s: how long to wait for all processes to connect.
+
+    Arguments left None are read by jax from a SLURM or Open MPI environment (module
+    docstring). Must run before anything in this process starts JAX (creating an array or a
+    PRNG key, listing devices). jax.distributed is shut down at exit.
+
+    Raises ValueError / TypeError on malformed arguments (naming them), ValueError when
+    arguments are missing and no cluster environment provides them, ValueError when
+    jax.distributed runs already with other arguments, RuntimeError when JAX has started.
+    """
+    import jax
+
+    if coordinator is not None:
+        _check_coordinator(coordinator)
+    for name, v in (("num_processes", num_processes), ("process_id", process_id)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+            raise TypeError(f"{name} must be an int, got {v!r}")
+    if num_processes is not None and num_processes < 1:
+        raise ValueError(f"num_processes must be >= 1, got {num_processes}")
+    if process_id is not None and (
+        process_id < 0 or (num_processes is not None and process_id >= num_processes)
+    ):
+        raise ValueError(
+            f"process_id must be in 0..num_processes - 1 = {(num_processes or 0) - 1}, "
+            f"got {process_id}"
+        )
+    if jax.distributed.is_initialized():
+        from jax._src import distributed as _dist
+
+        st = _dist.global_state
+        asked = {"coordinator": coordinator, "num_processes": num_processes}
+        asked["process_id"] = process_id
+        running = {"coordinator": st.coordinator_address, "num_processes": st.num_processes}
+        running["process_id"] = st.process_id
+        diff = {k: (v, running[k]) for k, v in asked.items() if v is not None and v != running[k]}
+        if diff:
+            raise ValueError(f"jax.distributed runs already with other arguments: {diff}")
+        return st.process_id, st.num_processes
+    try:
+        jax.distributed.initialize(
+            coordinator, num_processes, process_id, initialization_timeout=timeout_s
+        )
+    except RuntimeError as err:
+        if "before" in str(err):
+            raise RuntimeError(
+                "jax.distributed must start before anything in this process uses JAX (here "
+                "JAX has started already): call init_distributed (or monte_carlo with an int "
+                "seed as key) before creating arrays, keys or listing devices"
+            ) from err
+        raise
+    except ValueError as err:
+        raise ValueError(
+            f"cannot start jax.distributed ({err}): give coordinator='HOST:PORT', "
+            "num_processes and process_id (CLI: --coordinator, --num-processes, "
+            "--process-id), or start the processes with SLURM's srun or Open MPI's mpirun, "
+            "whose environment jax reads"
+        ) from err
+    atexit.register(jax.distributed.shutdown)
+    return jax.process_index(), jax.process_count()

@@ -219,8 +219,22 @@ def _montecarlo_parser(sub):
     q.add_argument(
         "--distributed",
         action="store_true",
-        help="call jax.distributed.initialize() first (several hosts; also "
-        "ADAPTIVE_JAX_DISTRIBUTED=1); --out must be a shared folder",
+        help="several processes / hosts on jax.distributed, their coordinator, count and "
+        "index read from the SLURM (srun) or Open MPI (mpirun) environment (also "
+        "ADAPTIVE_JAX_DISTRIBUTED=1); --out must be a folder all processes share",
+    )
+    q.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        default=None,
+        help="several processes on jax.distributed: address of process 0, which listens on "
+        "PORT (the same in every process); --out must be a folder all processes share",
+    )
+    q.add_argument(
+        "--num-processes", type=int, default=None, metavar="N", help="with --coordinator"
+    )
+    q.add_argument(
+        "--process-id", type=int, default=None, metavar="I", help="0..N-1, with --coordinator"
     )
     r = sub.add_parser(
         "report",
@@ -237,10 +251,16 @@ def _montecarlo_parser(sub):
 def montecarlo(args) -> int:
     import os
 
-    if args.distributed or os.environ.get("ADAPTIVE_JAX_DISTRIBUTED", "") not in ("", "0"):
-        import jax
+    from ._devices import init_distributed
 
-        jax.distributed.initialize()
+    given = [args.coordinator, args.num_processes, args.process_id]
+    auto = args.distributed or os.environ.get("ADAPTIVE_JAX_DISTRIBUTED", "") not in ("", "0")
+    nproc, proc = 1, 0
+    if auto or any(v is not None for v in given):
+        try:  # first: jax.distributed must start before anything else uses JAX
+            proc, nproc = init_distributed(*given)
+        except (ValueError, TypeError, RuntimeError) as err:
+            raise SystemExit(f"error: {err}") from err
     _enable_precision(args.float32)
     from ._progress import Progress
     from .examples import north_finding_mc as nfm
@@ -261,9 +281,13 @@ def montecarlo(args) -> int:
             resume=args.resume,
             progress=Progress("runs", quiet=args.quiet),
         )
-    except ValueError as err:
+    except (ValueError, RuntimeError) as err:
         raise SystemExit(f"error: {err}") from err
     wall = time.perf_counter() - t0
+    if proc != 0:  # process 0 speaks for a multi-process study
+        return 0
+    if nproc > 1:
+        print(f"{nproc} processes wrote {args.out}")
     q = res.quantities["adaptive"]
     print(
         f"{args.runs} runs in {args.out} ({wall:.1f} s this session); at {res.times[-1]:g} s: "
@@ -286,19 +310,53 @@ def report(args) -> int:
     summary = res.summary()
     t = res.times
     names = list(res.quantities)
-    print(f"{args.dir}: {res.runs} runs; settings hash {res.hash[:12]}")
+    R = res.runs
+    print(f"{args.dir}: {R} runs; settings hash {res.hash[:12]}")
     if t is not None and len(t):
         rows = sorted({int(np.searchsorted(t, 60.0 - 1e-9)), len(t) - 1} & set(range(len(t))))
-        print(f"{'t':>7} {'quantity':>10} {'RMSE':>10} {'RMS SD':>10} {'ratio':>6} {'NEES':>6}")
+        print(
+            f"{'t':>7} {'quantity':>10} {'runs':>6} {'RMSE':>10} {'SD runs':>7} {'RMS SD':>10} "
+            f"{'ratio':>6} {'NEES runs':>9} {'NEES':>6}"
+        )
+
+        def col(s, k, i, spec):
+            cast = int if spec == "d" else float
+            return _fmt(cast(s[k][i]) if k in s else None, spec)
+
         for i in rows:
             for n in names:
                 s = res.quantities[n]
                 print(
-                    f"{t[i]:7.4g} {n:>10} {s['rmse'][i]:10.3g} "
-                    f"{_fmt(float(s['rms_sd'][i]) if 'rms_sd' in s else None, '10.3g'):>10} "
-                    f"{_fmt(float(s['ratio'][i]) if 'ratio' in s else None, '6.2f'):>6} "
-                    f"{_fmt(float(s['nees'][i]) if 'nees' in s else None, '6.2f'):>6}"
+                    f"{t[i]:7.4g} {n:>10} {int(s['count'][i]):6d} {s['rmse'][i]:10.3g} "
+                    f"{col(s, 'sd_count', i, 'd'):>7} {col(s, 'rms_sd', i, '10.3g'):>10} "
+                    f"{col(s, 'ratio', i, '6.2f'):>6} {col(s, 'nees_count', i, 'd'):>9} "
+                    f"{col(s, 'nees', i, '6.2f'):>6}"
                 )
+    for n in names:  # what each statistic left out, and why (the last saved step; the most)
+        ex = res.quantities[n]["excluded"]
+        why = {
+            "error_nonfinite": "with a non-finite error, left out of every statistic",
+            "sd_invalid": "with a non-finite or negative computed SD, left out of the SD "
+            "statistics",
+            "sd_zero": "with computed SD 0 (over-confident), kept in the RMSE and RMS SD, left "
+            "out of NEES (infinite there)",
+        }
+        for k, text in why.items():
+            c = np.atleast_1d(np.asarray(ex.get(k, 0)))
+            if c.max() > 0:
+                most = f" (up to {int(c.max())} at other steps)" if c.max() > c[-1] else ""
+                print(f"{n}: {int(c[-1])} of {R} runs {text}{most}")
+    if res.probability_count is not None:
+        pc = np.atleast_1d(res.probability_count)
+        if np.all(pc == R):
+            print(f"hypothesis probabilities over {R} runs (all finite)")
+        else:
+            fewest = f"; as few as {int(pc.min())} finite" if pc.min() < pc[-1] else ""
+            print(
+                f"hypothesis probabilities over {R} runs, {int(pc[-1])} at the last step "
+                f"({R - int(pc[-1])} not finite{fewest}): means and argmax fractions are over "
+                "the finite ones"
+            )
     if res.decision_time:
         print("decisions:", json.dumps(summary["decision_time"]))
     if args.plot:

@@ -118,7 +118,8 @@ def test_statistics_equal_numpy_reference(ref23):
     np.testing.assert_allclose(q["nees_lo"], stats.chi2.ppf(0.025, n) / n, rtol=1e-10)
     np.testing.assert_allclose(q["nees_hi"], stats.chi2.ppf(0.975, n) / n, rtol=1e-10)
     raw = ref23.quantities["raw"]
-    assert set(raw) == {"count", "rmse"}
+    assert set(raw) == {"count", "rmse", "excluded"}
+    np.testing.assert_array_equal(raw["excluded"]["error_nonfinite"], 0)
     np.testing.assert_allclose(raw["rmse"], np.sqrt(np.mean(r["raw"] ** 2, 0)), rtol=1e-14)
 
     p = r["p"]
@@ -189,7 +190,8 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     proc = _subprocess(code)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     files = sorted(os.listdir(out))
-    assert files == ["chunk_000000.npz", "chunk_000001.npz", "study.json"], files
+    chunks = ["chunk_000000.npz", "chunk_000001.npz"]
+    assert files == [*chunks, "process_00000.lock", "study.json", "study.lock"], files
     with pytest.raises(ValueError, match="resume"):
         toy(14, chunk=3, out=out)  # same study without resume: refused
     done = []
@@ -271,3 +273,80 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
         rep["quantities"]["adaptive"]["rmse"], np.sqrt(np.mean(e**2, 0)), rtol=1e-13
     )
     assert np.all(np.abs(e) <= 180)
+
+
+# --------------------------------------------------------------------------------------------
+# every run counted: SD 0, NaN probabilities (each statistic says over how many runs)
+
+
+def collapsing_run_fn(key):
+    """Half the runs (u < 0.5) are a collapsed filter: error 50, computed SD 0; the others
+    error ~ N(0, 1) with SD 1. Probabilities NaN at the last saved step in runs with u > 0.8
+    (a failed bank), otherwise h1 most probable."""
+    k1, k2 = jax.random.split(key)
+    u = jax.random.uniform(k1)
+    collapsed = u < 0.5
+    e = jax.random.normal(k2, (3,))
+    err = jnp.where(collapsed, 50.0, e)
+    sd = jnp.where(collapsed, 0.0, jnp.ones(3))
+    p = jnp.broadcast_to(jnp.array([0.2, 0.8]), (3, 2))
+    p = p.at[-1].set(jnp.where(u > 0.8, jnp.nan, p[-1]))
+    return dict(err=err, sd=sd, p=p, u=u)
+
+
+COLLAPSE = Metrics(
+    quantities={"x": Quantity("err", "sd")},
+    probabilities="p",
+    hypotheses=("h0", "h1"),
+    saved_steps=(0, 1, 2),
+)
+
+
+def test_sd_zero_runs_stay_in_rmse_and_nan_probabilities_are_no_argmax(tmp_path):
+    R = 20
+    res = monte_carlo(
+        collapsing_run_fn, R, KEY, metrics=COLLAPSE, chunk=6, keep_runs=True, progress=False
+    )
+    u, e = res.per_run["u"], res.per_run["err"]
+    n0 = int((u < 0.5).sum())
+    assert 0 < n0 < R  # both kinds of runs are there
+    q = res.quantities["x"]
+    # the RMSE and the RMS SD keep every run; a collapsed run's error counts in full
+    np.testing.assert_array_equal(q["count"], R)
+    np.testing.assert_array_equal(q["sd_count"], R)
+    np.testing.assert_allclose(q["rmse"], np.sqrt(np.mean(e**2, 0)), rtol=1e-14)
+    assert np.all(q["rmse"] > 50 * np.sqrt(n0 / R) * 0.999)
+    rms_sd = np.sqrt((R - n0) / R)
+    np.testing.assert_allclose(q["rms_sd"], rms_sd, rtol=1e-14)
+    np.testing.assert_allclose(q["ratio"], q["rmse"] / rms_sd, rtol=1e-14)
+    # NEES (e / sd)^2 is infinite at SD 0: those runs are left out of it, and counted
+    np.testing.assert_array_equal(q["nees_count"], R - n0)
+    np.testing.assert_array_equal(q["excluded"]["sd_zero"], n0)
+    np.testing.assert_array_equal(q["excluded"]["error_nonfinite"], 0)
+    ok = u >= 0.5
+    np.testing.assert_allclose(q["nees"], np.mean(e[ok] ** 2, 0), rtol=1e-14)
+    # NaN probabilities are no hypothesis' argmax; the mean is over the finite ones
+    bad = u > 0.8
+    assert 0 < bad.sum() < R
+    np.testing.assert_array_equal(res.probability_count, [R, R, R - bad.sum()])
+    np.testing.assert_array_equal(res.argmax_fraction[:, 0], 0.0)
+    np.testing.assert_array_equal(res.argmax_fraction[:, 1], 1.0)
+    np.testing.assert_allclose(res.probability_mean[-1], [0.2, 0.8], rtol=1e-14)
+    summary = res.summary()
+    assert summary["probability_count"] == [R, R, R - int(bad.sum())]
+    assert summary["quantities"]["x"]["excluded"]["sd_zero"] == [n0] * 3
+
+
+def test_report_shows_run_counts(tmp_path, capsys):
+    from adaptive_jax import cli
+
+    out = tmp_path / "c"
+    monte_carlo(collapsing_run_fn, 20, KEY, metrics=COLLAPSE, chunk=6, out=out, progress=False)
+    res = load_study(out)
+    n0 = int(res.quantities["x"]["excluded"]["sd_zero"][-1])
+    nbad = 20 - int(res.probability_count[-1])
+    assert cli.main(["report", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "runs" in text.splitlines()[1]  # the table's header names the run-count column
+    assert f"{n0} of 20 runs with computed SD 0" in text
+    assert f"probabilities over 20 runs, {20 - nbad} at the last step ({nbad} not finite)" in text
