@@ -656,7 +656,8 @@ def _recompute_hint(path: str, lo: int, n: int) -> str:
 def _check_chunk_head(path: str, hash_: str, lo: int, n: int) -> None:
     """Study hash and run indices of a chunk file (read without its data)."""
     try:
-        with np.load(path) as z:
+        # our own file handle: np.load leaks its own when the zip is unreadable
+        with open(path, "rb") as fh, np.load(fh) as z:
             study = str(z[_STUDY_KEY]) if _STUDY_KEY in z.files else None
             idx = z[_RUN_INDEX] if _RUN_INDEX in z.files else None
     except Exception as err:  # zipfile.BadZipFile, EOFError, OSError, ValueError, ...
@@ -681,7 +682,7 @@ def _load_chunk(out: str, i: int, lo: int, n: int, hash_: str, spec: dict | None
     path = _chunk_path(out, i)
     _check_chunk_head(path, hash_, lo, n)
     try:
-        with np.load(path) as z:
+        with open(path, "rb") as fh, np.load(fh) as z:
             data = {k: z[k] for k in z.files if k != _STUDY_KEY}
     except Exception as err:  # a CRC error in the data, a truncated member, ...
         raise ValueError(

@@ -115,7 +115,7 @@ def test_second_study_in_the_same_process_refused(tmp_path, ref14):
 def test_foreign_chunk_refused(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     toy(14, chunk=3, out=a, settings={"seed": "a"})
-    monte_carlo(toy_run_fn, 14, 8, metrics=TOY, chunk=3, out=b, progress=False)
+    toy(14, chunk=3, out=b, settings={"seed": "b"})  # other settings: another study hash
     shutil.copy(b / "chunk_000001.npz", a / "chunk_000001.npz")  # same run indices 3..5
     match = r"chunk_000001\.npz belongs to another study .*move it aside.*resume"
     with pytest.raises(ValueError, match=match):
@@ -155,7 +155,7 @@ def test_study_json_records_versions_and_run_fn(tmp_path):
     import adaptive_jax
 
     out = tmp_path / "s"
-    toy(4, chunk=2, out=out)
+    toy(6, chunk=3, out=out)
     head = read_study(out)
     assert head["library"]["adaptive_jax"] == adaptive_jax.__version__
     assert head["library"]["jax"] == jax.__version__
@@ -168,7 +168,7 @@ def test_study_json_records_versions_and_run_fn(tmp_path):
         return toy_run_fn(key)
 
     with pytest.raises(ValueError, match=r"different study.*run_fn\.name"):
-        monte_carlo(other_run_fn, 4, KEY, metrics=TOY, chunk=2, out=out, resume=True)
+        monte_carlo(other_run_fn, 6, KEY, metrics=TOY, chunk=3, out=out, resume=True)
 
 
 def test_tmp_files_removed_only_by_their_owner(tmp_path, ref14):
@@ -201,6 +201,7 @@ def test_tmp_files_removed_only_by_their_owner(tmp_path, ref14):
     finally:
         holder.kill()
         holder.wait()
+        holder.stdout.close()
 
 
 # --------------------------------------------------------------------------------------------
@@ -256,18 +257,21 @@ def _kill_chain(out, kill_points):
 
 
 def test_sigkill_at_any_moment_then_resume_equals_uninterrupted(tmp_path, ref14):
-    """kill -9 while study.json is half written, with a chunk half written, with a chunk
-    written but not yet in place, and just after one is in place; each time --resume."""
+    """kill -9 with study.json written but not yet in place, with a chunk written but not
+    yet in place, with a chunk half written; each time resume (test_montecarlo kills just
+    after a chunk is in place)."""
     out = tmp_path / "s"
-    # events of a run: study.json (half, fsync, replace) then 3 per chunk; each resumed run
-    # starts counting again, so these land in study.json, then in chunks 0, 1 and 2
-    _kill_chain(out, [1, 4, 5, 6])
+    # events of a run: study.json (fsync, replace), then 3 per chunk (half written, fsync,
+    # replace); each resumed run counts from 1 again, so the kills land: study.json written
+    # but not in place; chunk 0 written but not in place; chunk 1 half written (chunk 0 done)
+    _kill_chain(out, [1, 4, 4])
     left = sorted(os.listdir(out))
-    assert "study.json" in left and "chunk_000002.npz" in left, left
-    assert any(n.endswith(".tmp") for n in left), left  # a killed writer's leftovers
+    assert "study.json" in left and "chunk_000000.npz" in left, left
+    assert "chunk_000001.npz" not in left, left
+    assert any(n.endswith(".tmp") for n in left), left  # the killed writer's leftovers
     done = []
     resumed = toy(14, chunk=3, out=out, resume=True, on_chunk=done.append)
-    assert done == [3, 4]
+    assert done == [1, 2, 3, 4]
     assert_same(resumed, ref14)
     assert_same(load_study(out), ref14)
     assert not [n for n in os.listdir(out) if n.endswith(".tmp")]
@@ -292,7 +296,7 @@ def test_sigkill_at_every_event_then_resume(tmp_path, ref14):
 
 def test_folder_files_are_plain_json_and_npz(tmp_path):
     out = tmp_path / "s"
-    toy(4, chunk=2, out=out)
+    toy(6, chunk=3, out=out)
     names = sorted(os.listdir(out))
     assert names == [
         "chunk_000000.npz",
