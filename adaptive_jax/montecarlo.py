@@ -799,16 +799,18 @@ class _Sync:
     each process posts "ok" or its error per phase, then waits for every other's. A process
     that dies is detected by jax's own heartbeat, which ends the others."""
 
-    _count: dict = {}
+    _count = 0
 
-    def __init__(self, hash_: str, nproc: int, proc: int):
+    def __init__(self, nproc: int, proc: int):
         from jax._src import distributed
 
         self.client = distributed.global_state.client
         if self.client is None:
             raise RuntimeError("jax.process_count() > 1 but jax.distributed is not running")
-        n = _Sync._count[hash_] = _Sync._count.get(hash_, -1) + 1
-        self.tag = f"adaptive_jax/montecarlo/{hash_[:16]}/{n}"
+        # the n-th study of this job in every process (not its hash: a process with other
+        # settings must meet the others, to be told so)
+        self.tag = f"adaptive_jax/montecarlo/{_Sync._count}"
+        _Sync._count += 1
         self.nproc, self.proc = nproc, proc
 
     def post(self, phase: str, err: BaseException | None) -> None:
@@ -983,7 +985,7 @@ def monte_carlo(
             hash_,
         ).result(runs, settings, extra, None, None)
 
-    sync = _Sync(hash_, nproc, proc) if nproc > 1 else None
+    sync = _Sync(nproc, proc) if nproc > 1 else None
     folder_lock = _Lock(os.path.join(out, _LOCK_FILE))
     slot_lock = _Lock(os.path.join(out, _slot_lock_name(proc)))
     try:

@@ -70,7 +70,7 @@ TOY = Metrics(
     saved_steps=tuple(range(S)),
     dt=0.5,
 )
-KEY = jax.random.PRNGKey(7)
+KEY = 7  # an int seed: importing this module starts no JAX backend (see test_distributed)
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
