@@ -51,6 +51,8 @@ from ._bank import run_bank as run_bank
 from .montecarlo import Metrics as Metrics
 from .montecarlo import MonteCarloResult as MonteCarloResult
 from .montecarlo import Quantity as Quantity
+from .montecarlo import StudyFolderInUse as StudyFolderInUse
+from ._devices import init_distributed as init_distributed
 from .montecarlo import load_runs as load_runs
 from .montecarlo import load_study as load_study
 from .montecarlo import monte_carlo as monte_carlo

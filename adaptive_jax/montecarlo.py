@@ -965,25 +965,15 @@ def monte_carlo(
     }
     hash_ = _study_hash(header)
     out = None if out is None else os.fspath(out)
+    job = functools.partial(
+        _run, run_fn, key, devices, metrics, runs, chunk, keep_runs=keep_runs,
+        progress=progress, on_chunk=on_chunk, hash_=hash_,
+    )  # fmt: skip
     if out is None:
         if nproc > 1:
             raise ValueError("a study over several processes needs a shared `out` folder")
         extra = _jsonable(extra() if callable(extra) else dict(extra or {}))
-        return _run(
-            run_fn,
-            key,
-            devices,
-            metrics,
-            runs,
-            chunk,
-            None,
-            set(),
-            keep_runs,
-            progress,
-            on_chunk,
-            None,
-            hash_,
-        ).result(runs, settings, extra, None, None)
+        return job(out=None, done=set(), mine=None).result(runs, settings, extra, None, None)
 
     sync = _Sync(nproc, proc) if nproc > 1 else None
     folder_lock = _Lock(os.path.join(out, _LOCK_FILE))
@@ -1004,7 +994,7 @@ def monte_carlo(
                 raise _in_use(out, folder_lock)
             return _prepare_folder(out, header, hash_, resume, extra)
 
-        stored = _phase(sync, "start", start)
+        _phase(sync, "start", start)
 
         def ready():
             # every process: the same study, its own slot, its own leftovers, its chunks on disk
@@ -1027,25 +1017,7 @@ def monte_carlo(
         stored, done = _phase(sync, "ready", ready)
 
         mine = (lambda i: i % nproc == proc) if nproc > 1 else None
-        reducer = _phase(
-            sync,
-            "done",
-            lambda: _run(
-                run_fn,
-                key,
-                devices,
-                metrics,
-                runs,
-                chunk,
-                out,
-                done,
-                keep_runs,
-                progress,
-                on_chunk,
-                mine,
-                hash_,
-            ),
-        )
+        reducer = _phase(sync, "done", lambda: job(out=out, done=done, mine=mine))
         if nproc > 1:  # every process reduces every chunk, in run order
             reducer = _reduce_folder(out, metrics, runs, chunk, hash_, keep_runs)
     finally:
@@ -1059,20 +1031,9 @@ def _chunk_n(i: int, chunk: int, runs: int) -> int:
 
 
 def _run(
-    run_fn,
-    key,
-    devices,
-    metrics,
-    runs,
-    chunk,
-    out,
-    done,
-    keep_runs,
-    progress,
-    on_chunk,
-    mine,
-    hash_,
-) -> _Reducer:
+    run_fn, key, devices, metrics, runs, chunk, *, out, done, mine, keep_runs, progress,
+    on_chunk, hash_,
+) -> _Reducer:  # fmt: skip
     """Compute the chunks not in `done` (only those with mine(i), if given; then nothing is
     reduced here) and, alone, reduce every chunk in run order."""
     if progress is True:

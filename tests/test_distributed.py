@@ -150,8 +150,11 @@ def test_processes_that_disagree_fail_together(tmp_path):
 
 
 def test_cli_distributed_arguments_checked(capsys):
+    import jax
+
     from adaptive_jax import cli
 
+    jax.devices()  # JAX has started here (else the last call below would start a real job)
     args = ["montecarlo", "north-finding", "--runs", "3", "--out", "unused", "--quiet"]
     with pytest.raises(SystemExit, match=r"coordinator must be 'HOST:PORT'"):
         cli.main([*args, "--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"])
