@@ -75,6 +75,7 @@ number.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import functools
 import hashlib
 import inspect
@@ -577,9 +578,16 @@ class _Lock:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             _flock(fd)
-        except OSError:
+        except OSError as err:
             os.close(fd)
-            return False
+            if err.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES, errno.EDEADLK):
+                return False  # held by another
+            raise OSError(
+                err.errno,
+                f"cannot lock {self.path} ({err.strerror}): a study folder must be on a file "
+                "system with file locks (local disks; NFS with its lock service; Lustre "
+                "mounted with -o flock)",
+            ) from err
         self.fd = fd
         _HELD.add(self.real)
         since = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

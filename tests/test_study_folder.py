@@ -169,6 +169,10 @@ def test_study_json_records_versions_and_run_fn(tmp_path):
 
     with pytest.raises(ValueError, match=r"different study.*run_fn\.name"):
         monte_carlo(other_run_fn, 6, KEY, metrics=TOY, chunk=3, out=out, resume=True)
+    head["library"]["jax"] = "0.0.1"  # as if started with another jax
+    (out / "study.json").write_text(json.dumps(head))
+    with pytest.warns(RuntimeWarning, match=r"other library versions.*'jax': \('0\.0\.1'"):
+        toy(6, chunk=3, out=out, resume=True)
 
 
 def test_tmp_files_removed_only_by_their_owner(tmp_path, ref14):
