@@ -122,26 +122,24 @@ def test_two_processes_equal_one_process(tmp_path):
 
 @pytest.mark.slow
 def test_processes_that_disagree_fail_together(tmp_path):
-    """Process 1 with other settings: both processes stop with an error naming it, no hang."""
+    """Process 1 (started from an Open MPI environment, as mpirun sets it) with other
+    settings: both processes stop with an error naming it, no hang."""
     out, port = tmp_path / "s", _free_port()
     code = textwrap.dedent(_PROC.format(here=HERE, out=str(out)))
-    base = {"coordinator": f"localhost:{port}", "num_processes": 2}
+    p0 = {"coordinator": f"localhost:{port}", "num_processes": 2, "process_id": 0}
+    ompi = _clean_env(1)
+    ompi.update(
+        OMPI_MCA_orte_hnp_uri="4096.0;tcp://127.0.0.1:1234",
+        OMPI_COMM_WORLD_SIZE="2",
+        OMPI_COMM_WORLD_RANK="1",
+        OMPI_COMM_WORLD_LOCAL_RANK="1",
+        JAX_COORDINATOR_PORT=str(port),
+    )
+    p1 = {"distributed": True, "settings": {"other": 1}}
     res = _run_pair(
         [
-            (
-                [sys.executable, "-c", code, json.dumps({**base, "process_id": 0}), "-"],
-                _clean_env(1),
-            ),
-            (
-                [
-                    sys.executable,
-                    "-c",
-                    code,
-                    json.dumps({**base, "process_id": 1, "settings": {"other": 1}}),
-                    "-",
-                ],
-                _clean_env(1),
-            ),
+            ([sys.executable, "-c", code, json.dumps(p0), "-"], _clean_env(1)),
+            ([sys.executable, "-c", code, json.dumps(p1), "-"], ompi),
         ]
     )
     assert res[0][0] != 0 and res[1][0] != 0
