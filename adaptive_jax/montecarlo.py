@@ -831,8 +831,10 @@ class _Sync:
             for q in sorted(pending):
                 try:
                     msg = self.client.key_value_try_get(f"{self.tag}/{phase}/{q}")
-                except Exception:  # not posted yet (NOT_FOUND)
-                    continue
+                except jax.errors.JaxRuntimeError as err:
+                    if str(err).startswith("NOT_FOUND"):  # not posted yet
+                        continue
+                    raise
                 if msg != "ok":
                     raise RuntimeError(f"process {q} of {self.nproc} failed ({phase}): {msg[7:]}")
                 pending.discard(q)
