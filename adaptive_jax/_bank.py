@@ -770,6 +770,7 @@ def run_bank(
     chunk_size: int | None = None,
     unroll: int = 1,
     refine: bool | dict | None = None,
+    progress=None,
 ) -> BankResult:
     """Run the adaptive bank (paper §3) over a record and return its saved summaries.
 
@@ -790,6 +791,7 @@ def run_bank(
     `priors`, and any `refine` keyword such as `num_nodes`), first refines the hypotheses'
     grids on the record (DESIGN.md §5) and runs the bank on the refined grids; the reports are
     in `result.refinement`. Not traceable (the refined grids are built in Python).
+    `progress`: a callable (steps done, steps in all) called after each time chunk.
     """
     if int(save_every) != save_every or save_every < 1:
         raise ValueError(f"save_every must be a positive integer, got {save_every}")
@@ -822,8 +824,9 @@ def run_bank(
     dts = time_steps(ts)
     state = eqx.tree_at(lambda s: s.t_prev, state, ts[0] - dts[0])
     return continue_bank(
-        state, ys, ts, dts, save_every=save_every, chunk_size=chunk_size, unroll=unroll
-    )
+        state, ys, ts, dts, save_every=save_every, chunk_size=chunk_size, unroll=unroll,
+        progress=progress,
+    )  # fmt: skip
 
 
 def continue_bank(
@@ -836,8 +839,10 @@ def continue_bank(
     chunk_size: int | None = None,
     unroll: int = 1,
     start: int = 0,
+    progress=None,
 ) -> BankResult:
-    """Feed a further record segment to a bank state (the carry is passed on)."""
+    """Feed a further record segment to a bank state (the carry is passed on); `progress`
+    (done, total) is called after each chunk, once its work is done."""
     ys, ts = as_records(ys, ts, state.plans[0].m)
     dtype = state.log_prior_h.dtype
     ys, ts = ys.astype(dtype), ts.astype(dtype)
@@ -853,6 +858,9 @@ def continue_bank(
         hi = min(T, lo + chunk_size)
         state, summ = _run_jit(state, ys[lo:hi], ts[lo:hi], dts[lo:hi], save_every, unroll)
         results.append((summ, _saved_indices(hi - lo, save_every) + lo + start))
+        if progress is not None:
+            jax.block_until_ready(state)  # dispatch is asynchronous: count finished work
+            progress(hi, T)
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *[r[0] for r in results])
     saved = np.concatenate([r[1] for r in results])
     return _result(state, summ, saved)

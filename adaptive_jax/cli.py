@@ -10,6 +10,8 @@ import math
 import sys
 import time
 
+from ._jsonio import write_json
+
 
 def _enable_precision(float32: bool) -> None:
     import jax
@@ -49,10 +51,37 @@ def _fmt(v, spec=".2f"):
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
+def _check_rotation(omega_deg_s: float, duration_s: float, dt_s: float = 0.01) -> str | None:
+    """`--omega-deg` checked: SystemExit unless the rotation makes the heading observable
+    (finite, and ωΔt not a multiple of 360°, where cos ωt and sin ωt are constant at the
+    samples and LSQ's normal equations are singular); a warning (returned) when the record
+    covers less than one turn (heading and bias then separate poorly)."""
+    w = float(omega_deg_s)
+    if not math.isfinite(w):
+        raise SystemExit(f"error: --omega-deg must be a finite rotation rate in deg/s, got {w}")
+    step = math.remainder(w * dt_s, 360.0)  # the rotation per sample seen by the samples
+    if abs(step) < 1e-9:
+        why = "0" if w == 0 else f"{w:g} deg/s × {dt_s:g} s = {w * dt_s:g}°, a whole turn"
+        raise SystemExit(
+            f"error: --omega-deg {w:g}: the gyro turns by {why} per sample, so cos ωt and "
+            "sin ωt are constant at the samples and the heading is unobservable (LSQ singular, "
+            "bound infinite); give a rotation rate such as 36 (deg/s)"
+        )
+    if math.isfinite(duration_s) and abs(step) / dt_s * duration_s < 360.0:
+        return (
+            f"--omega-deg {w:g} covers {abs(step) / dt_s * duration_s:.3g}° in --duration "
+            f"{duration_s:g} s, less than one turn: heading and bias separate poorly"
+        )
+    return None
+
+
 def _north_finding_config(args):
     """The NorthFinding settings named on the command line (warns when the truth is off-grid)."""
     from .examples import north_finding as nf
 
+    turn = _check_rotation(args.omega_deg, args.duration)
+    if turn:
+        print(f"warning: {turn}", file=sys.stderr)
     try:
         cfg = nf.NorthFinding(
             duration_s=args.duration,
@@ -149,8 +178,7 @@ def north_finding(args) -> int:
             "wall_time_s": wall,
             "per_step": {k: np.asarray(v).tolist() for k, v in summary.items() if k != "runs"},
         }
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1)
+        write_json(args.json, out)  # NaN / inf as null: strict JSON
         print(f"summary written to {args.json}")
     return 0
 
@@ -307,8 +335,7 @@ def report(args) -> int:
         montecarlo_figure(args.plot, summary)
         print(f"figure written to {args.plot}")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(summary, fh, indent=1)
+        write_json(args.json, summary)  # NaN / inf as null: strict JSON
         print(f"summary written to {args.json}")
     return 0
 

@@ -132,7 +132,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import math
 import os
 import sys
@@ -146,6 +145,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._grid import Hypothesis, Nodes
+from ._jsonio import write_json
 from ._models import (
     Flicker,
     GaussMarkov,
@@ -231,6 +231,59 @@ def decimated_theta(theta: dict, n: int) -> dict:
 # Data preparation
 
 
+def check_rate(rate_hz, name: str = "rate_hz") -> float:
+    """`rate_hz` as a float, or `ValueError` naming `name` unless it is finite and > 0."""
+    try:
+        f = float(rate_hz)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{name} must be a sample rate in Hz (a number > 0), got {rate_hz!r}"
+        ) from None
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(
+            f"{name} must be a finite sample rate > 0 in Hz, got {rate_hz!r} (the record's "
+            "samples per second, e.g. 100 for the ADIS16405)"
+        )
+    return f
+
+
+def check_quantisation(q) -> None:
+    """`ValueError` unless the quantisation step `q` is None or a finite number >= 0."""
+    if q is None:
+        return
+    ok = isinstance(q, int | float | np.floating | np.integer) and not isinstance(q, bool)
+    if not (ok and math.isfinite(q) and q >= 0):
+        raise ValueError(
+            f"quantisation must be the sensor's LSB, finite and >= 0 (0 or None: no "
+            f"quantisation term), got {q!r}"
+        )
+
+
+def as_real_record(y, name: str = "data") -> np.ndarray:
+    """A record as a 1-D float64 array, NaN = missing. `TypeError` for a complex or
+    non-numeric array (naming `name` and its dtype), `ValueError` for another shape or ±inf
+    samples (say missing samples with NaN)."""
+    arr = np.asarray(y)
+    if np.iscomplexobj(arr):
+        raise TypeError(
+            f"{name} is complex (dtype {arr.dtype}): a sensor record is real; pass "
+            f"{name}.real if its imaginary part is only a storage artefact"
+        )
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise TypeError(f"{name} must be a numeric array, got dtype {arr.dtype}")
+    arr = arr.astype(float)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be 1-D (one record), got shape {arr.shape}")
+    inf = np.flatnonzero(np.isinf(arr))
+    if inf.size:
+        raise ValueError(
+            f"{name} has {inf.size} infinite sample(s) (first at index {int(inf[0])}): "
+            "a saturated or corrupt sample is not a measurement; mark missing samples as "
+            "NaN (they are then left out)"
+        )
+    return arr
+
+
 def decimate(y, n: int) -> np.ndarray:
     """Means of consecutive blocks of `n` samples (NaN-aware: mean of the finite samples of a
     block, NaN when a block has none); a trailing partial block is dropped."""
@@ -249,23 +302,180 @@ def decimate(y, n: int) -> np.ndarray:
         return np.where(cnt > 0, s / np.maximum(cnt, 1), np.nan)
 
 
+@dataclasses.dataclass(frozen=True)
+class DecimationChoice:
+    """What `choose_decimation` read from a record (m in raw samples, W(m) = m·AVAR(m))."""
+
+    factor: int  # N, the block length of the means the bank runs on
+    white_start: int | None  # first m of the white region (None: there is none)
+    white_end: int | None  # 4 × its last m
+    limit: str  # which bound set N: "white region", "record length", "white start"
+    reason: str  # one line for the notes / the CLI
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def choose_decimation(
+    y, rate_hz: float, *, grid: GridSpec | None = None, tol: float = 0.1, min_samples: int = 2000
+) -> DecimationChoice:
+    """The decimation factor N for a raw record, read from its Allan variance.
+
+    Averaging blocks of N samples is exact for the model (`decimated_theta`; `raw_theta` and
+    `model_adev` map back to the raw rate): what it gives up is only the record's content at
+    τ < N/f, and the bank's fastest modelled component is a GM whose lowest τ node is
+    `grid.tau_range[0]` (20) decimated samples. Let W(m) = m·AVAR(m) (constant for white
+    noise) and r(m) = W(4m)/W(m) − 1 on log-spaced m. The white region is the longest (in
+    log m) unbroken run of m with |r(m)| ≤ `tol`, from its first m (`white_start`: below it
+    the samples are not yet white, e.g. a sensor's internal filter) to 4 × its last
+    (`white_end`: there the slow components have added `tol` to the white noise). Then
+
+        N = min(⌊white_end / tau_range[0]⌋, ⌊n / min_samples⌋), at least white_start, ≥ 1,
+
+    so the lowest GM τ node lies at the end of the white region (components that show
+    earlier than that are below `tol` of the white noise, i.e. inside it), the decimated
+    samples are white from lag 1 (the white SD is read from them), and the decimated record
+    keeps ≥ `min_samples` samples (the τ range needs T/50 ≥ 2 × 20 samples). No white
+    region: N = 1. `benchmarks/README.md` has the measurement behind it."""
+    f = check_rate(rate_hz)
+    g = grid or GridSpec()
+    y = as_real_record(y, "data")
+    n = y.shape[0]
+    n_len = max(1, n // int(min_samples))
+    top = n // 8  # 4m ≤ n/2
+    if top < 1 or n_len == 1:
+        why = f"record of {n} samples: at least {2 * min_samples} needed to decimate"
+        return DecimationChoice(1, None, None, "record length", "no decimation (" + why + ")")
+    m = np.unique(np.round(np.geomspace(1, top, max(2, int(8 * math.log10(top)) + 1))))
+    m = m.astype(np.int64)
+    t, ad, _ = allan_deviation(y, f, np.concatenate([m, 4 * m]) / f)
+    mt = np.round(t * f).astype(np.int64)
+    w = dict(zip(mt.tolist(), (ad**2 * mt).tolist(), strict=True))
+    r = np.abs(np.array([w[4 * k] / w[k] - 1 for k in m.tolist()]))
+    ok = np.flatnonzero(r <= tol)
+    if not ok.size:
+        return DecimationChoice(
+            1, None, None, "white region",
+            f"no decimation: no white-noise region in the Allan variance (|W(4m)/W(m) − 1| > "
+            f"{tol:g} for every m up to {top})",
+        )  # fmt: skip
+    runs = np.split(ok, np.flatnonzero(np.diff(ok) > 1) + 1)  # unbroken runs of white m
+    run = max(runs, key=lambda k: (m[k[-1]] / m[k[0]], -k[0]))  # the longest in log m
+    i0, i1 = int(run[0]), int(run[-1])
+    start, end = int(m[i0]), int(4 * m[i1])
+    n_white = max(1, end // int(round(g.tau_range[0])))
+    cands = {"white region": n_white, "record length": n_len}
+    limit = min(cands, key=cands.get)
+    nf = cands[limit]
+    if nf < start <= n_len:
+        nf, limit = start, "white start"
+    nf = max(1, nf)
+    reason = (
+        f"decimated by {nf} (chosen from the record: white-noise region of the Allan variance "
+        f"{start / f:.3g} s .. {end / f:.3g} s, |W(4m)/W(m) − 1| ≤ {tol:g}; set by the {limit}: "
+        f"lowest GM τ node {g.tau_range[0]:g} × {nf / f:.3g} s = {g.tau_range[0] * nf / f:.3g} s, "
+        f"{n // nf} samples at {f / nf:.4g} Hz)"
+    )
+    return DecimationChoice(nf, start, end, limit, reason)
+
+
+def _read_text_table(path: Path) -> np.ndarray:
+    """A numeric table from a text file (CSV, TSV, whitespace): the delimiter is read from the
+    first data line (',' ';' or tab, else whitespace); leading lines that are not numbers
+    (a header) and '#' comments are skipped; 'nan' or an empty field is a missing sample."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        lines = fh.readlines()
+    body = [(i, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+
+    def split(ln, sep):
+        return [f.strip() for f in (ln.split(sep) if sep else ln.split())]
+
+    def numeric(fields):
+        try:
+            [float(f) if f else math.nan for f in fields]
+        except ValueError:
+            return False
+        return bool(fields)
+
+    first = next((k for k, (_, ln) in enumerate(body) if numeric(split(ln, _sniff(ln)))), None)
+    if first is None:
+        raise ValueError(f"{str(path)!r} is not an .npz/.npy file and holds no numeric text table")
+    sep = _sniff(body[first][1])
+    try:  # the fast reader, where every field is a number
+        arr = np.loadtxt(path, delimiter=sep, skiprows=body[first][0], comments="#", ndmin=2)
+        return arr[:, 0] if arr.shape[1] == 1 else arr
+    except ValueError:
+        pass  # empty fields, ragged rows: read line by line below, naming the line
+    rows, width = [], None
+    for i, ln in body[first:]:
+        fields = split(ln, sep)
+        try:
+            row = [float(f) if f else math.nan for f in fields]
+        except ValueError as err:
+            raise ValueError(f"{str(path)!r} line {i + 1}: not a number ({err})") from None
+        if width is None:
+            width = len(row)
+        elif len(row) != width:
+            raise ValueError(
+                f"{str(path)!r} line {i + 1}: {len(row)} fields, the table has {width}"
+            )
+        rows.append(row)
+    arr = np.asarray(rows, dtype=float)
+    return arr[:, 0] if width == 1 else arr
+
+
+def _sniff(line: str):
+    for sep in (",", ";", "\t"):
+        if sep in line:
+            return sep
+    return None
+
+
 def load_record(path, key: str = "gyro", column: int | None = 0) -> np.ndarray:
-    """One column of an array in an .npz (or .npy) file, as float64. Clear errors for a missing
-    file/key, a column out of range, a record without finite values."""
+    """One column of a record file, as float64: an array `key` of an .npz, an .npy array, or
+    a text table (CSV/TSV/whitespace-separated; a header line of names is skipped, `key` is
+    not used; see `_read_text_table`). The format is told by the file's content (the numpy
+    magic bytes), not by its name. Clear errors for a missing file/key, a column out of
+    range, an array of objects, complex or non-numeric values, a record without finite
+    values."""
     path = Path(path)
     if not path.exists():
         raise ValueError(f"data file {str(path)!r} does not exist")
-    try:
-        obj = np.load(path, allow_pickle=False)
-    except Exception as err:
-        raise ValueError(f"cannot read {str(path)!r} as .npz/.npy: {err}") from err
-    if isinstance(obj, np.lib.npyio.NpzFile):
-        with obj:
-            if key not in obj.files:
-                raise ValueError(f"{str(path)!r} has no array {key!r}; it holds {obj.files}")
-            arr = np.asarray(obj[key])
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic.startswith(b"PK") or magic == b"\x93NUMPY":
+        try:
+            obj = np.load(path, allow_pickle=False)
+        except ValueError as err:
+            if "pickle" not in str(err):
+                raise ValueError(f"cannot read {str(path)!r} as .npz/.npy: {err}") from err
+            raise ValueError(
+                f"{str(path)!r} holds an array of Python objects (dtype object, stored "
+                "pickled), which is not read for safety: save the record as a numeric array "
+                "(np.save(path, np.asarray(y, dtype=float)))"
+            ) from err
+        except Exception as err:
+            raise ValueError(f"cannot read {str(path)!r} as .npz/.npy: {err}") from err
+        if isinstance(obj, np.lib.npyio.NpzFile):
+            with obj:
+                if key not in obj.files:
+                    raise ValueError(f"{str(path)!r} has no array {key!r}; it holds {obj.files}")
+                try:
+                    arr = np.asarray(obj[key])
+                except ValueError as err:
+                    raise ValueError(
+                        f"array {key!r} of {str(path)!r} holds Python objects (pickled), "
+                        "which are not read: save it as a numeric array"
+                    ) from err
+        else:
+            arr = np.asarray(obj)
     else:
-        arr = np.asarray(obj)
+        arr = _read_text_table(path)
+    if np.iscomplexobj(arr):
+        raise ValueError(
+            f"array {key!r} is complex (dtype {arr.dtype}): a sensor record is real; save "
+            "its real part"
+        )
     if not np.issubdtype(arr.dtype, np.number):
         raise ValueError(f"array {key!r} is not numeric (dtype {arr.dtype})")
     arr = arr.astype(float)
@@ -310,29 +520,69 @@ def default_taus(n: int, rate_hz: float, per_decade: int = 8) -> np.ndarray:
 
 
 def allan_deviation(y, rate_hz: float, taus=None):
-    """Overlapping Allan deviation of rate samples y at `rate_hz` (cumulative-sum based, O(n)
-    per τ). Windows containing NaN are left out (missing samples). τ is rounded to whole
-    samples. Returns (taus, adev, n_terms); adev is NaN where fewer than one term exists."""
-    y = np.asarray(y, dtype=float)
+    """Overlapping Allan deviation of rate samples y at `rate_hz`.
+
+    σ²(τ) = Σ_i (x_{i+2m} − 2 x_{i+m} + x_i)² / (2 m² K), τ = m/f, x the running sum of the
+    samples (x_{i+m} − x_i = m × the mean of y over the window), K the number of terms. The sum
+    runs over the data with its mean removed first (two passes), so an offset of the record
+    (a gyro's turn-on bias, a frequency around 10 MHz) costs no digits: the running sums grow
+    like the noise, not like n × offset. O(n) per τ.
+
+    τ: `taus` (s; default `default_taus`, 1 sample to n/3) are rounded to whole samples m and
+    returned as m/f, sorted, duplicates merged. A τ that rounds to no sample (τ < 0.5/f) or
+    that needs more than the record (2m > n: no pair of adjacent windows) raises `ValueError`
+    naming it and the valid range [1/f, ⌊n/2⌋/f]. Near 2m = n only n − 2m + 1 windows remain
+    (one at 2m = n, a value of one degree of freedom): `n_terms` says how many each value
+    averages. Missing samples (NaN) leave out every window that holds one; a τ all of whose
+    windows hold one has adev NaN with n_terms 0.
+
+    Returns (taus (L,), adev (L,), n_terms (L,)). Bad input: `y` not 1-D, complex or not
+    numeric (`TypeError`), ±inf samples, `rate_hz` not finite and > 0 (`ValueError`).
+    """
+    rate_hz = check_rate(rate_hz, "rate_hz")
+    y = as_real_record(y, "y")
     n = y.shape[0]
+    if n < 2:
+        raise ValueError(f"y must hold at least 2 samples for an Allan deviation, got {n}")
     if taus is None:
         taus = default_taus(n, rate_hz)
-    m = np.maximum(1, np.round(np.asarray(taus, dtype=float) * rate_hz).astype(np.int64))
-    m = np.unique(m)
-    bad = ~np.isfinite(y)
-    x = np.concatenate([[0.0], np.cumsum(np.where(bad, 0.0, y))])  # integrated rate × f
+    tau = np.asarray(taus, dtype=float).reshape(-1)
+    if tau.size == 0 or not np.all(np.isfinite(tau)):
+        raise ValueError(f"taus must be finite averaging times in s, got {taus}")
+    m = np.round(tau * rate_hz)
+    lo, hi = 1.0 / rate_hz, (n // 2) / rate_hz
+    if np.any(m < 1):
+        raise ValueError(
+            f"taus {tau[m < 1].tolist()} s are below one sample: the shortest averaging time "
+            f"at {rate_hz:g} Hz is 1/rate_hz = {lo:g} s (valid: {lo:g} .. {hi:g} s)"
+        )
+    if np.any(2 * m > n):
+        raise ValueError(
+            f"taus {tau[2 * m > n].tolist()} s need more than the record: {n} samples allow "
+            f"at most n/2 = {n // 2} samples = {hi:g} s (valid: {lo:g} .. {hi:g} s)"
+        )
+    m = np.unique(m.astype(np.int64))
+    bad = np.isnan(y)
+    good = y[~bad]
+    if good.size == 0:
+        raise ValueError("y has no finite samples")
+    mu = float(np.mean(good))
+    mu += float(np.mean(good - mu))  # second pass: the first mean's own rounding
+    z = np.where(bad, 0.0, y - mu)
+    x = np.concatenate([[0.0], np.cumsum(z)])  # integrated rate × f, mean removed
     c = np.concatenate([[0], np.cumsum(bad)])
     adev = np.full(m.shape, np.nan)
     terms = np.zeros(m.shape, dtype=np.int64)
+    gaps = bool(bad.any())
     for i, mi in enumerate(m):
-        if 2 * mi > n:
-            continue
         d = x[2 * mi :] - 2 * x[mi:-mi] + x[: -2 * mi]
-        ok = (c[2 * mi :] - c[: -2 * mi]) == 0
-        k = int(ok.sum())
+        if gaps:
+            ok = (c[2 * mi :] - c[: -2 * mi]) == 0
+            d = d[ok]
+        k = d.size
         terms[i] = k
         if k:
-            adev[i] = math.sqrt(float(np.sum(d[ok] ** 2)) / (2.0 * mi * mi * k))
+            adev[i] = math.sqrt(float(np.dot(d, d)) / (2.0 * mi * mi * k))
     return m / rate_hz, adev, terms
 
 
@@ -547,13 +797,23 @@ def _kl_bins(n: int, max_bins: int = 400):
     return 2 * np.pi * ks / n, np.diff(edges)
 
 
-def _family_min_kl(q_spec, p_specs, wts, chunk=8):
+def _family_min_kl(q_spec, p_specs, wts, chunk=2048):
     """min over the rows of p_specs (spectra of a smaller structure's family, truths) of
-    KL(p ‖ q) for each row of q_spec (nodes of the bigger structure)."""
+    KL(p ‖ q) for each row of q_spec (nodes of the bigger structure).
+
+    KL(p ‖ q) = Σ_b w_b (p_b/q_b − 1 − log p_b + log q_b) splits into a matrix product
+    (w/q)·p plus per-row and per-member sums, so the M × F divergences cost one matrix
+    product and M + F logarithms per bin, not M·F (the terms are O(1) per bin, their sum
+    O(10) nats: float64 keeps ~1e-12 of it)."""
+    wts = np.asarray(wts, dtype=float)
+    p = np.asarray(p_specs, dtype=float)
+    lp = np.log(p) @ wts  # (F,)
+    tot = float(np.sum(wts))
     out = np.empty(q_spec.shape[0])
     for i in range(0, q_spec.shape[0], chunk):
-        r = p_specs[None, :, :] / q_spec[i : i + chunk, None, :]
-        out[i : i + chunk] = np.min(np.sum(wts * (r - 1 - np.log(r)), -1), 1)
+        q = np.asarray(q_spec[i : i + chunk], dtype=float)
+        kl = (wts / q) @ p.T - tot - lp[None, :] + (np.log(q) @ wts)[:, None]
+        out[i : i + chunk] = np.min(kl, 1)
     return out
 
 
@@ -637,16 +897,23 @@ def candidate_hypotheses(
     `LookalikeDensity` (for `grid_prior`; built on demand, as it draws the prior: seconds).
     """
     g = grid or GridSpec()
-    y = np.asarray(data, dtype=float)
+    y = as_real_record(data, "data")
     fin = y[np.isfinite(y)]
     n = int(fin.size)
     if n < 10:
         raise ValueError(f"record too short: {n} finite samples (need at least 10)")
-    f = float(rate_hz)
+    f = check_rate(rate_hz, "rate_hz")
     T = y.shape[0] / f
     sd = float(np.std(fin))
     bias_sigma = 10.0 * (abs(float(np.mean(fin))) + sd) + 1e-12
+    check_quantisation(quantisation)
     s_hat = white_sd_estimate(y)
+    if not s_hat > 0:
+        const = " (every finite sample is " + f"{fin[0]:g})" if np.all(fin == fin[0]) else ""
+        raise ValueError(
+            f"data has no noise: its Allan deviation at one sample is 0{const}; a static "
+            "sensor record has white noise: check the file, --key/--column, or the units"
+        )
     q_sd = 0.0
     if quantisation:
         q_var = quantisation_variance(quantisation)
@@ -880,6 +1147,7 @@ class LookalikeDensity(eqx.Module):
     rate_hz: float = eqx.field(static=True)
     kl_min: float = eqx.field(static=True)
     width: float = eqx.field(static=True, default=1.0)
+    family_wlogp: tuple | None = None  # per family (F,): Σ_b w_b log p_b of its members
 
     def spectrum(self, theta):
         """(B,) per-sample spectral density of the structure at θ (jnp: differentiable)."""
@@ -896,12 +1164,18 @@ class LookalikeDensity(eqx.Module):
         return s
 
     def min_kl(self, theta):
-        """min over the nested families' members p of KL(p ‖ structure at θ), nats."""
+        """min over the nested families' members p of KL(p ‖ structure at θ), nats: Σ_b w_b
+        (p_b/q_b − 1 − log p_b + log q_b) as p·(w/q) − Σw − Σ_b w_b log p_b + Σ_b w_b log q_b,
+        a matrix-vector product with the members' log sums precomputed (`family_wlogp`)."""
         q = self.spectrum(theta)
+        wq = self.wts / q
+        c = jnp.sum(self.wts * jnp.log(q)) - jnp.sum(self.wts)
+        wlogp = self.family_wlogp
+        if wlogp is None:
+            wlogp = tuple(jnp.log(f) @ self.wts for f in self.families)
         out = jnp.inf
-        for fam in self.families:
-            r = fam / q
-            out = jnp.minimum(out, jnp.min(jnp.sum(self.wts * (r - 1 - jnp.log(r)), -1)))
+        for fam, lp in zip(self.families, wlogp, strict=True):
+            out = jnp.minimum(out, jnp.min(fam @ wq - lp) + c)
         return out
 
     def share_of(self, min_kl):
@@ -937,6 +1211,7 @@ def lookalike_density(
         q_var=float(q_var),
         rate_hz=float(rate_hz),
         kl_min=float(kl_min),
+        family_wlogp=tuple(jnp.asarray(np.log(np.asarray(f)) @ np.asarray(wts)) for f in families),
     )
     base = grid_prior(h)
     rng = np.random.default_rng(seed)
@@ -1180,6 +1455,7 @@ class Identification:
     # evidences; None: the grid's, probabilities[-1]
     final_probabilities: np.ndarray | None = None  # (K,)
     log_evidence: np.ndarray | None = None  # (K,) the refined log p(record | structure)
+    decimation: DecimationChoice | None = None  # how the factor was read (decimate_by=None)
 
     @property
     def evidence(self) -> str:
@@ -1236,7 +1512,7 @@ def identify(
     rate_hz: float,
     structures: Sequence[str] = CANDIDATES,
     *,
-    decimate_by: int = 1,
+    decimate_by: int | None = 1,
     quantisation: float | None = None,
     threshold: float = 0.99,
     grid: GridSpec | None = None,
@@ -1246,12 +1522,23 @@ def identify(
     refine: bool = True,
     evidence: str = "auto",
     screen: float = 30.0,
+    progress=None,
 ) -> Identification:
     """Run the bank of candidate error structures over a static record.
 
     data: (n,) rate samples at `rate_hz` (NaN = missing); averaged in blocks of `decimate_by`
-    first. `quantisation`: the raw LSB (its q²/12 enters as a fixed white term, scaled 1/N by
-    the averaging). About `n_saves` summaries are kept; long records go through the bank in
+    first; `decimate_by=None`: the factor is read from the record (`choose_decimation`: the
+    largest that keeps the white-noise region and the lowest GM τ node), said in `notes` and
+    kept in `Identification.decimation`. `progress`: a callable (done, total) called after
+    each time chunk of the bank's run (e.g. `adaptive_jax._progress.Progress("steps")`).
+
+    Bad input fails early, naming the argument: `rate_hz` not finite and > 0, `data` not
+    1-D, complex or not numeric (`TypeError`), ±inf samples (mark missing ones NaN), values
+    whose squares overflow float64, a record without noise (constant), `quantisation` not
+    finite and ≥ 0 (0 or None: none), `threshold` outside (0, 1].
+
+    `quantisation`: the raw LSB (its q²/12 enters as a fixed white term, scaled 1/N by the
+    averaging). About `n_saves` summaries are kept; long records go through the bank in
     time chunks of `chunk_size` steps (default: 50 saves' worth, a multiple of save_every).
     `refine` (default): the decided structure's parameters (the most probable one's when none
     is decided) come from its refined, continuous posterior (`refine_parameters`), not from
@@ -1269,14 +1556,28 @@ def identify(
 
     from ._bank import run_bank
 
-    y_raw = np.asarray(data, dtype=float)
-    if y_raw.ndim != 1:
-        raise ValueError(f"data must be 1-D, got shape {y_raw.shape}")
+    rate_hz = check_rate(rate_hz, "rate_hz")
+    y_raw = as_real_record(data, "data")
+    check_quantisation(quantisation)
+    if not (isinstance(threshold, int | float | np.floating) and 0 < threshold <= 1):
+        raise ValueError(f"threshold must be a probability in (0, 1], got {threshold!r}")
+    fin = y_raw[np.isfinite(y_raw)]
+    big = float(np.max(np.abs(fin))) if fin.size else 0.0
+    if not big * big * max(1, y_raw.size) < 1e300:
+        raise ValueError(
+            f"data reaches {big:.3g}: its squares overflow float64 in the filters; rescale "
+            "the record (e.g. to deg/s)"
+        )
+    notes: list = []
+    decimation = None
+    if decimate_by is None:
+        decimation = choose_decimation(y_raw, rate_hz, grid=grid)
+        decimate_by = decimation.factor
+        notes.append(decimation.reason)
     y = decimate(y_raw, decimate_by)
     f = float(rate_hz) / decimate_by
     n = y.shape[0]
     n_missing = int(np.sum(~np.isfinite(y)))
-    notes: list = []
     if n - n_missing < 10:
         raise ValueError(
             f"record too short: {n - n_missing} finite samples after decimation by "
@@ -1306,6 +1607,7 @@ def identify(
         threshold=threshold,
         chunk_size=chunk_size,
         save_nodes=refine or evidence != "grid",
+        progress=progress,
     )
     probs = np.asarray(res.probabilities)
     saved = np.asarray(res.saved_steps)
@@ -1407,6 +1709,7 @@ def identify(
         grid_theta_sd=grid_theta_sd,
         final_probabilities=p_final,
         log_evidence=log_z,
+        decimation=decimation,
     )
 
 
@@ -1567,7 +1870,13 @@ def add_identify_parser(subparsers):
     p.add_argument("--key", default="gyro", help="array name in the .npz (gyro)")
     p.add_argument("--column", type=int, default=0, help="column of a 2-D array (0)")
     p.add_argument("--rate", type=float, required=True, help="sample rate, Hz")
-    p.add_argument("--decimate", type=int, default=1, help="average blocks of N samples (1)")
+    p.add_argument(
+        "--decimate",
+        type=int,
+        default=None,
+        help="average blocks of N samples (default: chosen from the record's Allan variance, "
+        "said in the output; 1: none)",
+    )
     p.add_argument(
         "--hypotheses", nargs="+", default=list(CANDIDATES), help="structures, e.g. WN+B+GM"
     )
@@ -1590,6 +1899,7 @@ def add_identify_parser(subparsers):
     )
     p.add_argument("--json", default=None, help="summary JSON path")
     p.add_argument("--plot", default=None, help="figure path")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(handler=identify_command)
     return p
 
@@ -1604,9 +1914,19 @@ def identify_command(args) -> int:
             if args.max_samples < 1:
                 raise ValueError(f"--max-samples must be >= 1, got {args.max_samples}")
             y = y[: args.max_samples]
-        if not args.rate > 0:
-            raise ValueError(f"--rate must be > 0, got {args.rate}")
+        if not (math.isfinite(args.rate) and args.rate > 0):
+            raise ValueError(f"--rate must be a finite sample rate > 0 in Hz, got {args.rate}")
+        if args.decimate is not None and args.decimate < 1:
+            raise ValueError(f"--decimate must be >= 1 (1: none), got {args.decimate}")
+        if args.quantisation is not None and not (
+            math.isfinite(args.quantisation) and args.quantisation >= 0
+        ):
+            raise ValueError(
+                f"--quantisation must be the sensor's LSB, finite and >= 0, got {args.quantisation}"
+            )
         t0 = time.perf_counter()
+        from ._progress import Progress
+
         ident = identify(
             y,
             args.rate,
@@ -1616,13 +1936,15 @@ def identify_command(args) -> int:
             threshold=args.threshold,
             refine=not args.no_refine,
             evidence=args.evidence,
+            progress=Progress("bank: steps", quiet=getattr(args, "quiet", False)),
         )
-    except ValueError as err:
+    except (ValueError, TypeError) as err:
         raise SystemExit(f"error: {err}") from err
     wall = time.perf_counter() - t0
+    how = " (chosen from the record)" if ident.decimation is not None else ""
     print(
         f"{args.data}[{args.key}][:, {args.column}]: {ident.n_samples} samples at "
-        f"{ident.rate_hz:g} Hz (decimated by {ident.decimate}), {ident.n_missing} missing"
+        f"{ident.rate_hz:g} Hz (decimated by {ident.decimate}{how}), {ident.n_missing} missing"
     )
     for note in ident.notes:
         print(f"note: {note}")
@@ -1666,8 +1988,7 @@ def identify_command(args) -> int:
             "model_tau_s": taus[sel].tolist(),
             "model": mad.tolist(),
         }
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1)
+        write_json(args.json, out)  # NaN / inf as null: strict JSON
         print(f"summary written to {args.json}")
     if args.plot:
         identification_figure(args.plot, ident, taus, adev, title=f"{Path(args.data).name}")
