@@ -310,10 +310,38 @@ class DecimationChoice:
     white_start: int | None  # first m of the white region (None: there is none)
     white_end: int | None  # 4 × its last m
     limit: str  # which bound set N: "white region", "record length", "white start"
-    reason: str  # one line for the notes / the CLI
+    n: int  # raw samples
+    rate_hz: float  # raw rate
+    tau_lo: float = 20.0  # the lowest GM τ node, decimated samples
+    tol: float = 0.1
+    rule_factor: int | None = None  # the rule's N, where `factor` was moved to split evenly
+
+    @property
+    def reason(self) -> str:
+        """One line for the notes and the CLI."""
+        f, nf = self.rate_hz, self.factor
+        if self.white_start is None:
+            if self.limit == "record length":
+                return f"no decimation (record of {self.n} samples: too short to decimate)"
+            return (
+                f"no decimation: no white-noise region in the Allan variance (|W(4m)/W(m) − 1| "
+                f"> {self.tol:g} + 2 SE for every m up to n/100)"
+            )
+        moved = (
+            f"; {self.rule_factor} moved to {nf} so that the bank's time chunks are equal"
+            if self.rule_factor not in (None, nf)
+            else ""
+        )
+        return (
+            f"decimated by {nf} (chosen from the record: white-noise region of the Allan "
+            f"variance {self.white_start / f:.3g} s .. {self.white_end / f:.3g} s, "
+            f"|W(4m)/W(m) − 1| ≤ {self.tol:g}; set by the {self.limit}: lowest GM τ node "
+            f"{self.tau_lo:g} × {nf / f:.3g} s = {self.tau_lo * nf / f:.3g} s, "
+            f"{self.n // nf} samples at {f / nf:.4g} Hz{moved})"
+        )
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return {**dataclasses.asdict(self), "reason": self.reason}
 
 
 def choose_decimation(
@@ -325,10 +353,12 @@ def choose_decimation(
     `model_adev` map back to the raw rate): what it gives up is only the record's content at
     τ < N/f, and the bank's fastest modelled component is a GM whose lowest τ node is
     `grid.tau_range[0]` (20) decimated samples. Let W(m) = m·AVAR(m) (constant for white
-    noise) and r(m) = W(4m)/W(m) − 1 on log-spaced m. The white region is the longest (in
-    log m) unbroken run of m with |r(m)| ≤ `tol`, from its first m (`white_start`: below it
-    the samples are not yet white, e.g. a sensor's internal filter) to 4 × its last
-    (`white_end`: there the slow components have added `tol` to the white noise). Then
+    noise) and r(m) = W(4m)/W(m) − 1 on log-spaced m up to n/100 (the GM τ grid ends at
+    T/50). The white region is the longest (in log m) unbroken run of m with |r(m)| ≤ `tol`
+    + 2 SE (SE: the estimate's own white-noise scatter at 4m, from the overlapping
+    estimator's degrees of freedom), from its first m (`white_start`: below it the samples
+    are not yet white, e.g. a sensor's internal filter) to 4 × its last (`white_end`: there
+    the slow components have added `tol` to the white noise). Then
 
         N = min(⌊white_end / tau_range[0]⌋, ⌊n / min_samples⌋), at least white_start, ≥ 1,
 
@@ -342,41 +372,35 @@ def choose_decimation(
     y = as_real_record(y, "data")
     n = y.shape[0]
     n_len = max(1, n // int(min_samples))
-    top = n // 8  # 4m ≤ n/2
-    if top < 1 or n_len == 1:
-        why = f"record of {n} samples: at least {2 * min_samples} needed to decimate"
-        return DecimationChoice(1, None, None, "record length", "no decimation (" + why + ")")
+    top = n // 100  # 4m ≤ T/25: the GM τ grid ends at T/50 (tau_range[1])
+    tau_lo = float(g.tau_range[0])
+    if top < 2 or n_len == 1:
+        return DecimationChoice(1, None, None, "record length", n, f, tau_lo, tol)
     m = np.unique(np.round(np.geomspace(1, top, max(2, int(8 * math.log10(top)) + 1))))
     m = m.astype(np.int64)
     t, ad, _ = allan_deviation(y, f, np.concatenate([m, 4 * m]) / f)
     mt = np.round(t * f).astype(np.int64)
     w = dict(zip(mt.tolist(), (ad**2 * mt).tolist(), strict=True))
     r = np.abs(np.array([w[4 * k] / w[k] - 1 for k in m.tolist()]))
-    ok = np.flatnonzero(r <= tol)
+    # the estimate's own scatter: relative SD of AVAR at 4m for white noise, √(2/dof) with
+    # the overlapping estimator's degrees of freedom (Howe's white-noise formula)
+    M = 4.0 * m
+    dof = (3 * (n - 1) / (2 * M) - 2 * (n - 2) / n) * 4 * M * M / (4 * M * M + 5)
+    ok = np.flatnonzero(r <= tol + 2 * np.sqrt(2 / np.maximum(dof, 1)))
     if not ok.size:
-        return DecimationChoice(
-            1, None, None, "white region",
-            f"no decimation: no white-noise region in the Allan variance (|W(4m)/W(m) − 1| > "
-            f"{tol:g} for every m up to {top})",
-        )  # fmt: skip
+        return DecimationChoice(1, None, None, "white region", n, f, tau_lo, tol)
     runs = np.split(ok, np.flatnonzero(np.diff(ok) > 1) + 1)  # unbroken runs of white m
     run = max(runs, key=lambda k: (m[k[-1]] / m[k[0]], -k[0]))  # the longest in log m
     i0, i1 = int(run[0]), int(run[-1])
     start, end = int(m[i0]), int(4 * m[i1])
-    n_white = max(1, end // int(round(g.tau_range[0])))
+    n_white = max(1, int(end // tau_lo))
     cands = {"white region": n_white, "record length": n_len}
     limit = min(cands, key=cands.get)
     nf = cands[limit]
     if nf < start <= n_len:
         nf, limit = start, "white start"
     nf = max(1, nf)
-    reason = (
-        f"decimated by {nf} (chosen from the record: white-noise region of the Allan variance "
-        f"{start / f:.3g} s .. {end / f:.3g} s, |W(4m)/W(m) − 1| ≤ {tol:g}; set by the {limit}: "
-        f"lowest GM τ node {g.tau_range[0]:g} × {nf / f:.3g} s = {g.tau_range[0] * nf / f:.3g} s, "
-        f"{n // nf} samples at {f / nf:.4g} Hz)"
-    )
-    return DecimationChoice(nf, start, end, limit, reason)
+    return DecimationChoice(nf, start, end, limit, n, f, tau_lo, tol)
 
 
 def _read_text_table(path: Path) -> np.ndarray:
@@ -1504,7 +1528,26 @@ class Identification:
         if self.log_evidence is not None:
             d["log_evidence"] = dict(zip(self.structures, self.log_evidence.tolist(), strict=True))
         d["message"] = self.message()
+        if self.decimation is not None:
+            d["decimation"] = self.decimation.to_dict()
         return d
+
+
+def even_chunks(n: int, n_saves: int, chunks=(8, 6, 10, 5, 12, 4, 16)) -> tuple | None:
+    """(save_every, chunk_size) that split n steps into equal time chunks (`chunks` tried in
+    turn), so one compiled chunk serves the whole record (an unequal last chunk compiles
+    again), with save_every a divisor of the chunk between n/(4 n_saves) and n/n_saves; None
+    where n has no such split."""
+    top = max(1, n // max(1, n_saves))
+    low = max(1, n // (4 * max(1, n_saves)))
+    for k in chunks:
+        if n % k:
+            continue
+        c = n // k
+        divs = [d for d in range(low, top + 1) if c % d == 0]
+        if divs:
+            return max(divs), c
+    return None
 
 
 def identify(
@@ -1572,6 +1615,11 @@ def identify(
     decimation = None
     if decimate_by is None:
         decimation = choose_decimation(y_raw, rate_hz, grid=grid)
+        nr = decimation.factor
+        for k in range(nr, max(1, int(0.9 * nr)) - 1, -1):  # the rule is not sharp to 10 %
+            if nr > 1 and n_saves > 50 and even_chunks(y_raw.shape[0] // k, n_saves):
+                decimation = dataclasses.replace(decimation, factor=k, rule_factor=nr)
+                break
         decimate_by = decimation.factor
         notes.append(decimation.reason)
     y = decimate(y_raw, decimate_by)
@@ -1595,7 +1643,10 @@ def identify(
     names = [h.name for h in hyps]
     fl_taus = flicker_taus_of(hyps)
     save_every = max(1, n // max(1, n_saves))
-    if chunk_size is None:
+    even = even_chunks(n, n_saves) if chunk_size is None and n_saves > 50 else None
+    if even is not None:
+        save_every, chunk_size = even
+    elif chunk_size is None:
         chunk_size = save_every * 50
     chunk_size = max(save_every, chunk_size // save_every * save_every)
     ts = jnp.arange(1, n + 1) / f

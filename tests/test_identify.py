@@ -645,3 +645,291 @@ def test_undecided_model_adev_is_the_posterior_model_average():
     np.testing.assert_allclose(idn.model_adev(r, taus, "WN+B"), np.sqrt(wn), rtol=1e-10)
     r.decided = "WN+B+RW"
     np.testing.assert_allclose(idn.model_adev(r, taus), np.sqrt(rw), rtol=1e-10)
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input says what is wrong (each case once returned NaN, a crash or a dropped part)
+
+
+def _small(n=400, seed=0):
+    return np.random.default_rng(seed).normal(size=n) * 0.04
+
+
+@pytest.mark.parametrize(
+    "kwargs,exc,msg",
+    [
+        ({"rate_hz": 0.0}, ValueError, "rate_hz must be a finite sample rate > 0"),
+        ({"rate_hz": -1.0}, ValueError, "rate_hz must be a finite sample rate > 0"),
+        ({"rate_hz": float("nan")}, ValueError, "rate_hz must be a finite sample rate > 0"),
+        ({"data": np.ones(400)}, ValueError, "no noise.*every finite sample is 1"),
+        ({"data": np.zeros(400)}, ValueError, "no noise"),
+        ({"quantisation": float("nan")}, ValueError, "quantisation must be the sensor's LSB"),
+        ({"quantisation": -0.05}, ValueError, "quantisation must be the sensor's LSB"),
+        ({"data": "inf5"}, ValueError, "1 infinite sample.*index 5.*NaN"),
+        ({"data": _small() * (1 + 1j)}, TypeError, "complex.*data.real"),
+        ({"data": _small().astype(str)}, TypeError, "numeric array"),
+        ({"data": np.stack([_small(), _small()], 1)}, ValueError, "1-D.*shape \\(400, 2\\)"),
+        ({"data": _small() * 1e160}, ValueError, "overflow float64"),
+        ({"threshold": 1.5}, ValueError, "threshold must be a probability"),
+        ({"decimate_by": 0}, ValueError, "decimation factor must be a positive integer"),
+    ],
+)
+def test_identify_refuses_bad_input_naming_it(kwargs, exc, msg):
+    args = {"data": _small(), "rate_hz": 1.0, **kwargs}
+    if isinstance(args["data"], str):  # one +inf sample: once "1 missing" and NaN everywhere
+        args["data"] = _small()
+        args["data"][5] = np.inf
+    data, rate = args.pop("data"), args.pop("rate_hz")
+    with pytest.raises(exc, match=msg):
+        idn.identify(data, rate, ["WN+B"], n_saves=5, **args)
+
+
+def test_allan_deviation_bad_input_and_tau_range():
+    y = _small(100)
+    with pytest.raises(ValueError, match="rate_hz must be a finite sample rate > 0"):
+        idn.allan_deviation(y, 0.0)
+    with pytest.raises(TypeError, match="complex"):
+        idn.allan_deviation(y + 1j, 1.0)
+    with pytest.raises(ValueError, match="infinite sample"):
+        idn.allan_deviation(np.r_[y, np.inf], 1.0)
+    # τ below one sample: refused (it was clamped to one sample without a word)
+    with pytest.raises(ValueError, match=r"below one sample.*1/rate_hz = 0.1 s"):
+        idn.allan_deviation(y, 10.0, [0.01, 1.0])
+    # beyond half the record: refused (it was a NaN row)
+    with pytest.raises(ValueError, match=r"need more than the record.*at most n/2 = 50"):
+        idn.allan_deviation(y, 1.0, [10.0, 51.0])
+    # τ rounds to whole samples (returned), sorted, merged; 2m = n is one term
+    t, ad, k = idn.allan_deviation(y, 1.0, [50.0, 2.6, 3.4, 1.0])
+    np.testing.assert_array_equal(t, [1.0, 3.0, 50.0])
+    np.testing.assert_array_equal(k, [99, 95, 1])
+    one = abs(y[50:].mean() - y[:50].mean()) / math.sqrt(2)  # one pair of windows
+    assert ad[-1] == pytest.approx(one, rel=1e-12)
+    # every window of a τ holds a missing sample: NaN with 0 terms (the count says it)
+    z = y.copy()
+    z[::5] = np.nan
+    _, ad, k = idn.allan_deviation(z, 1.0, [1.0, 5.0])
+    assert np.isfinite(ad[0]) and k[0] > 0 and np.isnan(ad[1]) and k[1] == 0
+
+
+def _adev_windows(z, m):
+    """Overlapping ADEV from explicit window means (no running sums): the reference."""
+    a = np.lib.stride_tricks.sliding_window_view(z, m).mean(1)
+    return math.sqrt(0.5 * np.mean((a[m:] - a[:-m]) ** 2))
+
+
+@pytest.mark.parametrize(
+    "offset,sd",
+    [(0.0, 1.0), (1e3, 1.0), (1e6, 1.0), (1e9, 1.0), (1.26e-8, 6.5e-11), (1e7, 1e-3)],
+)
+def test_allan_deviation_loses_no_digits_to_an_offset(offset, sd):
+    """White noise of SD `sd` around `offset` (up to 1e9 σ; fractional frequency 1.26e-8 ±
+    6.5e-11; raw counter readings around 1e7 Hz): equal to the window-mean reference on the
+    same samples minus the offset (exact in float64 here: Sterbenz), at 1e-10. Without the
+    mean removed the running sums reach n × offset and the 1e9 σ case was 2e-4 off."""
+    rng = np.random.default_rng(11)
+    y = offset + sd * rng.normal(size=4000)
+    z = y - offset
+    taus = [1.0, 2.0, 7.0, 40.0, 600.0, 1333.0]
+    _, ad, _ = idn.allan_deviation(y, 1.0, taus)
+    want = [_adev_windows(z, int(m)) for m in taus]
+    np.testing.assert_allclose(ad, want, rtol=1e-10)
+    if offset == 1e9:  # float32 samples of the same record: to float32's own rounding
+        y32 = y.astype(np.float32)
+        z32 = y32.astype(float) - float(np.mean(y32.astype(float)))
+        _, ad32, _ = idn.allan_deviation(y32, 1.0, taus)
+        np.testing.assert_allclose(ad32, [_adev_windows(z32, int(m)) for m in taus], rtol=1e-9)
+
+
+def test_load_record_reads_text_tables(tmp_path):
+    y = _small(50)
+    p = tmp_path / "rec.csv"
+    rows = "\n".join(f"{0.01 * i:.2f},{float(v)!r},{-float(v)!r}" for i, v in enumerate(y))
+    p.write_text("t_s,gyro_x,gyro_y\n" + rows + "\n")
+    np.testing.assert_array_equal(idn.load_record(p, column=1), y)
+    np.testing.assert_array_equal(idn.load_record(p, column=2), -y)
+    t = tmp_path / "rec.txt"  # whitespace, comments, 'nan' and an empty CSV field
+    t.write_text("# static gyro\n1.5 2.5\nnan 3.0\n")
+    np.testing.assert_array_equal(idn.load_record(t, column=0), [1.5, np.nan])
+    e = tmp_path / "gap.csv"
+    e.write_text("a;b\n1;2\n;4\n")
+    np.testing.assert_array_equal(idn.load_record(e, column=0), [1.0, np.nan])
+    bad = tmp_path / "bad.csv"
+    bad.write_text("1,2\n3,x\n")
+    with pytest.raises(ValueError, match="line 2: not a number"):
+        idn.load_record(bad)
+    ragged = tmp_path / "ragged.csv"
+    ragged.write_text("1,2\n3\n")
+    with pytest.raises(ValueError, match="line 2: 1 fields, the table has 2"):
+        idn.load_record(ragged)
+    words = tmp_path / "words.txt"
+    words.write_text("hello\nworld\n")
+    with pytest.raises(ValueError, match="holds no numeric text table"):
+        idn.load_record(words)
+    obj = tmp_path / "obj.npy"
+    np.save(obj, np.array([1, "a"], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match="Python objects.*numeric array"):
+        idn.load_record(obj)
+    cz = tmp_path / "c.npz"
+    np.savez(cz, gyro=np.arange(3) + 1j)
+    with pytest.raises(ValueError, match="complex"):
+        idn.load_record(cz)
+
+
+def _strict_json(path):
+    """Parse as strict JSON: a bare NaN / Infinity is an error."""
+
+    def refuse(name):
+        raise AssertionError(f"non-JSON constant {name} in {path}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_cli_reads_a_csv_record_and_writes_strict_json(tmp_path, capsys):
+    y = _simulate("WN+B", {"sigma_wn": 0.04}, 1.0, 600, seed=12)
+    p = tmp_path / "rec.csv"
+    p.write_text("gyro\n" + "\n".join(repr(float(v)) for v in y) + "\n")
+    js = tmp_path / "out.json"
+    argv = ["identify", "--data", str(p), "--rate", "1", "--hypotheses", "WN+B", "WN+B+RW"]
+    assert cli.main([*argv, "--no-refine", "--evidence", "grid", "--json", str(js)]) == 0
+    out = _strict_json(js)
+    assert out["n_samples"] == 600 and out["decimate"] == 1
+    assert "decimated by 1 (chosen from the record)" in capsys.readouterr().out
+    assert out["decimation"]["factor"] == 1  # 600 samples: too short to decimate
+    for argv2, msg in [
+        (["--rate", "0"], "--rate must be a finite sample rate > 0"),
+        (["--rate", "nan"], "--rate must be a finite sample rate > 0"),
+        (["--quantisation", "nan"], "--quantisation must be the sensor's LSB"),
+        (["--decimate", "0"], "--decimate must be >= 1"),
+    ]:
+        with pytest.raises(SystemExit, match=msg):
+            cli.main(["identify", "--data", str(p), "--hypotheses", "WN+B", "--rate", "1", *argv2])
+
+
+def test_json_writer_writes_null_for_nan_and_inf(tmp_path):
+    from adaptive_jax._jsonio import json_safe, write_json
+
+    obj = {
+        "a": float("nan"),
+        "b": [1.0, float("inf"), -np.inf],
+        "c": np.array([[np.nan, 2.0]]),
+        "d": np.float32(np.nan),
+        "e": (np.int64(3), "x", None, True),
+        "f": jnp.array([1.0, jnp.nan]),
+    }
+    p = tmp_path / "s.json"
+    write_json(p, obj)
+    assert _strict_json(p) == {
+        "a": None, "b": [1.0, None, None], "c": [[None, 2.0]], "d": None,
+        "e": [3, "x", None, True], "f": [1.0, None],
+    }  # fmt: skip
+    assert json_safe({"k": 1.5}) == {"k": 1.5}
+
+
+@pytest.mark.parametrize(
+    "omega,msg",
+    [
+        ("nan", "--omega-deg must be a finite rotation rate"),
+        ("inf", "--omega-deg must be a finite rotation rate"),
+        ("0", "--omega-deg 0: the gyro turns by 0 per sample"),
+        ("36000", "36000 deg/s × 0.01 s = 360°, a whole turn"),
+    ],
+)
+def test_north_finding_refuses_a_rotation_that_hides_the_heading(omega, msg):
+    for cmd in (["north-finding"], ["montecarlo", "north-finding", "--runs", "1", "--out", "x"]):
+        with pytest.raises(SystemExit, match=msg):
+            cli.main([*cmd, "--omega-deg", omega, "--plot", ""] if len(cmd) == 1 else
+                     [*cmd, "--omega-deg", omega])  # fmt: skip
+    assert cli._check_rotation(36.0, 300.0) is None
+    assert "less than one turn" in cli._check_rotation(0.5, 60.0)
+
+
+def test_family_divergences_in_matrix_form_equal_the_loop():
+    """`_family_min_kl` (a matrix product) against the per-pair Whittle sum."""
+    rng = np.random.default_rng(4)
+    q = np.exp(rng.normal(size=(7, 30)))
+    p = np.exp(rng.normal(size=(5, 30)))
+    w = rng.uniform(1, 3, 30)
+    want = [min(float(np.sum(w * (pk / qj - 1 - np.log(pk / qj)))) for pk in p) for qj in q]
+    np.testing.assert_allclose(idn._family_min_kl(q, p, w, chunk=3), want, rtol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# Automatic decimation (long records)
+
+
+def _ar1(n, sigma, tau, rate, rng):
+    """Stationary sampled GM (AR(1)) of SD sigma and correlation time tau (s)."""
+    from scipy.signal import lfilter
+
+    phi = math.exp(-1.0 / (rate * tau))
+    e = rng.normal(size=n) * sigma * math.sqrt(1 - phi * phi)
+    x0 = rng.normal() * sigma
+    return lfilter([1.0], [1.0, -phi], e, zi=[phi * x0])[0]
+
+
+def _exact_white_end(th, rate, tol=0.1):
+    """4 × the last m (from 1) with |W(4m)/W(m) − 1| ≤ tol for the model's exact AVAR."""
+    m = np.arange(1, 20001)
+    w = idn.theoretical_adev("WN+GM", th, rate, m / rate) ** 2 * m
+    w4 = idn.theoretical_adev("WN+GM", th, rate, 4 * m / rate) ** 2 * 4 * m
+    bad = np.flatnonzero(np.abs(w4 / w - 1) > tol)
+    return 4 * int(m[bad[0] - 1])
+
+
+def test_choose_decimation_reads_the_white_region():
+    rng = np.random.default_rng(21)
+    f = 1.0
+    # white noise alone: the record length sets N (≥ 2000 decimated samples)
+    d = idn.choose_decimation(rng.normal(size=40000), f)
+    assert d.factor == 20 and d.limit == "record length" and d.white_start == 1
+    # white noise + a GM: the white region ends where the GM adds 10 % (against the exact
+    # Allan variance of the model), and the lowest GM τ node (20 N samples) lies there
+    th = {"sigma_wn": 1.0, "sigma_gm": 0.3, "tau_gm": 2000.0}
+    y = rng.normal(size=200000) + _ar1(200000, 0.3, 2000.0, f, rng)
+    d = idn.choose_decimation(y, f)
+    end = _exact_white_end(th, f)
+    assert d.limit == "white region" and 0.6 < d.white_end / end < 1.6, (d, end)
+    assert d.factor == d.white_end // 20 and 20 * d.factor / f < th["tau_gm"]
+    # a sensor's internal filter (moving mean of 8 samples): not white below ~8 samples,
+    # so N starts there (the decimated samples are white from lag 1)
+    z = np.convolve(rng.normal(size=100000), np.ones(8) / 8, mode="valid")
+    d = idn.choose_decimation(z, f)
+    assert d.white_start >= 8 and d.factor >= d.white_start, d
+    # too short to decimate, and no white region at all (a pure random walk)
+    assert idn.choose_decimation(rng.normal(size=3000), f).factor == 1
+    d = idn.choose_decimation(np.cumsum(rng.normal(size=40000)), f)
+    assert d.factor == 1 and d.white_start is None and "no white-noise region" in d.reason
+
+
+def test_identify_chooses_the_decimation_and_reports_progress():
+    """decimate_by=None: the factor from the record, in the notes and the result (and its
+    JSON); the physical parameters are the raw record's; `progress` sees every chunk."""
+    rng = np.random.default_rng(22)
+    f, n = 10.0, 40000
+    y = 0.3 + 0.2 * rng.normal(size=n)
+    calls = []
+    r = idn.identify(
+        y, f, ["WN+B", "WN+B+RW"], decimate_by=None, n_saves=20, chunk_size=500,
+        refine=False, evidence="grid", progress=lambda done, tot: calls.append((done, tot)),
+    )  # fmt: skip
+    assert r.decimate == 20 and r.decimation.factor == 20 and r.rate_hz == 0.5
+    assert any(s.startswith("decimated by 20 (chosen from the record") for s in r.notes)
+    assert json.loads(json.dumps(r.to_dict()))["decimation"]["limit"] == "record length"
+    assert calls[-1] == (2000, 2000) and len(calls) == 4
+    assert [c[0] for c in calls] == sorted(c[0] for c in calls)
+    arw = r.physical["WN+B"]["arw_deg_sqrt_h"]
+    assert arw == pytest.approx(float(idn.arw_from_sigma(0.2, f)), rel=0.05)
+
+
+def test_choose_decimation_on_a_real_record():
+    """An ADIS16405 record (100 Hz, 1e6 samples): not white below a few samples (its
+    internal filter), white to several seconds; N keeps both ends (the lowest GM τ node at
+    the white region's end)."""
+    folder = idn.data_folder()
+    if folder is None:
+        pytest.skip("ADIS16405 data absent (../shared/data/adis16405 or $ADAPTIVE_JAX_DATA)")
+    y = idn.load_record(folder / "imu1_gyro.npz", "gyro", 0)
+    d = idn.choose_decimation(y, 100.0)
+    assert d.limit == "white region" and 3 <= d.white_start <= d.factor
+    assert 20 * d.factor <= d.white_end < 20 * (d.factor + 1)
+    assert 2 <= d.white_end / 100.0 <= 30  # seconds
