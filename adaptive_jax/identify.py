@@ -286,8 +286,9 @@ def as_real_record(y, name: str = "data") -> np.ndarray:
 
 def decimate(y, n: int) -> np.ndarray:
     """Means of consecutive blocks of `n` samples (NaN-aware: mean of the finite samples of a
-    block, NaN when a block has none); a trailing partial block is dropped."""
-    y = np.asarray(y, dtype=float)
+    block, NaN when a block has none); a trailing partial block is dropped. `y` as in
+    `as_real_record` (complex, non-numeric or ±inf samples are refused)."""
+    y = as_real_record(y, "y")
     if int(n) != n or n < 1:
         raise ValueError(f"decimation factor must be a positive integer, got {n}")
     n = int(n)
@@ -1572,8 +1573,8 @@ def identify(
     data: (n,) rate samples at `rate_hz` (NaN = missing); averaged in blocks of `decimate_by`
     first; `decimate_by=None`: the factor is read from the record (`choose_decimation`: the
     largest that keeps the white-noise region and the lowest GM τ node), said in `notes` and
-    kept in `Identification.decimation`. `progress`: a callable (done, total) called after
-    each time chunk of the bank's run (e.g. `adaptive_jax._progress.Progress("steps")`).
+    kept in `Identification.decimation`. `progress`: a callable (done, total) called with
+    (0, total) as the bank's run starts and after each of its time chunks.
 
     Bad input fails early, naming the argument: `rate_hz` not finite and > 0, `data` not
     1-D, complex or not numeric (`TypeError`), ±inf samples (mark missing ones NaN), values
@@ -1650,6 +1651,8 @@ def identify(
         chunk_size = save_every * 50
     chunk_size = max(save_every, chunk_size // save_every * save_every)
     ts = jnp.arange(1, n + 1) / f
+    if progress is not None:
+        progress(0, n)
     res = run_bank(
         hyps,
         jnp.asarray(y),
@@ -1978,6 +1981,14 @@ def identify_command(args) -> int:
         t0 = time.perf_counter()
         from ._progress import Progress
 
+        bar = {}
+
+        def bank_progress(done, total):  # the line's clock starts with the bank
+            if done == 0 or "p" not in bar:
+                bar["p"] = Progress("bank: steps", quiet=getattr(args, "quiet", False))
+            if done:
+                bar["p"](done, total)
+
         ident = identify(
             y,
             args.rate,
@@ -1987,7 +1998,7 @@ def identify_command(args) -> int:
             threshold=args.threshold,
             refine=not args.no_refine,
             evidence=args.evidence,
-            progress=Progress("bank: steps", quiet=getattr(args, "quiet", False)),
+            progress=bank_progress,
         )
     except (ValueError, TypeError) as err:
         raise SystemExit(f"error: {err}") from err

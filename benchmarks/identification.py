@@ -2,6 +2,7 @@
 
     python benchmarks/identification.py --part sim --runs 20 --length 10000
     python benchmarks/identification.py --part real --decimate 100
+    python benchmarks/identification.py --part long --record imu1 --axis 0
 
 Simulated: each structure of the candidate set as truth at 1 Hz (parameters below, inside the
 grids), `--runs` records of `--length` samples; the grids are built once per truth from run 0's
@@ -13,6 +14,8 @@ grid's, and each truth's Whittle distance to the other families (`family_distanc
 `--true-only` runs each truth's own structure alone: the calibration over every run at a
 fraction of the cost (its node weights are those of the full bank), no identification.
 Real: every recording and axis, decimated, full candidate set with the 0.05 deg/s quantisation.
+Long (`--part long`, issue 19): one raw 100 Hz record (1e6 samples) through the whole
+`adaptive-jax identify` command, automatic decimation, with the time of each stage.
 Both parts use the default grids (`GridSpec()`: look-alike GM+RW / 2GM / FL+RW nodes
 soft-pruned to a small share of their hypothesis's prior); `--prune on` / `off` and
 `--lookalike-mass` compare other grids.
@@ -363,12 +366,82 @@ def real(
     return out
 
 
+def long_record(
+    record="imu1", axis=0, decimate=None, evidence="auto", quantisation=0.05, refine=True
+):
+    """One raw ADIS16405 record (100 Hz, 1e6 samples) through `adaptive-jax identify` (the
+    CLI's own code path, automatic decimation unless `decimate`): the whole command's wall
+    time, the time of each stage (wrapped timers: reading, choosing the decimation, building
+    the candidate grids, the bank over time chunks, the look-alike densities, the refined
+    evidences / parameters), and the machine's load average before and after."""
+    import contextlib
+    import io
+    import os
+
+    from adaptive_jax import _bank, cli
+
+    folder = idn.data_folder()
+    if folder is None:
+        print("long part skipped: data folder absent")
+        return {}
+    stages = {}
+
+    def timed(mod, name, label):
+        fn = getattr(mod, name)
+
+        def wrap(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                stages[label] = stages.get(label, 0.0) + time.perf_counter() - t0
+
+        setattr(mod, name, wrap)
+        return fn
+
+    saved = [
+        (idn, "load_record", timed(idn, "load_record", "read")),
+        (idn, "choose_decimation", timed(idn, "choose_decimation", "choose decimation")),
+        (idn, "candidate_hypotheses", timed(idn, "candidate_hypotheses", "candidate grids")),
+        (_bank, "run_bank", timed(_bank, "run_bank", "bank runs (grid + refined)")),
+        (idn, "lookalike_density", timed(idn, "lookalike_density", "look-alike densities")),
+        (idn, "refine_parameters", timed(idn, "refine_parameters", "refine_parameters")),
+        (idn, "allan_deviation", timed(idn, "allan_deviation", "allan deviations")),
+    ]
+    argv = ["identify", "--data", str(folder / f"{record}_gyro.npz"), "--rate", "100"]
+    argv += ["--column", str(axis), "--quantisation", str(quantisation), "--evidence", evidence]
+    if decimate is not None:
+        argv += ["--decimate", str(decimate)]
+    if not refine:
+        argv += ["--no-refine"]
+    load0 = os.getloadavg()
+    out = io.StringIO()
+    t0 = time.perf_counter()
+    try:
+        with contextlib.redirect_stdout(out):
+            cli.main(argv)
+    finally:
+        for mod, name, fn in saved:
+            setattr(mod, name, fn)
+    wall = time.perf_counter() - t0
+    load1 = os.getloadavg()
+    text = out.getvalue()
+    print(text)
+    print(f"{' '.join(argv)}\nwall {wall:.1f} s; load average before {load0}, after {load1}")
+    for k, v in stages.items():
+        print(f"  {k:>28}: {v:7.1f} s")
+    return {"argv": argv, "wall_s": wall, "stages_s": stages, "load": [load0, load1],
+            "output": text}  # fmt: skip
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--part", choices=("sim", "real", "both"), default="both")
+    p.add_argument("--part", choices=("sim", "real", "both", "long"), default="both")
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--length", type=int, default=10000)
-    p.add_argument("--decimate", type=int, default=100)
+    p.add_argument("--decimate", type=int, default=None, help="real: 100; long: automatic")
+    p.add_argument("--record", default="imu1", help="long: the ADIS16405 record (imu1)")
+    p.add_argument("--axis", type=int, default=0, help="long: its axis (0)")
     p.add_argument("--truths", nargs="+", default=None, help="default: the candidates")
     p.add_argument(
         "--structures", nargs="+", default=list(STRUCTURES), help="candidate set (CANDIDATES)"
@@ -457,7 +530,11 @@ def main():
         )
     if a.part in ("real", "both"):
         res["real"] = real(
-            a.decimate, grid=grid, structures=a.structures, evidence=a.evidence or "auto"
+            a.decimate or 100, grid=grid, structures=a.structures, evidence=a.evidence or "auto"
+        )
+    if a.part == "long":
+        res["long"] = long_record(
+            a.record, a.axis, a.decimate, a.evidence or "auto", refine=not a.no_refine
         )
     if a.json:
         with open(a.json, "w") as fh:

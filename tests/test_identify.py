@@ -724,15 +724,15 @@ def _adev_windows(z, m):
 def test_allan_deviation_loses_no_digits_to_an_offset(offset, sd):
     """White noise of SD `sd` around `offset` (up to 1e9 σ; fractional frequency 1.26e-8 ±
     6.5e-11; raw counter readings around 1e7 Hz): equal to the window-mean reference on the
-    same samples minus the offset (exact in float64 here: Sterbenz), at 1e-10. Without the
-    mean removed the running sums reach n × offset and the 1e9 σ case was 2e-4 off."""
+    same samples minus the offset (exact in float64 here: Sterbenz), at 1e-12. Without the
+    mean removed the running sums reach n × offset: 1e6 σ was 2e-7 off, 1e9 σ 9e-5, 1e7 Hz 1e-3."""
     rng = np.random.default_rng(11)
     y = offset + sd * rng.normal(size=4000)
     z = y - offset
     taus = [1.0, 2.0, 7.0, 40.0, 600.0, 1333.0]
     _, ad, _ = idn.allan_deviation(y, 1.0, taus)
     want = [_adev_windows(z, int(m)) for m in taus]
-    np.testing.assert_allclose(ad, want, rtol=1e-10)
+    np.testing.assert_allclose(ad, want, rtol=1e-12)
     if offset == 1e9:  # float32 samples of the same record: to float32's own rounding
         y32 = y.astype(np.float32)
         z32 = y32.astype(float) - float(np.mean(y32.astype(float)))
@@ -915,7 +915,7 @@ def test_identify_chooses_the_decimation_and_reports_progress():
     assert r.decimate == 20 and r.decimation.factor == 20 and r.rate_hz == 0.5
     assert any(s.startswith("decimated by 20 (chosen from the record") for s in r.notes)
     assert json.loads(json.dumps(r.to_dict()))["decimation"]["limit"] == "record length"
-    assert calls[-1] == (2000, 2000) and len(calls) == 4
+    assert calls[0] == (0, 2000) and calls[-1] == (2000, 2000) and len(calls) == 5
     assert [c[0] for c in calls] == sorted(c[0] for c in calls)
     arw = r.physical["WN+B"]["arw_deg_sqrt_h"]
     assert arw == pytest.approx(float(idn.arw_from_sigma(0.2, f)), rel=0.05)
