@@ -936,8 +936,9 @@ def candidate_hypotheses(
     if not s_hat > 0:
         const = " (every finite sample is " + f"{fin[0]:g})" if np.all(fin == fin[0]) else ""
         raise ValueError(
-            f"data has no noise: its Allan deviation at one sample is 0{const}; a static "
-            "sensor record has white noise: check the file, --key/--column, or the units"
+            f"data has no noise: its Allan deviation at one sample is {s_hat:g}{const} (0, or "
+            "no pair of adjacent samples present); a static sensor record has white noise: "
+            "check the file, --key/--column, or the units"
         )
     q_sd = 0.0
     if quantisation:

@@ -416,21 +416,22 @@ def long_record(
         argv += ["--no-refine"]
     load0 = os.getloadavg()
     out = io.StringIO()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         with contextlib.redirect_stdout(out):
             cli.main(argv)
     finally:
         for mod, name, fn in saved:
             setattr(mod, name, fn)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     load1 = os.getloadavg()
     text = out.getvalue()
     print(text)
-    print(f"{' '.join(argv)}\nwall {wall:.1f} s; load average before {load0}, after {load1}")
+    print(f"{' '.join(argv)}\nwall {wall:.1f} s, CPU {cpu:.1f} s (all threads)")
+    print(f"load average (1, 5, 15 min) before {load0}, after {load1}")
     for k, v in stages.items():
         print(f"  {k:>28}: {v:7.1f} s")
-    return {"argv": argv, "wall_s": wall, "stages_s": stages, "load": [load0, load1],
+    return {"argv": argv, "wall_s": wall, "cpu_s": cpu, "stages_s": stages, "load": [load0, load1],
             "output": text}  # fmt: skip
 
 
