@@ -1535,7 +1535,7 @@ class Identification:
         return d
 
 
-def even_chunks(n: int, n_saves: int, chunks=(8, 6, 10, 5, 12, 4, 16)) -> tuple | None:
+def even_chunks(n: int, n_saves: int, chunks=(8, 7, 9, 6, 10, 5, 11, 12, 4, 13, 14, 15, 16, 3)):
     """(save_every, chunk_size) that split n steps into equal time chunks (`chunks` tried in
     turn), so one compiled chunk serves the whole record (an unequal last chunk compiles
     again), with save_every a divisor of the chunk between n/(4 n_saves) and n/n_saves; None

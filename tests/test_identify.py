@@ -933,3 +933,11 @@ def test_choose_decimation_on_a_real_record():
     assert d.limit == "white region" and 3 <= d.white_start <= d.factor
     assert 20 * d.factor <= d.white_end < 20 * (d.factor + 1)
     assert 2 <= d.white_end / 100.0 <= 30  # seconds
+
+
+def test_even_chunks_split_the_record_into_one_chunk_shape():
+    for n in (11904, 47619, 5000, 2**14):
+        save, c = idn.even_chunks(n, 200)
+        assert n % c == 0 and c % save == 0 and 3 <= n // c <= 16
+        assert n // 800 <= save <= n // 200
+    assert idn.even_chunks(14285, 200) is None  # 5 · 2857: no split with saves in range
