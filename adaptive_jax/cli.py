@@ -53,8 +53,9 @@ def _fmt(v, spec=".2f"):
 
 def _check_rotation(omega_deg_s: float, duration_s: float, dt_s: float = 0.01) -> str | None:
     """`--omega-deg` checked: SystemExit unless the rotation makes the heading observable
-    (finite, and ωΔt not a multiple of 360°, where cos ωt and sin ωt are constant at the
-    samples and LSQ's normal equations are singular); a warning (returned) when the record
+    (finite; ωΔt not a multiple of 360°, where cos ωt and sin ωt are constant at the samples
+    and LSQ's normal equations are singular, nor an odd multiple of 180°, where sin ωt is 0
+    at every sample and K and −K give the same record); a warning (returned) when the record
     covers less than one turn (heading and bias then separate poorly)."""
     w = float(omega_deg_s)
     if not math.isfinite(w):
@@ -66,6 +67,12 @@ def _check_rotation(omega_deg_s: float, duration_s: float, dt_s: float = 0.01) -
             f"error: --omega-deg {w:g}: the gyro turns by {why} per sample, so cos ωt and "
             "sin ωt are constant at the samples and the heading is unobservable (LSQ singular, "
             "bound infinite); give a rotation rate such as 36 (deg/s)"
+        )
+    if abs(abs(step) - 180.0) < 1e-9:
+        raise SystemExit(
+            f"error: --omega-deg {w:g}: {w * dt_s:g}° per sample is the Nyquist rate, where "
+            "sin ωt is 0 at every sample and headings K and −K give the same record; give a "
+            "rotation rate such as 36 (deg/s)"
         )
     if math.isfinite(duration_s) and abs(step) / dt_s * duration_s < 360.0:
         return (
@@ -79,7 +86,7 @@ def _north_finding_config(args):
     """The NorthFinding settings named on the command line (warns when the truth is off-grid)."""
     from .examples import north_finding as nf
 
-    turn = _check_rotation(args.omega_deg, args.duration)
+    turn = _check_rotation(args.omega_deg, args.duration, nf.NorthFinding.dt_s)
     if turn:
         print(f"warning: {turn}", file=sys.stderr)
     try:

@@ -832,6 +832,7 @@ def test_json_writer_writes_null_for_nan_and_inf(tmp_path):
         ("inf", "--omega-deg must be a finite rotation rate"),
         ("0", "--omega-deg 0: the gyro turns by 0 per sample"),
         ("36000", "36000 deg/s × 0.01 s = 360°, a whole turn"),
+        ("-18000", "Nyquist rate"),
     ],
 )
 def test_north_finding_refuses_a_rotation_that_hides_the_heading(omega, msg):
