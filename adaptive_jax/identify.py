@@ -36,6 +36,8 @@ forms of the Allan variance, see `decimated_theta`): σ_wn² → σ_wn²/N − �
 GM σ and τ and FL's B unchanged
 (the block mean of a GM process is a GM process with the same τ up to O(N dt/τ), so candidate
 τ grids start at ≥ 20 samples of the decimated rate), quantisation variance q²/(12N).
+`choose_decimation` reads N from a long record's Allan variance (the CLI's default): the
+largest N that keeps its white-noise region and puts the lowest GM τ node at that region's end.
 
 Grid extents of `candidate_hypotheses` (n samples at rate f, record T = n/f, σ̂ the white-noise
 SD read from the Allan variance at 1 and 2 samples). Nested structures (WN+B inside all,
