@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _kalman as kf
-from ._filter import as_records, time_steps
+from ._filter import as_records, check_times, time_steps
 from ._grid import Hypothesis, dependent_params
 
 # --------------------------------------------------------------------------------------------
@@ -396,18 +396,32 @@ class HypothesisSummary(eqx.Module):
     x_mean: Array  # (n,) mixture mean, eq. (8)
     x_cov: Array  # (n, n) mixture covariance, eq. (8)
     log_weights: Array | None  # (M,) normalised log-weights in grid order, when asked
+    nonfinite: Int[Array, ""]  # nodes whose log-likelihood is NaN or ±inf (left out of all sums)
+
+
+def _node_logw(plan: _Plan, arrs: _Arrays, carry):
+    """Unnormalised node log-weights log μ0 + Σ log L (Mc, Mm), and which nodes are usable.
+
+    A node whose filter has failed (log-likelihood NaN or ±inf: overflow, a NaN time, a
+    degenerate Λ) gets log-weight −inf, so it cannot poison the sums; the caller counts it.
+    """
+    ll = _node_loglik(plan, arrs, carry)
+    ok = jnp.isfinite(ll)
+    return jnp.where(ok, arrs.log_prior + ll, -jnp.inf), ok
 
 
 def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     # Every reduction below is a full sum over the (Mc, Mm) node array, one per small-matrix
     # entry: XLA:CPU fuses those well, where einsums contracting small leading axes are slow.
-    logw = arrs.log_prior + _node_loglik(plan, arrs, carry)
+    logw, ok = _node_logw(plan, arrs, carry)
     top = jax.lax.stop_gradient(jnp.max(logw))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
     w = jnp.exp(logw - top)
     Z = jnp.sum(w)
     logZ = jnp.where(Z > 0, jnp.log(jnp.where(Z > 0, Z, 1.0)) + top, -jnp.inf)
-    mu = w / jnp.where(Z > 0, Z, 1.0)  # (Mc, Mm), sums to 1 (0 everywhere if logZ = -inf)
+    # (Mc, Mm), sums to 1; NaN everywhere when no node is usable (every filter failed), so
+    # that θ and x read NaN, not a confident 0 ± 0
+    mu = jnp.where(Z > 0, w / jnp.where(Z > 0, Z, 1.0), jnp.nan)
     means, sds, devs = {}, {}, []
     for k, vals, trig, period in zip(
         plan.names, arrs.node_values, arrs.node_trig, plan.periods, strict=True
@@ -432,6 +446,9 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
             others = tuple(j for j in range(len(order)) if j != pos)
             marg[plan.names[axis]] = jnp.sum(full, axis=others)
     xs, Ps = _node_means(plan, arrs, carry)
+    # failed nodes carry weight 0 but may hold NaN states: keep 0 × NaN out of the sums
+    xs = jnp.where(ok, xs, 0.0)
+    Ps = jnp.where(jnp.any(ok, 1), Ps, 0.0)
     mu_c = jnp.sum(mu, 1)
     x_mean = jnp.stack([jnp.sum(mu * xs[i]) for i in range(plan.n)]) if plan.n else jnp.zeros(0)
     dx = [xs[i] - x_mean[i] for i in range(plan.n)]
@@ -444,7 +461,10 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     lw = None
     if save_nodes:
         lw = _to_grid_order(plan, logw - logZ)
-    return HypothesisSummary(logZ, means, sds, cov, marg, x_mean, kf.symmetrize(x_cov), lw)
+    nonfinite = jnp.sum(~ok).astype(jnp.int32)
+    return HypothesisSummary(
+        logZ, means, sds, cov, marg, x_mean, kf.symmetrize(x_cov), lw, nonfinite
+    )
 
 
 def _weighted_cov(mu, devs):
@@ -579,7 +599,7 @@ def _advance(state: BankState, y, t, dt) -> BankState:
 def _log_evidence(state: BankState):
     return jnp.stack(
         [
-            _safe_lse(a.log_prior + _node_loglik(p, a, c))
+            _safe_lse(_node_logw(p, a, c)[0])
             for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
         ]
     )
@@ -607,10 +627,17 @@ class BankSummary(eqx.Module):
     probabilities: Array  # (K,) Pr(h_k | Y_i)
     log_evidence: Array  # (K,) log p(Y_i | h_k)
     hypotheses: tuple  # HypothesisSummary per hypothesis
+    nonfinite: Array  # (K,) int: nodes of h_k whose log-likelihood is non-finite (failed)
 
 
 def bank_summary(state: BankState) -> BankSummary:
-    """Hypothesis probabilities, log-evidences and per-hypothesis posteriors (eqs (7)-(8))."""
+    """Hypothesis probabilities, log-evidences and per-hypothesis posteriors (eqs (7)-(8)).
+
+    `nonfinite[k]` counts the nodes of h_k whose filter has failed (log-likelihood NaN or
+    ±inf); they are left out of every sum, so while any count is > 0 the probabilities compare
+    what is left of the hypotheses. With every node of a hypothesis failed its evidence is
+    −inf and its θ and x moments NaN; with every hypothesis failed the probabilities are NaN.
+    """
     hs = tuple(
         _summarise(p, a, c, state.save_nodes)
         for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
@@ -618,7 +645,7 @@ def bank_summary(state: BankState) -> BankSummary:
     logZ = jnp.stack([h.log_evidence for h in hs])
     logp = state.log_prior_h + logZ + state.log_offset
     probs = jnp.exp(logp - _safe_lse(logp))
-    return BankSummary(probs, logZ, hs)
+    return BankSummary(probs, logZ, hs, jnp.stack([h.nonfinite for h in hs]))
 
 
 def _observe_decision(state: BankState, probs) -> BankState:
@@ -653,6 +680,11 @@ class BankResult(eqx.Module):
     (S, d, d), marginals {name: (S, M_axis)}, x_mean (S, n_k), x_cov (S, n_k, n_k); decision
     (index of the first hypothesis to pass the threshold at a saved step, −1 if none) and
     decision_step (its 0-based step index, −1 if none); saved_steps (S,) 0-based indices.
+
+    nonfinite (S, K) int: per saved step and hypothesis, the number of grid nodes whose filter
+    has failed (log-likelihood NaN or ±inf, e.g. from overflow or a bad time step inside jit);
+    such nodes are left out, so any count > 0 means the probabilities and moments are those of
+    the remaining nodes (see `failed`). It is an array, so it survives jit and vmap over records.
     """
 
     probabilities: Float[Array, "S K"]
@@ -668,6 +700,7 @@ class BankResult(eqx.Module):
     decision_step: Int[Array, ""]
     saved_steps: Int[Array, " S"]
     state: BankState  # final state: feed more data with `bank_update` or `continue_bank`
+    nonfinite: Int[Array, "S K"]  # failed nodes per saved step and hypothesis
     names: tuple = eqx.field(static=True)
     # `run_bank(..., refine=...)`: the `RefineReport`s (one per refinement), else None
     refinement: Any = None
@@ -686,7 +719,13 @@ class BankResult(eqx.Module):
             "marginals": self.marginals[k],
             "x_mean": self.x_mean[k],
             "x_cov": self.x_cov[k],
+            "nonfinite": self.nonfinite[..., k],
         }
+
+    @property
+    def failed(self) -> Array:
+        """(S,) bool: some node of some hypothesis has a non-finite log-likelihood."""
+        return jnp.any(self.nonfinite > 0, axis=-1)
 
 
 def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int):
@@ -747,6 +786,7 @@ def _result(state: BankState, summ: BankSummary, saved) -> BankResult:
         state.decision_step,
         jnp.asarray(saved),
         state,
+        summ.nonfinite,
         tuple(p.label for p in state.plans),
     )
 
@@ -770,6 +810,7 @@ def run_bank(
     chunk_size: int | None = None,
     unroll: int = 1,
     refine: bool | dict | None = None,
+    on_nonfinite: str = "report",
 ) -> BankResult:
     """Run the adaptive bank (paper §3) over a record and return its saved summaries.
 
@@ -790,9 +831,19 @@ def run_bank(
     `priors`, and any `refine` keyword such as `num_nodes`), first refines the hypotheses'
     grids on the record (DESIGN.md §5) and runs the bank on the refined grids; the reports are
     in `result.refinement`. Not traceable (the refined grids are built in Python).
+
+    Bad input. ts must be finite and strictly increasing and ys finite or NaN, with squares
+    that do not overflow (±inf is refused, not read as missing: it is a fault, not a gap);
+    concrete values that break this raise ValueError naming the argument and the index. Grid
+    problems are refused by `Hypothesis`. Inside jit/vmap nothing can be refused by value:
+    a node whose filter then fails (log-likelihood NaN or ±inf) is left out and counted in
+    `result.nonfinite` (S, K). `on_nonfinite="raise"` turns any count > 0 into an error:
+    FloatingPointError naming the hypotheses when the result is concrete, an `eqx.error_if`
+    runtime error when traced; the default "report" only counts.
     """
     if int(save_every) != save_every or save_every < 1:
         raise ValueError(f"save_every must be a positive integer, got {save_every}")
+    _check_on_nonfinite(on_nonfinite)
     if refine:
         from .refine import run_refined
 
@@ -806,6 +857,7 @@ def run_bank(
             save_every=save_every, threshold=threshold, prior_probs=prior_probs, floor=floor,
             structure=structure, save_nodes=save_nodes, chunk_size=chunk_size, unroll=unroll,
         )  # fmt: skip
+        res = _handle_nonfinite(res, on_nonfinite)
         return dataclasses.replace(res, refinement=tuple(reports))
     state = bank_init(
         hypotheses,
@@ -822,7 +874,14 @@ def run_bank(
     dts = time_steps(ts)
     state = eqx.tree_at(lambda s: s.t_prev, state, ts[0] - dts[0])
     return continue_bank(
-        state, ys, ts, dts, save_every=save_every, chunk_size=chunk_size, unroll=unroll
+        state,
+        ys,
+        ts,
+        dts,
+        save_every=save_every,
+        chunk_size=chunk_size,
+        unroll=unroll,
+        on_nonfinite=on_nonfinite,
     )
 
 
@@ -836,9 +895,21 @@ def continue_bank(
     chunk_size: int | None = None,
     unroll: int = 1,
     start: int = 0,
+    on_nonfinite: str = "report",
 ) -> BankResult:
-    """Feed a further record segment to a bank state (the carry is passed on)."""
+    """Feed a further record segment to a bank state (the carry is passed on).
+
+    Checks and failure reporting as in `run_bank`; ts[0] must also come after the state's
+    last time, and given `dts` must be finite and positive (when concrete).
+    """
+    _check_on_nonfinite(on_nonfinite)
     ys, ts = as_records(ys, ts, state.plans[0].m)
+    if dts is None:
+        check_times(ts, before=state.t_prev)
+    elif not isinstance(dts, jax.core.Tracer):
+        d = np.asarray(dts, dtype=float)
+        if d.shape != ts.shape or not np.all(np.isfinite(d) & (d > 0)):
+            raise ValueError(f"dts must be {ts.shape[0]} finite positive steps, got {d}")
     dtype = state.log_prior_h.dtype
     ys, ts = ys.astype(dtype), ts.astype(dtype)
     T = ys.shape[0]
@@ -855,7 +926,44 @@ def continue_bank(
         results.append((summ, _saved_indices(hi - lo, save_every) + lo + start))
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *[r[0] for r in results])
     saved = np.concatenate([r[1] for r in results])
-    return _result(state, summ, saved)
+    return _handle_nonfinite(_result(state, summ, saved), on_nonfinite)
+
+
+def _check_on_nonfinite(on_nonfinite):
+    if on_nonfinite not in ("report", "raise"):
+        raise ValueError(f"on_nonfinite must be 'report' or 'raise', got {on_nonfinite!r}")
+
+
+def _handle_nonfinite(res: BankResult, on_nonfinite: str) -> BankResult:
+    """`on_nonfinite="raise"`: refuse a result with failed nodes (see `run_bank`)."""
+    if on_nonfinite == "report":
+        return res
+    bad = res.nonfinite
+    if not isinstance(bad, jax.core.Tracer):
+        counts = np.asarray(bad)
+        if np.any(counts > 0):
+            first = int(np.flatnonzero(np.any(counts > 0, axis=1))[0])
+            step = int(np.asarray(res.saved_steps)[first])
+            sizes = [p.Mc * p.Mm for p in res.state.plans]
+            which = ", ".join(
+                f"{name!r}: {int(c)} of {size}"
+                for name, c, size in zip(res.names, counts[-1], sizes, strict=True)
+                if c
+            )
+            raise FloatingPointError(
+                f"non-finite log-likelihood at grid nodes (failed filters), first seen at saved "
+                f"step {step}; "
+                f"at the end, per hypothesis, {which}. Check ts (finite, increasing), ys (no "
+                "overflow) and the grid (nodes inside the model's domain)"
+            )
+        return res
+    probs = eqx.error_if(
+        res.probabilities,
+        jnp.any(bad > 0),
+        "run_bank: non-finite log-likelihood at some grid nodes (failed filters); see "
+        "result.nonfinite with on_nonfinite='report'",
+    )
+    return dataclasses.replace(res, probabilities=probs)
 
 
 def _record_dtype(ys):

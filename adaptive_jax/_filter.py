@@ -6,6 +6,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import _kalman as kf
@@ -20,10 +21,78 @@ def time_steps(ts: Float[Array, " T"]) -> Float[Array, " T"]:
     return jnp.concatenate([d[:1], d])
 
 
+def _real(x, name: str):
+    """x as an array of a real (non-complex) number type; TypeError naming `name` otherwise."""
+    x = jnp.asarray(x)
+    if jnp.issubdtype(x.dtype, jnp.complexfloating) or not (
+        jnp.issubdtype(x.dtype, jnp.number) or x.dtype == jnp.bool_
+    ):
+        raise TypeError(f"{name} must be real numbers, got dtype {x.dtype}")
+    return x
+
+
+def check_times(ts, name: str = "ts", before=None):
+    """Refuse non-finite or non-increasing concrete times (traced times pass unchecked).
+
+    `before` is the time of the state before ts[0] (it must be < ts[0]), or None.
+    """
+    if isinstance(ts, jax.core.Tracer):
+        return
+    t = np.asarray(ts, dtype=np.float64)
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        j = int(bad[0])
+        raise ValueError(f"{name} must be finite, got {name}[{j}] = {t[j]} ({bad.size} non-finite)")
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size:
+        j = int(back[0]) + 1
+        raise ValueError(
+            f"{name} must be strictly increasing, got {name}[{j}] = {t[j]!r} after "
+            f"{name}[{j - 1}] = {t[j - 1]!r} ({back.size} such steps)"
+        )
+    if before is not None and not isinstance(before, jax.core.Tracer) and t.size:
+        b = float(before)
+        if not b < t[0]:
+            raise ValueError(
+                f"{name}[0] = {t[0]!r} must come after the previous time {b!r} (the bank's last "
+                "measurement, or t0)"
+            )
+
+
+def check_measurements(ys, name: str = "ys"):
+    """Refuse ±inf and values whose square overflows in concrete ys (NaN = missing passes)."""
+    if isinstance(ys, jax.core.Tracer):
+        return
+    y = np.asarray(ys)
+    inf = np.isinf(y)
+    if np.any(inf):
+        j = tuple(int(i) for i in np.argwhere(inf)[0])
+        raise ValueError(
+            f"{name} must be finite or NaN (missing), got {name}[{', '.join(map(str, j))}] = "
+            f"{y[j]} ({int(inf.sum())} infinite): mark missing samples with NaN"
+        )
+    # the filter squares innovations: beyond √max the quadratic form overflows to inf
+    limit = float(np.sqrt(np.finfo(y.dtype).max)) if y.size else np.inf
+    big = np.abs(np.where(np.isnan(y), 0, y)) >= limit
+    if np.any(big):
+        j = tuple(int(i) for i in np.argwhere(big)[0])
+        raise ValueError(
+            f"{name}[{', '.join(map(str, j))}] = {y[j]:.3g} overflows {y.dtype} arithmetic (its "
+            f"square exceeds the largest {y.dtype}, |y| must be < {limit:.3g}): rescale the data "
+            "or use float64"
+        )
+
+
 def as_records(ys, ts, m: int):
-    """Validate and shape a record: ys (T, m) (or (T,) when m = 1), ts (T,)."""
-    ys = jnp.asarray(ys)
-    ts = jnp.asarray(ts)
+    """Validate and shape a record: ys (T, m) (or (T,) when m = 1), ts (T,).
+
+    Concrete inputs are checked by value: ts finite and strictly increasing, ys finite or
+    NaN (missing) with squares that do not overflow (ValueError naming the argument and the
+    index); complex inputs raise TypeError. Traced inputs (inside jit/vmap/grad) are only
+    checked for shape; a failure they cause shows as a non-finite log-likelihood.
+    """
+    ys = _real(ys, "ys")
+    ts = _real(ts, "ts")
     if not jnp.issubdtype(ys.dtype, jnp.floating):
         ys = ys.astype(jnp.result_type(float))
     if ys.ndim == 1 and m == 1:
@@ -34,6 +103,8 @@ def as_records(ys, ts, m: int):
         raise ValueError(f"ts must have shape ({ys.shape[0]},), got {ts.shape}")
     if ys.shape[0] == 0:
         raise ValueError("ys must hold at least one measurement")
+    check_measurements(ys)
+    check_times(ts)
     return ys, ts.astype(jnp.result_type(ts.dtype, float))
 
 
@@ -61,7 +132,9 @@ def kalman_filter(
     """Run one Kalman filter of `model` at parameters `theta` over the record (ys, ts).
 
     Covariance form with Joseph update by default; `square_root=True` carries QR-based factors
-    (for float32 and singular covariances). NaN entries of ys are missing components. Works
+    (for float32, singular and diffuse covariances). NaN entries of ys are missing components;
+    ±inf entries, entries whose square overflows, and non-finite or non-increasing ts raise
+    ValueError (when concrete; traced values give a non-finite log-likelihood instead). Works
     under jit, vmap (over theta and ys) and grad/jvp with respect to theta and ys.
     """
     dims = model.check(theta)
@@ -107,9 +180,20 @@ def simulate(
     key: PRNGKeyArray,
     ts: Float[Array, " T"],
 ):
-    """Draw states (T, n) and measurements (T, m) exactly from the model's law at θ."""
+    """Draw states (T, n) and measurements (T, m) exactly from the model's law at θ.
+
+    ts: (T,) finite, strictly increasing times (T ≥ 1); ValueError otherwise (checked when
+    concrete). The draws take ts's floating dtype (float32 times give float32 draws, also
+    with x64 on).
+    """
     dims = model.check(theta)
-    ts = jnp.asarray(ts)
+    ts = _real(ts, "ts")
+    if ts.ndim != 1 or ts.shape[0] == 0:
+        raise ValueError(
+            f"ts must be a non-empty 1-D array of times (T,), got shape {ts.shape}; for several "
+            "records vmap simulate over the keys"
+        )
+    check_times(ts)
     ts = ts.astype(jnp.result_type(ts.dtype, float))
     x0, P0 = model.initial(theta)
     k0, kw, kv = jr.split(key, 3)
@@ -123,8 +207,10 @@ def simulate(
         t, dt, w, v = inp
         Phi, Gamma = model.transition(theta, t, dt)
         H, Psi = model.observation(theta, t)
-        x = Phi @ x + Gamma @ w
-        y = H @ x + model.chi(theta, t) + Psi @ v
+        # the model's numbers may be wider than ts (float64 parameters, float32 times): the
+        # scan carry keeps ts's dtype
+        x = (Phi @ x + Gamma @ w).astype(dtype)
+        y = (H @ x + model.chi(theta, t) + Psi @ v).astype(dtype)
         return x, (x, y)
 
     _, (xs, ys) = jax.lax.scan(step, x, (ts, time_steps(ts), ws, vs))

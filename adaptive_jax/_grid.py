@@ -126,8 +126,16 @@ class Hypothesis(eqx.Module):
         fixed: `{name: value}` for model parameters that are not on the grid.
         circular: `{name: period}` for angle axes (a `circular_axis` declares itself).
 
-    Raises ValueError for an empty or non-finite axis, a model parameter with no grid axis and
-    no value, a grid axis the model does not use, and prior weights that do not normalise.
+    Raises ValueError, naming the axis and the node, for: an empty or non-finite axis; a node
+    or fixed value outside a component's domain (σ < 0, τ ≤ 0, …; see
+    `AbstractModel.param_domains`); a θ that appears twice with prior weight at both (a product
+    axis with a repeated value, the same value modulo the period on a circular axis, or a
+    repeated row of an explicit list; a zero-weight copy, log prior −inf, is allowed); a
+    model parameter with no grid axis and no value; a grid axis or `fixed` name the model does
+    not use; array prior weights that are NaN, +inf or do not normalise; a callable prior that
+    returns NaN or +inf at a node, is −inf at every node, or puts far more mass on a product
+    grid than a normalised pdf can (Σ pdf × cell volume > 3; see `prior_mass`). Checks on values
+    are skipped for traced grids (inside jit/grad).
     """
 
     model: AbstractModel
@@ -184,11 +192,20 @@ class Hypothesis(eqx.Module):
         if missing:
             raise ValueError(f"model parameters {sorted(missing)} have no grid axis and no value")
         extra = set(self.names) - needed
-        if extra:  # user callables (LinearGaussian) read θ directly: keep the axes they use
-            extra -= _used_by_model(model, self.names, fixed)
+        extra_fixed = set(fixed) - needed
+        if extra or extra_fixed:  # user callables (LinearGaussian) read θ directly: keep those
+            used = _used_by_model(model, self.names, fixed)
+            extra, extra_fixed = extra - used, extra_fixed - used
         if extra:
             raise ValueError(f"grid axes {sorted(extra)} are not parameters of the model")
+        if extra_fixed:
+            raise ValueError(
+                f"fixed names {sorted(extra_fixed)} are not parameters of the model (its "
+                f"parameters: {sorted(needed)})"
+            )
+        _check_domains(model.param_domains(), raw, self.axis_values, fixed)
         self.log_prior = self._prior(prior)
+        _check_duplicates(self)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -200,6 +217,34 @@ class Hypothesis(eqx.Module):
     @property
     def num_nodes(self) -> int:
         return int(np.prod(self.shape))
+
+    @property
+    def prior_mass(self) -> float:
+        """Σ_j exp(log μ0^{kj}): 1 for log-weights; for a callable prior the quadrature of the
+        pdf over the grid's cells (below 1 where the grid covers part of the prior: the
+        log-evidence is then that of the prior restricted to the cells, times this mass)."""
+        return float(np.exp(jax.scipy.special.logsumexp(np.asarray(self.log_prior, float))))
+
+    def _check_logpdf(self, logpdf: np.ndarray):
+        """A callable prior's log pdf at the nodes: no NaN or +inf, not −inf everywhere."""
+        bad = np.flatnonzero(np.isnan(logpdf) | (logpdf == np.inf))
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"prior returned {logpdf[j]} at node {j} ({self._describe_node(j)}); "
+                f"{bad.size} of {logpdf.size} nodes are NaN or +inf: a log pdf must be finite "
+                "or −inf (outside its support)"
+            )
+        if not np.any(np.isfinite(logpdf)):
+            raise ValueError(
+                "prior returned −inf (zero density) at every node: the grid lies outside its "
+                "support"
+            )
+
+    def _describe_node(self, j: int) -> str:
+        """'name=value, …' of node j (flat C-order index)."""
+        nodes = self.nodes()
+        return ", ".join(f"{k}={float(nodes[k][j]):.6g}" for k in self.names)
 
     def nodes(self) -> dict[str, jax.Array]:
         """All nodes as {name: (M,)} in C order of the axes."""
@@ -222,6 +267,8 @@ class Hypothesis(eqx.Module):
                 raise ValueError(
                     f"prior must return a scalar log pdf, got shape {logpdf.shape[1:]}"
                 )
+            if not isinstance(logpdf, jax.core.Tracer):
+                self._check_logpdf(np.asarray(logpdf))
             vols = [
                 _log_cell_volume(np.asarray(v), p)
                 for v, p in zip(self.axis_values, self.periods, strict=True)
@@ -233,7 +280,21 @@ class Hypothesis(eqx.Module):
                 ).reshape(-1)
             else:
                 logvol = np.zeros(M)  # explicit lists: no cells; the pdf values are used as given
-            return logpdf + jnp.asarray(logvol)
+            out = logpdf + jnp.asarray(logvol)
+            # Σ pdf × cell volume is a quadrature of the pdf over the cells: ≤ 1 for a
+            # normalised pdf up to the end cells' error. Only a product grid of axes with ≥ 2
+            # nodes has cells; elsewhere the weights are pdf values and carry its units.
+            cells = self.product and min(self.shape) >= 2
+            if cells and not isinstance(out, jax.core.Tracer):
+                mass = float(np.exp(jax.scipy.special.logsumexp(np.asarray(out, dtype=float))))
+                if not mass <= _MAX_PRIOR_MASS:
+                    raise ValueError(
+                        f"prior (a callable log pdf) puts mass Σ pdf × cell volume = {mass:.4g} "
+                        f"on the grid, > {_MAX_PRIOR_MASS:g}: the pdf is not normalised (subtract "
+                        "the log of its integral, or pass normalised log-weights), or the grid is "
+                        "too coarse for the cell-volume quadrature"
+                    )
+            return out
         lp = jnp.asarray(prior, dtype=jnp.result_type(float))
         if lp.shape not in ((M,), self.shape):
             raise ValueError(
@@ -249,6 +310,76 @@ class Hypothesis(eqx.Module):
                     f"prior log-weights must normalise (logsumexp = 0), got logsumexp = {total:.3g}"
                 )
         return lp
+
+
+# A normalised pdf puts ≤ 1 on the cells, plus the end cells' quadrature error (up to ≈ 2.5 for
+# a log-uniform pdf on two nodes a decade apart).
+_MAX_PRIOR_MASS = 3.0
+
+
+def _check_domains(domains, raw, axis_values, fixed):
+    """Refuse grid nodes and fixed values outside their components' domains (concrete only)."""
+    tests = {">= 0": lambda v: v >= 0, "> 0": lambda v: v > 0}
+    axes = [(f"grid axis {k!r}", k, v) for k, v in zip(raw, axis_values, strict=True)]
+    fixeds = [(f"fixed value {k!r}", k, v) for k, v in fixed.items()]
+    for label, name, vals in axes + fixeds:
+        if name not in domains or isinstance(vals, jax.core.Tracer):
+            continue
+        arr = np.atleast_1d(np.asarray(vals, dtype=float))
+        for domain, where in domains[name]:
+            bad = np.flatnonzero(~tests[domain](arr))
+            if bad.size:
+                j = int(bad[0])
+                at = f"node {arr[j]:.6g} at index {j}" if arr.size > 1 else f"{arr[j]:.6g}"
+                count = f" ({bad.size} of {arr.size} nodes are)" if arr.size > 1 else ""
+                raise ValueError(
+                    f"{label}: {at} is outside the domain of {where} ({name} {domain}){count}"
+                )
+
+
+def _check_duplicates(h: "Hypothesis"):
+    """Refuse a θ that appears twice with prior weight at both (it would count twice)."""
+    lp = h.log_prior
+    if isinstance(lp, jax.core.Tracer) or any(
+        isinstance(v, jax.core.Tracer) for v in h.axis_values
+    ):
+        return
+    if h.product:
+        for name, vals, period in zip(h.names, h.axis_values, h.periods, strict=True):
+            x = np.asarray(vals, dtype=float)
+            key = x if period is None else np.mod(x, period)
+            order = np.argsort(key, kind="stable")
+            same = np.flatnonzero(np.diff(key[order]) == 0)
+            for s in same:
+                i, j = sorted((int(order[s]), int(order[s + 1])))
+                # a repeated axis value doubles a whole slice of nodes: refuse unless every
+                # node of one of the two slices carries zero prior weight
+                w = np.moveaxis(np.asarray(lp).reshape(h.shape), h.names.index(name), 0)
+                if np.any(np.isfinite(w[i])) and np.any(np.isfinite(w[j])):
+                    kind = f" (equal modulo the period {period:g})" if period is not None else ""
+                    raise ValueError(
+                        f"grid axis {name!r} repeats a node{kind}: {x[i]:.6g} at indices {i} and "
+                        f"{j}; each θ must appear once (or the copy with prior weight 0)"
+                    )
+        return
+    rows = np.stack(
+        [
+            np.asarray(v, dtype=float) if p is None else np.mod(np.asarray(v, dtype=float), p)
+            for v, p in zip(h.axis_values, h.periods, strict=True)
+        ],
+        1,
+    )
+    live = np.flatnonzero(np.isfinite(np.asarray(lp)))
+    _, first, counts = np.unique(rows[live], axis=0, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        u = int(np.flatnonzero(counts > 1)[0])
+        j = int(live[first[u]])
+        copies = live[np.all(rows[live] == rows[j], axis=1)]
+        raise ValueError(
+            f"grid (an explicit Nodes list) repeats node {h._describe_node(j)} at indices "
+            f"{[int(c) for c in copies]}; each θ must appear once (or the copies with prior "
+            "weight 0)"
+        )
 
 
 def _used_by_model(model: AbstractModel, names, fixed) -> set[str]:

@@ -185,7 +185,13 @@ def sqrt_predict(m, L, Phi, Gamma):
 def sqrt_update(m, L, y, H, Psi, chi):
     """Square-root measurement update (QR of the joint pre-array); same returns as `update`.
 
-    Pre-array [[Ψ, H L], [0, L]] → lower-triangular [[Λ½, 0], [K̄, L_i]], K = K̄ Λ^{−½}.
+    Pre-array [[H L, Ψ], [L, 0]] → lower-triangular [[Λ½, 0], [K̄, L_i]], K = K̄ Λ^{−½}.
+
+    The H L block comes first on purpose: each Householder reflection pivots on its row's
+    first entry, and with a diffuse prior (L ≫ Ψ) a small pivot Ψ is absorbed into the norm
+    ‖[Ψ, H L]‖ in floating point, so the reflection maps [0, L] to [−L, 0] and L_i collapses
+    to 0 (σ₀ ≥ 1e7 in float32). Pivoting on the large H L keeps Ψ in the reflector's tail,
+    and L_i ≈ Ψ-sized comes out of products, not of a cancelling difference.
     """
     mdim, n = H.shape
     obs = ~jnp.isnan(y)
@@ -195,8 +201,8 @@ def sqrt_update(m, L, y, H, Psi, chi):
     Psi = jnp.concatenate([Psi * f[:, None], jnp.diag(1 - f)], 1)
     chi = chi * f
     r = Psi.shape[1]
-    top = jnp.concatenate([Psi, mm(H, L)], 1)
-    bottom = jnp.concatenate([jnp.zeros((n, r), L.dtype), L], 1)
+    top = jnp.concatenate([mm(H, L), Psi], 1)
+    bottom = jnp.concatenate([L, jnp.zeros((n, r), L.dtype)], 1)
     B = tria(jnp.concatenate([top, bottom], 0))
     S_half = B[:mdim, :mdim]
     Kbar = B[mdim:, :mdim]

@@ -115,6 +115,21 @@ class AbstractModel(eqx.Module):
         """`(B, g)` callables with χ(θ, t) = B(θ, t) @ g(θ), or None if χ has no such form."""
         return None
 
+    def param_domains(self) -> dict[str, list[tuple[str, str]]]:
+        """Where each grid parameter must lie: {name: [(domain, where), ...]}.
+
+        `domain` is "> 0" or ">= 0"; `where` names the component field that reads the
+        parameter (e.g. "GaussMarkov.tau"). Components declare their constrained fields in
+        `_domains`; a parameter with no entry is unconstrained (user callables cannot be
+        inspected and declare nothing).
+        """
+        out: dict[str, list[tuple[str, str]]] = {}
+        for field, domain in getattr(self, "_domains", {}).items():
+            value = getattr(self, field)
+            if isinstance(value, Param):
+                out.setdefault(value.name, []).append((domain, f"{type(self).__name__}.{field}"))
+        return out
+
     def __add__(self, other):
         if not isinstance(other, AbstractModel):
             return NotImplemented
@@ -324,6 +339,7 @@ class RandomConstant(_OneState):
 
     sigma: Any
     mean: Any
+    _domains = {"sigma": ">= 0"}
 
     def __init__(self, sigma, mean=0.0):
         self.sigma = _number(sigma, "sigma", nonnegative=True)
@@ -347,6 +363,7 @@ class RandomWalk(_OneState):
 
     sigma: Any
     initial_sigma: Any
+    _domains = {"sigma": ">= 0", "initial_sigma": ">= 0"}
 
     def __init__(self, sigma, initial_sigma=0.0):
         self.sigma = _number(sigma, "sigma", nonnegative=True)
@@ -368,6 +385,7 @@ class GaussMarkov(_OneState):
 
     sigma: Any
     tau: Any
+    _domains = {"sigma": ">= 0", "tau": "> 0"}
 
     def __init__(self, sigma, tau):
         self.sigma = _number(sigma, "sigma", nonnegative=True)
@@ -412,6 +430,7 @@ class Flicker(_Scalar):
 
     amplitude: Any
     taus: tuple = eqx.field(static=True)
+    _domains = {"amplitude": ">= 0"}
 
     def __init__(self, amplitude, taus: Sequence[float]):
         self.amplitude = _number(amplitude, "amplitude", nonnegative=True)
@@ -451,6 +470,7 @@ class WhiteNoise(_NoState):
     """White measurement noise of SD `sigma`: contributes Ψ = [[sigma]]."""
 
     sigma: Any
+    _domains = {"sigma": ">= 0"}
 
     def __init__(self, sigma):
         self.sigma = _number(sigma, "sigma", nonnegative=True)
@@ -582,6 +602,13 @@ class Sum(AbstractModel):
     def initial(self, theta):
         parts = [c.initial(theta) for c in self.components]
         return jnp.concatenate([p[0] for p in parts]), _block_diag([p[1] for p in parts])
+
+    def param_domains(self):
+        out: dict[str, list[tuple[str, str]]] = {}
+        for c in self.components:
+            for name, entries in c.param_domains().items():
+                out.setdefault(name, []).extend(entries)
+        return out
 
     def linear_chi(self):
         parts = [c.linear_chi() for c in self.components]

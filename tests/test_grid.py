@@ -49,29 +49,34 @@ def test_callable_log_uniform_prior_on_log_axis_gives_equal_weights():
     h = aj.Hypothesis(
         rw_model(),
         {"sw": aj.log_axis(lo, hi, M)},
-        prior=lambda th: -jnp.log(th["sw"]),
+        prior=lambda th: -jnp.log(th["sw"]) - math.log(math.log(hi / lo)),  # normalised
         fixed={"sv": 1.0},
     )
     lp = np.asarray(h.log_prior)
     np.testing.assert_allclose(lp, lp[0], rtol=1e-12)
-    # pdf × geometric cell width: 1/σ · σ (e^{du/2} − e^{−du/2}) = 2 sinh(du/2) per node
+    # pdf × geometric cell width: 1/(σ log(hi/lo)) · σ (e^{du/2} − e^{−du/2}) per node
     du = math.log(hi / lo) / (M - 1)
-    np.testing.assert_allclose(lp, math.log(2 * math.sinh(du / 2)), rtol=1e-12)
+    want = math.log(2 * math.sinh(du / 2) / math.log(hi / lo))
+    np.testing.assert_allclose(lp, want, rtol=1e-12)
 
 
 def test_callable_prior_weights_are_pdf_times_cell_volume():
     sw = np.array([0.1, 0.2, 0.4, 0.5])  # uneven: arithmetic midpoints, end cells mirrored
     K = aj.circular_axis(6)
 
+    # normalised: N(0.3, 1) in sw times the von Mises density exp(cos K) / (2π I0(1)) in K
+    log_norm = 0.5 * math.log(2 * math.pi) + math.log(2 * math.pi * 1.2660658777520082)
+
     def logpdf(th):
-        return -0.5 * (th["sw"] - 0.3) ** 2 + jnp.cos(th["K"])
+        return -0.5 * (th["sw"] - 0.3) ** 2 + jnp.cos(th["K"]) - log_norm
 
     model = aj.Harmonic(1.0, 1.0, P("K")) + aj.RandomWalk(P("sw")) + aj.WhiteNoise(0.5)
     h = aj.Hypothesis(model, {"sw": sw, "K": K}, prior=logpdf)
     edges = np.concatenate([[0.05], (sw[1:] + sw[:-1]) / 2, [0.55]])
     width = np.diff(edges)[:, None] * np.full(6, 2 * math.pi / 6)[None, :]
     nodes = ref.product_nodes({"sw": sw, "K": K})
-    want = -0.5 * (nodes["sw"] - 0.3) ** 2 + np.cos(nodes["K"]) + np.log(width.reshape(-1))
+    want = -0.5 * (nodes["sw"] - 0.3) ** 2 + np.cos(nodes["K"]) - log_norm
+    want = want + np.log(width.reshape(-1))
     np.testing.assert_allclose(h.log_prior, want, rtol=1e-12)
 
 
