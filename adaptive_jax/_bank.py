@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _kalman as kf
-from ._filter import as_records, check_times, time_steps
+from ._filter import as_records, check_record_values, check_times, time_steps
 from ._grid import Hypothesis, dependent_params
 
 # --------------------------------------------------------------------------------------------
@@ -859,6 +859,7 @@ def run_bank(
         )  # fmt: skip
         res = _handle_nonfinite(res, on_nonfinite)
         return dataclasses.replace(res, refinement=tuple(reports))
+    check_record_values(ys, ts)  # refuse bad values before anything is compiled
     state = bank_init(
         hypotheses,
         prior_probs=prior_probs,

@@ -42,20 +42,22 @@ def check_times(ts, name: str = "ts", before=None):
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
         j = int(bad[0])
-        raise ValueError(f"{name} must be finite, got {name}[{j}] = {t[j]} ({bad.size} non-finite)")
+        raise ValueError(
+            f"{name} must be finite, got {name}[{j}] = {float(t[j])} ({bad.size} non-finite)"
+        )
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
         j = int(back[0]) + 1
         raise ValueError(
-            f"{name} must be strictly increasing, got {name}[{j}] = {t[j]!r} after "
-            f"{name}[{j - 1}] = {t[j - 1]!r} ({back.size} such steps)"
+            f"{name} must be strictly increasing, got {name}[{j}] = {float(t[j])!r} after "
+            f"{name}[{j - 1}] = {float(t[j - 1])!r} ({back.size} such steps)"
         )
     if before is not None and not isinstance(before, jax.core.Tracer) and t.size:
         b = float(before)
         if not b < t[0]:
             raise ValueError(
-                f"{name}[0] = {t[0]!r} must come after the previous time {b!r} (the bank's last "
-                "measurement, or t0)"
+                f"{name}[0] = {float(t[0])!r} must come after the previous time {b!r} (the "
+                "bank's last measurement, or t0)"
             )
 
 
@@ -83,6 +85,14 @@ def check_measurements(ys, name: str = "ys"):
         )
 
 
+def check_record_values(ys, ts):
+    """The by-value checks of `as_records` before any shape is known (to refuse early)."""
+    ys, ts = _real(ys, "ys"), _real(ts, "ts")
+    check_measurements(ys)
+    if ts.ndim == 1:
+        check_times(ts)
+
+
 def as_records(ys, ts, m: int):
     """Validate and shape a record: ys (T, m) (or (T,) when m = 1), ts (T,).
 
@@ -93,6 +103,7 @@ def as_records(ys, ts, m: int):
     """
     ys = _real(ys, "ys")
     ts = _real(ts, "ts")
+    check_measurements(ys)  # before reshaping: the message indexes the caller's array
     if not jnp.issubdtype(ys.dtype, jnp.floating):
         ys = ys.astype(jnp.result_type(float))
     if ys.ndim == 1 and m == 1:
@@ -103,7 +114,6 @@ def as_records(ys, ts, m: int):
         raise ValueError(f"ts must have shape ({ys.shape[0]},), got {ts.shape}")
     if ys.shape[0] == 0:
         raise ValueError("ys must hold at least one measurement")
-    check_measurements(ys)
     check_times(ts)
     return ys, ts.astype(jnp.result_type(ts.dtype, float))
 
@@ -120,7 +130,6 @@ class FilterResult(eqx.Module):
     innovation_covariances: Float[Array, "T m m"]  # Λ_i
 
 
-@eqx.filter_jit
 def kalman_filter(
     model: AbstractModel,
     theta: Theta,
@@ -138,7 +147,12 @@ def kalman_filter(
     under jit, vmap (over theta and ys) and grad/jvp with respect to theta and ys.
     """
     dims = model.check(theta)
-    ys, ts = as_records(ys, ts, dims["m"])
+    ys, ts = as_records(ys, ts, dims["m"])  # by value here, where ys and ts may be concrete
+    return _kalman_filter(model, theta, ys, ts, square_root=square_root)
+
+
+@eqx.filter_jit
+def _kalman_filter(model, theta, ys, ts, *, square_root):
     x0, P0 = model.initial(theta)
     dtype = jnp.result_type(ys.dtype, x0.dtype)
     x0 = x0.astype(dtype)
@@ -173,7 +187,6 @@ def _sqrt_psd(P):
     return kf.tria(V * jnp.sqrt(jnp.clip(w, 0.0))[None, :])
 
 
-@eqx.filter_jit
 def simulate(
     model: AbstractModel,
     theta: Theta,
@@ -194,7 +207,11 @@ def simulate(
             "records vmap simulate over the keys"
         )
     check_times(ts)
-    ts = ts.astype(jnp.result_type(ts.dtype, float))
+    return _simulate(model, theta, key, ts.astype(jnp.result_type(ts.dtype, float)), dims)
+
+
+@eqx.filter_jit
+def _simulate(model, theta, key, ts, dims):
     x0, P0 = model.initial(theta)
     k0, kw, kv = jr.split(key, 3)
     T = ts.shape[0]
