@@ -541,6 +541,8 @@ def bank_init(
     if not hyps:
         raise ValueError("hypotheses must hold at least one Hypothesis")
     K = len(hyps)
+    if not isinstance(t0, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(t0, float))):
+        raise ValueError(f"t0 must be a finite time, got {t0}")
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
     plans = _make_plans(hyps, structure, dtype)
     if not 0.0 < threshold <= 1.0:
@@ -657,7 +659,12 @@ def _observe_decision(state: BankState, probs) -> BankState:
 
 @eqx.filter_jit
 def bank_update(state: BankState, y, t, dt=None) -> BankState:
-    """Feed one measurement y (m,) taken at time t (step dt, default t − previous t)."""
+    """Feed one measurement y (m,) taken at time t (step dt, default t − previous t).
+
+    Compiled, so nothing is refused by value: NaN in y is missing; a time step that is not
+    finite and positive, or a y that overflows, makes the filters of the nodes it breaks fail,
+    and `bank_summary(state).nonfinite` counts them.
+    """
     y = jnp.atleast_1d(jnp.asarray(y, state.log_prior_h.dtype))
     m = state.plans[0].m
     if y.shape != (m,):

@@ -50,6 +50,15 @@ def record():
     return np.asarray(ys)[:, 0], ts
 
 
+@functools.cache
+def tiny():
+    """A one-hypothesis, 8-sample problem, four sound nodes (cheap to compile)."""
+    model = aj.RandomWalk(P("q")) + aj.WhiteNoise(P("v"))
+    h = aj.Hypothesis(model, aj.Nodes({"q": [0.05, 0.1, 0.2, 0.5], "v": [0.1, 0.1, 0.1, 0.1]}))
+    ys, ts = record()
+    return [h], ys[:8], ts[:8]
+
+
 BATCH = 16  # records per call of the traced bank: every traced case shares one compile
 
 
@@ -269,16 +278,15 @@ def test_traced_overflow_is_reported_with_nan_not_zero_plus_minus_zero():
 def test_failed_node_is_counted_and_the_rest_is_the_bank_without_it():
     """q = v = 0 gives Λ_1 = 0 (a delta likelihood): that node's log-likelihood is not finite.
     The bank's answer is exactly the bank over the other nodes, and the count says so."""
-    ys, ts = record()
-    model = aj.RandomWalk(P("q")) + aj.WhiteNoise(P("v"))
-    full = aj.Hypothesis(model, aj.Nodes({"q": [0.0, 0.1, 0.2, 0.5], "v": [0.0, 0.1, 0.1, 0.1]}))
+    (sound,), ys, ts = tiny()
+    full = aj.Hypothesis(
+        sound.model, aj.Nodes({"q": [0.0, 0.1, 0.2, 0.5], "v": [0.0, 0.1, 0.1, 0.1]})
+    )
     # the same shapes (one compile): the failing node swapped for a sound one of weight 0
     lp = [-np.inf] + [-math.log(3)] * 3
-    rest = aj.Hypothesis(
-        model, aj.Nodes({"q": [0.05, 0.1, 0.2, 0.5], "v": [0.1, 0.1, 0.1, 0.1]}), prior=lp
-    )
-    a = aj.run_bank([full], ys, ts, save_every=T)
-    b = aj.run_bank([rest], ys, ts, save_every=T)
+    rest = aj.Hypothesis(sound.model, aj.Nodes(sound.nodes()), prior=lp)
+    a = aj.run_bank([full], ys, ts, save_every=8)
+    b = aj.run_bank([rest], ys, ts, save_every=8)
     np.testing.assert_array_equal(a.nonfinite, [[1]])
     np.testing.assert_array_equal(b.nonfinite, [[0]])
     # uniform priors 1/4 and 1/3: the evidences differ by log(3/4) exactly
@@ -288,12 +296,29 @@ def test_failed_node_is_counted_and_the_rest_is_the_bank_without_it():
     np.testing.assert_allclose(a.x_mean[0], b.x_mean[0], rtol=1e-12)
     np.testing.assert_allclose(a.x_cov[0], b.x_cov[0], rtol=1e-12)
     with pytest.raises(FloatingPointError, match=r"per hypothesis, 'h0': 1 of 4"):
-        aj.run_bank([full], ys, ts, save_every=T, on_nonfinite="raise")
+        aj.run_bank([full], ys, ts, save_every=8, on_nonfinite="raise")
     with pytest.raises(ValueError, match="on_nonfinite must be"):
         aj.run_bank([rest], ys, ts, on_nonfinite="ignore")
     # the streaming summary carries the same count
     s = aj.bank_summary(a.state)
     np.testing.assert_array_equal(s.nonfinite, [1])
+
+
+def test_failed_nodes_are_counted_alike_on_the_regression_and_general_paths():
+    """A trend coefficient c on the mean side takes the regression path; the degenerate
+    covariance node (q = v = 0) takes its three mean nodes down with it, on both paths."""
+    _, ys, ts = tiny()
+    model = aj.Polynomial([P("c")]) + aj.RandomWalk(P("q")) + aj.WhiteNoise(P("v"))
+    h = aj.Hypothesis(model, {"q": [0.0, 0.1], "v": [0.0, 0.1], "c": [-1.0, 0.0, 1.0]})
+    fast = aj.run_bank([h], ys, ts, save_every=8)
+    general = aj.run_bank([h], ys, ts, save_every=8, structure="general")
+    assert fast.state.plans[0].kind == "regression"
+    np.testing.assert_array_equal(fast.nonfinite, [[3]])
+    np.testing.assert_array_equal(general.nonfinite, [[3]])
+    np.testing.assert_allclose(fast.log_evidence, general.log_evidence, rtol=1e-10)
+    for k in ("q", "v", "c"):
+        np.testing.assert_allclose(fast.theta_mean[0][k], general.theta_mean[0][k], rtol=1e-10)
+    np.testing.assert_allclose(fast.x_mean[0], general.x_mean[0], rtol=1e-10)
 
 
 # --------------------------------------------------------------------------------------------
@@ -459,26 +484,47 @@ def _fuzz_case(rng):
     if fixed:
         what.append("unknown fixed name")
 
-    def call():
+    ys = ys.astype(dtype) if ys.dtype != complex else ys
+    ts = ts.astype(dtype)
+
+    def bank():
         hyps = [
             aj.Hypothesis(rw_model(), {"q": q}, prior=prior, fixed=fixed, name="rw"),
             aj.Hypothesis(gm_model(), {"s": s, "tau": tau}, name="gm"),
         ]
-        return aj.run_bank(hyps, ys.astype(dtype) if ys.dtype != complex else ys, ts.astype(dtype))
+        return aj.run_bank(hyps, ys, ts)
 
-    return f"{dtype.__name__} {', '.join(what) or 'clean'}", call
+    return f"{dtype.__name__} {', '.join(what) or 'clean'}", bank, ys, ts
+
+
+def _refused_by_name(desc, call):
+    """Run call(); True if it raised ValueError/TypeError naming an argument, else its value."""
+    try:
+        return call()
+    except (ValueError, TypeError) as err:
+        assert any(n in str(err) for n in ARGUMENT_NAMES), f"{desc}: unnamed error {err!r}"
+        return True
 
 
 def test_fuzz_public_entry_points():
     rng = np.random.default_rng(2024)
     refused = ran = 0
+    theta = {"s": 1.0, "tau": 5.0}
     for _ in range(48):
-        desc, call = _fuzz_case(rng)
-        try:
-            r = call()
-        except (ValueError, TypeError) as err:
-            msg = str(err)
-            assert any(n in msg for n in ARGUMENT_NAMES), f"{desc}: unnamed error {msg!r}"
+        desc, bank, ys, ts = _fuzz_case(rng)
+        # one filter and the simulator see the same data and times
+        out = _refused_by_name(
+            desc, lambda ys=ys, ts=ts: aj.kalman_filter(gm_model(), theta, ys, ts)
+        )
+        if out is not True:
+            assert np.isfinite(float(out.log_likelihood)), f"{desc}: kalman_filter"
+        out = _refused_by_name(
+            desc, lambda ts=ts: aj.simulate(gm_model(), theta, jax.random.key(0), ts)
+        )
+        if out is not True:
+            assert np.all(np.isfinite(np.asarray(out[1]))) and out[1].dtype == ts.dtype, desc
+        r = _refused_by_name(desc, bank)
+        if r is True:
             refused += 1
             continue
         ran += 1
@@ -516,14 +562,6 @@ def test_fuzz_traced_inputs_report_every_failure():
             assert failed[b], b
         else:
             np.testing.assert_allclose(p[b].sum(), 1.0, rtol=1e-12)
-
-
-@functools.cache
-def tiny():
-    """A one-hypothesis, 8-sample problem for the transformations (cheap to compile)."""
-    h = aj.Hypothesis(rw_model(), {"q": [0.05, 0.2]})
-    ys, ts = record()
-    return [h], ys[:8], ts[:8]
 
 
 def test_on_nonfinite_raise_under_jit_and_grad_with_the_default():
