@@ -39,6 +39,12 @@ def check_times(ts, name: str = "ts", before=None):
     if isinstance(ts, jax.core.Tracer):
         return
     t = np.asarray(ts, dtype=np.float64)
+    # one pass for the usual, valid case (a NaN or ±inf makes some step fail the test)
+    sound = t.size == 0 or (
+        bool(np.all(np.diff(t) > 0)) and np.isfinite(t[0]) and np.isfinite(t[-1])
+    )
+    if sound and (before is None or isinstance(before, jax.core.Tracer) or float(before) < t[0]):
+        return
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
         j = int(bad[0])
@@ -66,6 +72,12 @@ def check_measurements(ys, name: str = "ys"):
     if isinstance(ys, jax.core.Tracer):
         return
     y = np.asarray(ys)
+    if not np.issubdtype(y.dtype, np.floating) or y.size == 0:
+        return  # integers and booleans are finite, and their squares fit a float
+    # the filter squares innovations: beyond √max the quadratic form overflows to inf
+    limit = float(np.sqrt(np.finfo(y.dtype).max))
+    if not np.any(np.abs(y) >= limit):  # one pass; NaN compares False, ±inf True
+        return
     inf = np.isinf(y)
     if np.any(inf):
         j = tuple(int(i) for i in np.argwhere(inf)[0])
@@ -73,15 +85,14 @@ def check_measurements(ys, name: str = "ys"):
             f"{name} must be finite or NaN (missing), got {name}[{', '.join(map(str, j))}] = "
             f"{y[j]} ({int(inf.sum())} infinite): mark missing samples with NaN"
         )
-    # the filter squares innovations: beyond √max the quadratic form overflows to inf
-    limit = float(np.sqrt(np.finfo(y.dtype).max)) if y.size else np.inf
-    big = np.abs(np.where(np.isnan(y), 0, y)) >= limit
+    big = np.abs(y) >= limit
     if np.any(big):
         j = tuple(int(i) for i in np.argwhere(big)[0])
+        wider = " or use float64" if y.dtype != np.float64 else ""
         raise ValueError(
             f"{name}[{', '.join(map(str, j))}] = {y[j]:.3g} overflows {y.dtype} arithmetic (its "
-            f"square exceeds the largest {y.dtype}, |y| must be < {limit:.3g}): rescale the data "
-            "or use float64"
+            f"square exceeds the largest {y.dtype}, |y| must be < {limit:.3g}): rescale the "
+            f"data{wider}"
         )
 
 
