@@ -331,7 +331,7 @@ def _check_domains(domains, raw, axis_values, fixed):
             if bad.size:
                 j = int(bad[0])
                 at = f"node {arr[j]:.6g} at index {j}" if arr.size > 1 else f"{arr[j]:.6g}"
-                count = f" ({bad.size} of {arr.size} nodes are)" if arr.size > 1 else ""
+                count = f" ({bad.size} of {arr.size} nodes lie outside)" if arr.size > 1 else ""
                 raise ValueError(
                     f"{label}: {at} is outside the domain of {where} ({name} {domain}){count}"
                 )
@@ -352,10 +352,10 @@ def _check_duplicates(h: "Hypothesis"):
             same = np.flatnonzero(np.diff(key[order]) == 0)
             for s in same:
                 i, j = sorted((int(order[s]), int(order[s + 1])))
-                # a repeated axis value doubles a whole slice of nodes: refuse unless every
-                # node of one of the two slices carries zero prior weight
+                # a repeated axis value doubles a slice of nodes: refuse where a θ of the
+                # slice has prior weight at both copies
                 w = np.moveaxis(np.asarray(lp).reshape(h.shape), h.names.index(name), 0)
-                if np.any(np.isfinite(w[i])) and np.any(np.isfinite(w[j])):
+                if np.any(np.isfinite(w[i]) & np.isfinite(w[j])):
                     kind = f" (equal modulo the period {period:g})" if period is not None else ""
                     raise ValueError(
                         f"grid axis {name!r} repeats a node{kind}: {x[i]:.6g} at indices {i} and "
