@@ -47,7 +47,10 @@ def hypotheses(tau=(2.0, 5.0, 10.0)):
 def record():
     ts = np.arange(T, dtype=float)
     _, ys = aj.simulate(gm_model(), {"s": 1.0, "tau": 5.0}, jax.random.key(0), ts)
-    return np.asarray(ys)[:, 0], ts
+    ys = np.array(ys[:, 0])
+    for a in (ys, ts):
+        a.setflags(write=False)  # shared by every test: edit copies only
+    return ys, ts
 
 
 @functools.cache
