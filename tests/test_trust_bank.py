@@ -302,8 +302,8 @@ def test_failed_node_is_counted_and_the_rest_is_the_bank_without_it():
         aj.run_bank([full], ys, ts, save_every=8, on_nonfinite="raise")
     with pytest.raises(ValueError, match="on_nonfinite must be"):
         aj.run_bank([rest], ys, ts, on_nonfinite="ignore")
-    # the streaming summary carries the same count
-    s = aj.bank_summary(a.state)
+    # the streaming summary carries the same count (compiled: op by op it is slow)
+    s = eqx.filter_jit(aj.bank_summary)(a.state)
     np.testing.assert_array_equal(s.nonfinite, [1])
 
 
