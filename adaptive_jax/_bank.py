@@ -259,6 +259,7 @@ class _SharedCarry(eqx.Module):
     P: Array  # (n, n, Mc) filtered covariance per covariance node
     ll: Array  # (Mc, Mm) cumulative log-likelihood minus `scale`
     scale: Array  # () running max subtracted from ll (keeps float32 digits)
+    scale_c: Array | None = None  # () Kahan compensation: the sum is scale − scale_c
 
 
 class _RegressionCarry(eqx.Module):
@@ -269,6 +270,12 @@ class _RegressionCarry(eqx.Module):
     s0: Array  # (p, Mc) Σ Eᵀ Λ⁻¹ e0
     S: Array  # (p, p, Mc) Σ Eᵀ Λ⁻¹ E
     c: Array  # (Mc,)  Σ (log det Λ + m_obs log 2π)
+    # Kahan compensations of the four sums (each sum is value − compensation; see
+    # `kf.kahan_add`): without them float32 drifts by tens of nats over 3e4 steps
+    s00_c: Array | None = None  # (Mc,)
+    s0_c: Array | None = None  # (p, Mc)
+    S_c: Array | None = None  # (p, p, Mc)
+    c_c: Array | None = None  # (Mc,)
 
 
 def _init_carry(plan: _Plan, arrs: _Arrays):
@@ -279,17 +286,23 @@ def _init_carry(plan: _Plan, arrs: _Arrays):
     if plan.kind == "regression":
         xd = _over_cov(arrs, lambda th: model.initial(th)[0]).astype(dtype)
         z = jnp.zeros((Mc,), dtype)
-        return _RegressionCarry(
-            xd,
-            jnp.zeros((n, p, Mc), dtype),
-            P0,
-            z,
-            jnp.zeros((p, Mc), dtype),
-            jnp.zeros((p, p, Mc), dtype),
-            z,
-        )
+        zp = jnp.zeros((p, Mc), dtype)
+        zpp = jnp.zeros((p, p, Mc), dtype)
+        return _RegressionCarry(xd, jnp.zeros((n, p, Mc), dtype), P0, z, zp, zpp, z, z, zp, zpp, z)
     x0 = _over_nodes(arrs, lambda th: model.initial(th)[0]).astype(dtype)
-    return _SharedCarry(x0, P0, jnp.zeros((Mc, plan.Mm), dtype), jnp.zeros((), dtype))
+    zero = jnp.zeros((), dtype)
+    return _SharedCarry(x0, P0, jnp.zeros((Mc, plan.Mm), dtype), zero, zero)
+
+
+def _kadd(total, comp, x):
+    """Compensated running sum (plain when the carry holds no compensation)."""
+    if comp is None:
+        return total + x, None
+    return kf.kahan_add(total, comp, x)
+
+
+def _ksum(total, comp):
+    return total if comp is None else total - comp
 
 
 def _cov_matrices(arrs: _Arrays, t, dt):
@@ -304,20 +317,32 @@ def _cov_matrices(arrs: _Arrays, t, dt):
     return _over_cov(arrs, one)
 
 
-def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
-    """One time step of one hypothesis' sub-bank (predict, update, accumulate eq. (5))."""
+def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt, obs=None):
+    """One time step of one hypothesis' sub-bank (predict, update, accumulate eq. (5)).
+
+    `obs`: None (missing components are y's NaNs), True (every component observed), or a
+    boolean (m,) of observed components. Given, the covariance side (P, Λ⁻¹, K, log det Λ) and
+    the regressor columns' recursions depend on obs, not on y: under vmap over records that
+    share obs they stay unbatched and are computed once per batch.
+    """
     dtype = arrs.log_prior.dtype
     Phi, Gamma, H, R = (a.astype(dtype) for a in _cov_matrices(arrs, t, dt))
     zero_chi = jnp.zeros((plan.m,), dtype)
-    y0, Hm, Rm, _, f = kf._mask(y, H, R, zero_chi)
-    nobs = jnp.sum(f)
+    if obs is True:
+        y0, Hm, Rm, f = y, H, R, None
+        nobs = jnp.asarray(plan.m, dtype)
+    else:
+        mask = ~jnp.isnan(y) if obs is None else obs
+        y0, Hm, Rm, _, f = kf.mask_observed(mask, y, H, R, zero_chi)
+        nobs = jnp.sum(f)
     Pp = kf.predict_cov(carry.P, Phi, Gamma)
     S, K, logdet = kf.gain(Pp, Hm, Rm)
     S_inv, _ = kf.spd_solve(S, kf.eye_like(plan.m, S))
     S_inv = kf.symmetrize(jnp.broadcast_to(S_inv, S.shape))
     P = kf.joseph_cov(Pp, K, Hm, Rm)
     if plan.kind == "regression":
-        B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype) * f[:, None]
+        B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)
+        B = B if f is None else B * f[:, None]
         xdp = kf.mv(Phi, carry.xd)  # (n, Mc)
         Xp = kf.mm(Phi, carry.X)  # (n, p, Mc)
         e0 = y0[:, None] - kf.mv(Hm, xdp)  # (m, Mc)
@@ -325,14 +350,12 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
         Sie0 = kf.mv(S_inv, e0)
         SiE = kf.mm(S_inv, E)
         ET = kf.mT(E)
+        s00, s00_c = _kadd(carry.s00, carry.s00_c, kf.sum0(e0 * Sie0))
+        s0, s0_c = _kadd(carry.s0, carry.s0_c, kf.mv(ET, Sie0))
+        S_, S_c = _kadd(carry.S, carry.S_c, kf.mm(ET, SiE))
+        c, c_c = _kadd(carry.c, carry.c_c, logdet + nobs * kf.LOG_2PI)
         return _RegressionCarry(
-            xdp + kf.mv(K, e0),
-            Xp + kf.mm(K, E),
-            P,
-            carry.s00 + kf.sum0(e0 * Sie0),
-            carry.s0 + kf.mv(ET, Sie0),
-            carry.S + kf.mm(ET, SiE),
-            carry.c + logdet + nobs * kf.LOG_2PI,
+            xdp + kf.mv(K, e0), Xp + kf.mm(K, E), P, s00, s0, S_, c, s00_c, s0_c, S_c, c_c
         )
     if plan.linear:  # χ per node from the precomputed coefficients: p multiply-adds
         B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)  # (m, p)
@@ -341,14 +364,15 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt):
             chi = chi + B[:, k, None, None] * arrs.G[k][None]
     else:
         chi = _over_nodes(arrs, lambda th: arrs.model.chi(th, t)).astype(dtype)  # (m, Mc, Mm)
-    chi = chi * f[:, None, None]
+    chi = chi if f is None else chi * f[:, None, None]
     xp = kf.mv(Phi[..., None], carry.x)  # (n, Mc, Mm)
     e = y0[:, None, None] - kf.mv(Hm[..., None], xp) - chi  # (m, Mc, Mm)
     quad = kf.sum0(e * kf.mv(S_inv[..., None], e))
     ll = carry.ll - 0.5 * (quad + logdet[:, None] + nobs * kf.LOG_2PI)
     top = jnp.max(jnp.where(jnp.isfinite(ll), ll, -jnp.inf))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
-    return _SharedCarry(xp + kf.mv(K[..., None], e), P, ll - top, carry.scale + top)
+    scale, scale_c = _kadd(carry.scale, carry.scale_c, top)
+    return _SharedCarry(xp + kf.mv(K[..., None], e), P, ll - top, scale, scale_c)
 
 
 def _theta_any(arrs: _Arrays):
@@ -361,13 +385,16 @@ def _node_loglik(plan: _Plan, arrs: _Arrays, carry) -> Float[Array, "Mc Mm"]:
     """Cumulative log-likelihood of every node (eq. (5) summed over the steps so far)."""
     if plan.kind == "regression":
         G = arrs.G  # (p, Mc, Mm); the quadratic form unrolled over the p regressors
-        acc = jnp.broadcast_to((carry.c + carry.s00)[:, None], arrs.log_prior.shape)
+        s0 = _ksum(carry.s0, carry.s0_c)
+        S = _ksum(carry.S, carry.S_c)
+        # the quadratic form (of order T) before c (of order T log σ²): its digits first
+        acc = jnp.broadcast_to(_ksum(carry.s00, carry.s00_c)[:, None], arrs.log_prior.shape)
         for i in range(plan.p):
-            acc = acc - 2 * G[i] * carry.s0[i][:, None]
+            acc = acc - 2 * G[i] * s0[i][:, None]
             for j in range(plan.p):
-                acc = acc + G[i] * G[j] * carry.S[i, j][:, None]
-        return -0.5 * acc
-    return carry.ll + carry.scale
+                acc = acc + G[i] * G[j] * S[i, j][:, None]
+        return -0.5 * (acc + _ksum(carry.c, carry.c_c)[:, None])
+    return carry.ll + _ksum(carry.scale, carry.scale_c)
 
 
 def _node_means(plan: _Plan, arrs: _Arrays, carry):
@@ -563,9 +590,9 @@ def bank_init(
     )
 
 
-def _advance(state: BankState, y, t, dt) -> BankState:
+def _advance(state: BankState, y, t, dt, obs=None) -> BankState:
     carries = tuple(
-        _step_one(p, a, c, y, t, dt)
+        _step_one(p, a, c, y, t, dt, obs)
         for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
     )
     state = eqx.tree_at(
@@ -689,15 +716,20 @@ class BankResult(eqx.Module):
         }
 
 
-def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int):
-    """Scan the record; summaries after every `save_every` steps and after the last."""
+def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, obs=None):
+    """Scan the record; summaries after every `save_every` steps and after the last.
+
+    `obs`: None (NaN = missing), True (complete record) or a boolean (T, m) of observed
+    components (see `_step_one`)."""
     T = ys.shape[0]
     # the scan carries only the arrays: a model may hold callables (LinearGaussian)
     state, static = eqx.partition(state, eqx.is_array)
+    scanned = obs is not None and obs is not True
 
     def step(st, inp):
-        y, t, dt = inp
-        return eqx.filter(_advance(eqx.combine(st, static), y, t, dt), eqx.is_array), None
+        y, t, dt = inp[:3]
+        o = inp[3] if scanned else obs
+        return eqx.filter(_advance(eqx.combine(st, static), y, t, dt, o), eqx.is_array), None
 
     def block(st, inp):
         st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
@@ -708,15 +740,15 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int):
 
     nblk, rem = divmod(T, save_every)
     outs = []
+    xs = (ys, ts, dts, obs) if scanned else (ys, ts, dts)
     if nblk:
         head = jax.tree.map(
-            lambda a: a[: nblk * save_every].reshape((nblk, save_every) + a.shape[1:]),
-            (ys, ts, dts),
+            lambda a: a[: nblk * save_every].reshape((nblk, save_every) + a.shape[1:]), xs
         )
         state, summ = jax.lax.scan(block, state, head)
         outs.append(summ)
     if rem:
-        tail = jax.tree.map(lambda a: a[nblk * save_every :][None], (ys, ts, dts))
+        tail = jax.tree.map(lambda a: a[nblk * save_every :][None], xs)
         state, summ = jax.lax.scan(block, state, tail)
         outs.append(summ)
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *outs) if len(outs) > 1 else outs[0]
@@ -752,8 +784,35 @@ def _result(state: BankState, summ: BankSummary, saved) -> BankResult:
 
 
 @eqx.filter_jit
-def _run_jit(state, ys, ts, dts, save_every, unroll):
-    return _scan_record(state, ys, ts, dts, save_every, unroll)
+def _run_jit(state, ys, ts, dts, save_every, unroll, obs=None):
+    return _scan_record(state, ys, ts, dts, save_every, unroll, obs)
+
+
+def _observed_mask(observed, ys):
+    """Validate `observed` against ys (T, m): None, True, or a boolean (T,) / (T, m) mask.
+
+    Where it declares a component observed, ys must not be NaN there: that is reported as an
+    error (inside jit too) rather than passed on as a NaN log-evidence."""
+    if observed is None:
+        return None, ys
+    T, m = ys.shape
+    if observed is True:
+        bad = jnp.isnan(ys)
+        mask = True
+    elif observed is False or isinstance(observed, bool | int | float | str):
+        raise ValueError(f"observed must be None, True or a boolean mask, got {observed!r}")
+    else:
+        mask = jnp.asarray(observed)
+        if mask.dtype != jnp.bool_:
+            raise ValueError(f"observed must be a boolean mask, got dtype {mask.dtype}")
+        if mask.ndim == 1 and m == 1:
+            mask = mask[:, None]
+        if mask.shape != (T, m):
+            raise ValueError(f"observed must have shape ({T}, {m}), got {mask.shape}")
+        bad = jnp.isnan(ys) & mask
+        ys = jnp.where(mask, ys, jnp.nan)  # values outside the mask are never used
+    ys = eqx.error_if(ys, jnp.any(bad), "ys holds NaN where `observed` declares it observed")
+    return mask, ys
 
 
 def run_bank(
@@ -770,6 +829,7 @@ def run_bank(
     chunk_size: int | None = None,
     unroll: int = 1,
     refine: bool | dict | None = None,
+    observed=None,
 ) -> BankResult:
     """Run the adaptive bank (paper §3) over a record and return its saved summaries.
 
@@ -790,6 +850,15 @@ def run_bank(
     `priors`, and any `refine` keyword such as `num_nodes`), first refines the hypotheses'
     grids on the record (DESIGN.md §5) and runs the bank on the refined grids; the reports are
     in `result.refinement`. Not traceable (the refined grids are built in Python).
+
+    `observed` declares the missing-data pattern instead of reading it from ys' NaNs: True
+    (the record is complete) or a boolean (T, m) (or (T,) for m = 1) mask of observed
+    components. A NaN in ys where `observed` says observed raises an error (also under jit);
+    values outside the mask are ignored. Results equal those of the NaN-derived pattern, but
+    the pattern no longer depends on ys: under `jax.vmap` over records sharing it (an
+    unbatched mask, or True) every covariance-side quantity (P, Λ, K, log det Λ) and, on the
+    regression path, the regressor columns' recursions and their sums are computed once for
+    the whole batch, and each record carries only its data-dependent recursions.
     """
     if int(save_every) != save_every or save_every < 1:
         raise ValueError(f"save_every must be a positive integer, got {save_every}")
@@ -805,6 +874,7 @@ def run_bank(
             hypotheses, ys, ts, refine_at=refine_at, priors=priors, refine_kwargs=opts,
             save_every=save_every, threshold=threshold, prior_probs=prior_probs, floor=floor,
             structure=structure, save_nodes=save_nodes, chunk_size=chunk_size, unroll=unroll,
+            **({} if observed is None else {"observed": observed}),
         )  # fmt: skip
         return dataclasses.replace(res, refinement=tuple(reports))
     state = bank_init(
@@ -822,7 +892,14 @@ def run_bank(
     dts = time_steps(ts)
     state = eqx.tree_at(lambda s: s.t_prev, state, ts[0] - dts[0])
     return continue_bank(
-        state, ys, ts, dts, save_every=save_every, chunk_size=chunk_size, unroll=unroll
+        state,
+        ys,
+        ts,
+        dts,
+        save_every=save_every,
+        chunk_size=chunk_size,
+        unroll=unroll,
+        observed=observed,
     )
 
 
@@ -836,11 +913,14 @@ def continue_bank(
     chunk_size: int | None = None,
     unroll: int = 1,
     start: int = 0,
+    observed=None,
 ) -> BankResult:
-    """Feed a further record segment to a bank state (the carry is passed on)."""
+    """Feed a further record segment to a bank state (the carry is passed on); `observed` as
+    in `run_bank`."""
     ys, ts = as_records(ys, ts, state.plans[0].m)
     dtype = state.log_prior_h.dtype
     ys, ts = ys.astype(dtype), ts.astype(dtype)
+    obs, ys = _observed_mask(observed, ys)
     T = ys.shape[0]
     if dts is None:
         dts = jnp.concatenate([ts[:1] - state.t_prev, jnp.diff(ts)])
@@ -851,7 +931,8 @@ def continue_bank(
     results = []
     for lo in range(0, T, chunk_size):
         hi = min(T, lo + chunk_size)
-        state, summ = _run_jit(state, ys[lo:hi], ts[lo:hi], dts[lo:hi], save_every, unroll)
+        o = obs if obs is None or obs is True else obs[lo:hi]
+        state, summ = _run_jit(state, ys[lo:hi], ts[lo:hi], dts[lo:hi], save_every, unroll, o)
         results.append((summ, _saved_indices(hi - lo, save_every) + lo + start))
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *[r[0] for r in results])
     saved = np.concatenate([r[1] for r in results])

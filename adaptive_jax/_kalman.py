@@ -100,13 +100,29 @@ def predict_cov(P, Phi, Gamma):
 
 def _mask(y, H, R, chi):
     """Missing components (NaN in y): zero row of H, unit independent noise, zero innovation."""
-    obs = ~jnp.isnan(y)
+    return mask_observed(~jnp.isnan(y), y, H, R, chi)
+
+
+def mask_observed(obs, y, H, R, chi):
+    """`_mask` with the observed components `obs` (m,) given: H, R and the count depend on obs
+    only, so an obs shared by a batch of records keeps them unbatched under vmap."""
     f = obs.astype(H.dtype)
     y0 = jnp.where(obs, y, 0.0)
     fb = f.reshape(f.shape + (1,) * (H.ndim - 2))  # (m, 1...) against (m, ·, *batch)
     H = H * fb[:, None]
     R = R * fb[:, None] * fb[None, :] + eye_like(y.shape[0], R) * (1 - fb)[:, None]
     return y0, H, R, chi * f, f
+
+
+def kahan_add(total, comp, x):
+    """One compensated (Kahan) addition: the running sum is total − comp, rounding error of
+    each addition carried in comp, so T additions lose O(ε) of the sum instead of O(T ε).
+
+    The bank's sums over time (log det Λ, quadratic forms) grow like T while their float32
+    digits hold ~1e-7 of that: plain accumulation drifts by nats after 1e4 steps."""
+    y = x - comp
+    t = total + y
+    return t, (t - total) - y
 
 
 def spd_solve(S, B):

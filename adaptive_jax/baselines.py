@@ -23,6 +23,7 @@ from __future__ import annotations
 import functools
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -59,25 +60,53 @@ class LSQResult(NamedTuple):
     residual_sd: Float[Array, " T"]  # s = sqrt(RSS / (N − p))
 
 
-def _givens_add_row(R, row):
-    """Update the upper-triangular factor R (k, k) of [X | y] with one more row (k,).
+def _sums_at(terms, obs, at):
+    """Σ_{i ≤ at_s} terms[:, i] and the observed counts, for step indices `at` (S,).
 
-    Unrolled Givens rotations; the last diagonal entry accumulates sqrt(RSS). A zero row (a
-    missing measurement) leaves R unchanged.
+    Segment sums between consecutive requested steps, then a prefix over the S segments (a
+    triangular product): O(T) work, and compiled far faster than a length-T cumulative sum.
     """
-    k = R.shape[0]
-    rows = [R[j] for j in range(k)]
-    for j in range(k):
-        r, x = rows[j][j], row[j]
-        rho = jnp.hypot(r, x)
-        pos = rho > 0
-        safe = jnp.where(pos, rho, 1)
-        c = jnp.where(pos, r / safe, 1)
-        s = jnp.where(pos, x / safe, 0)
-        keep = np.ones(k, row.dtype)
-        keep[j] = 0  # the rotated row's entry j is zero by construction; make it exact
-        rows[j], row = c * rows[j] + s * row, (c * row - s * rows[j]) * keep
-    return jnp.stack(rows)
+    order = jnp.argsort(at)
+    a = at[order]
+    seg = jnp.searchsorted(a, jnp.arange(terms.shape[1]), side="left")  # S past the last
+    S = at.shape[0]
+    parts = jax.ops.segment_sum(terms.T, seg, num_segments=S + 1)[:S]  # (S, k)
+    nseg = jax.ops.segment_sum(obs.astype(jnp.int32), seg, num_segments=S + 1)[:S]
+    tri = jnp.tril(jnp.ones((S, S), terms.dtype))
+    sums = jnp.matmul(tri, parts, precision=jax.lax.Precision.HIGHEST)
+    counts = jnp.cumsum(nseg)
+    inv = jnp.argsort(order)
+    return sums[inv].T, counts[inv]
+
+
+def _gram_factor(G, b, yy):
+    """The upper-triangular factor R (p+1, p+1, *steps) of [X | y] from its Gram sums.
+
+    G (p, p, *steps) = XᵀX, b (p, *steps) = Xᵀy, yy = yᵀy: R[:p, :p] = Lᵀ with L Lᵀ = XᵀX
+    (Cholesky, unrolled: p ≤ 4), R[:p, p] = z = L⁻¹ Xᵀy, R[p, p] = sqrt(yᵀy − ‖z‖²) = sqrt(RSS).
+    This is the R of the QR factorisation of [X | y] (up to row signs). A pivot that vanishes
+    (a rank-deficient prefix) gets a zero row, which the rank test of `_lsq_outputs` rejects.
+    """
+    p = G.shape[0]
+    zero = jnp.zeros_like(yy)
+    L = [[zero] * p for _ in range(p)]
+    for j in range(p):
+        d = G[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), zero)
+        # relative to the column's own norm: rounding may leave a tiny negative pivot
+        pos = d > G[j, j] * jnp.finfo(yy.dtype).eps
+        ljj = jnp.sqrt(jnp.where(pos, d, 1))
+        L[j][j] = jnp.where(pos, ljj, 0)
+        for i in range(j + 1, p):
+            acc = G[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), zero)
+            L[i][j] = jnp.where(pos, acc / ljj, 0)
+    z = []
+    for i in range(p):
+        acc = b[i] - sum((L[i][k] * z[k] for k in range(i)), zero)
+        z.append(jnp.where(L[i][i] > 0, acc / jnp.where(L[i][i] > 0, L[i][i], 1), 0))
+    rss = jnp.maximum(yy - sum((zi * zi for zi in z), zero), 0)
+    rows = [[L[j][i] if j >= i else zero for j in range(p)] + [z[i]] for i in range(p)]
+    rows.append([zero] * p + [jnp.sqrt(rss)])
+    return jnp.stack([jnp.stack(r) for r in rows])
 
 
 def _lsq_outputs(R, n, rcond):
@@ -119,7 +148,6 @@ def _lsq_outputs(R, n, rcond):
     return heading, sd, amp, coef, res
 
 
-@functools.partial(jax.jit, static_argnames=("trend", "rcond"))
 def running_lsq(
     ys: Float[Array, " T"],
     ts: Float[Array, " T"],
@@ -127,6 +155,8 @@ def running_lsq(
     *,
     trend: bool = False,
     rcond: float = 1e-3,
+    observed=None,
+    at=None,
 ) -> LSQResult:
     """Running least-squares heading estimate for y(t) = A cos(ωt + K) + d [+ c t] + noise.
 
@@ -139,10 +169,14 @@ def running_lsq(
     Formal SD: with s² = RSS / (N − p) (N the number of measurements so far, p = 3 or 4) and
     g = ∇K = [b, −a, 0(, 0)] / (a² + b²),  SD(K̂) = sqrt(s² gᵀ (XᵀX)⁻¹ g).
 
-    Computation: a `lax.scan` carries the upper-triangular QR factor R of the augmented design
-    [X | y], updated with one row per step by Givens rotations (no normal equations, so float32
-    stays accurate); R_{pp}² is the running RSS. The trend column uses (t − t_1)/(t_T − t_1)
+    Computation: running Gram sums XᵀX, Xᵀy, yᵀy (cumulative sums, which XLA evaluates as a
+    tree: O(ε log T) rounding, not O(ε T)) and at each step the Cholesky factor of XᵀX, which
+    is the R of the QR factorisation of [X | y]; R_{pp}² = RSS. The data are re-centred on the
+    first observed measurement (an exact shift of d, undone in `coefficients`), so yᵀy is of
+    the order of RSS and float32 keeps its digits. The trend column uses (t − t_1)/(t_T − t_1)
     internally (an exact reparametrisation; `coefficients` are returned in the original units).
+    XᵀX depends on ts and on which measurements are observed, not on their values: with
+    `observed` given and shared by a vmapped batch of records it is computed once per batch.
     A step is NaN while N ≤ p or while the design is numerically rank deficient: some
     |R_kk| / ‖X_k‖ ≤ `rcond`, the sine of the angle between column k and the span of the
     earlier ones. The default 1e-3 (for float32 and float64 alike) blanks roughly the first
@@ -155,21 +189,54 @@ def running_lsq(
         omega: rotation rate ω (radians per time unit of `ts`).
         trend: add the linear trend column.
         rcond: rank threshold on |R_kk| / ‖X_k‖ (see above).
+        observed: None (NaN = missing), True (every measurement observed) or a boolean (T,)
+            mask; a NaN where it says observed raises an error (also under jit).
+        at: optional 0-based step indices (S,): the outputs only at those steps.
 
     Returns:
-        `LSQResult` of (T,) arrays (coefficients (T, p)). vmap it over records.
+        `LSQResult` of (T,) arrays (coefficients (T, p)), or (S,) with `at`. vmap it over
+        records.
     """
     ys = jnp.asarray(ys)
     ts = jnp.asarray(ts)
     if ys.ndim != 1 or ts.shape != ys.shape:
         raise ValueError(f"ys and ts must both have shape (T,), got {ys.shape} and {ts.shape}")
+    if observed is not None and observed is not True:
+        if isinstance(observed, bool | int | float | str):
+            raise ValueError(f"observed must be None, True or a boolean mask, got {observed!r}")
+        observed = jnp.asarray(observed)
+        if observed.dtype != jnp.bool_ or observed.shape != ys.shape:
+            raise ValueError(
+                f"observed must be a boolean mask of shape {ys.shape}, got "
+                f"{observed.dtype} {observed.shape}"
+            )
+    if at is not None:
+        at = jnp.asarray(at)
+        if at.ndim != 1 or not jnp.issubdtype(at.dtype, jnp.integer):
+            raise ValueError(f"at must be a 1-D array of step indices, got {at.dtype} {at.shape}")
+    complete = observed is True
+    return _running_lsq(ys, ts, omega, None if complete else observed, at, trend, rcond, complete)
+
+
+@functools.partial(jax.jit, static_argnames=("trend", "rcond", "complete"))
+def _running_lsq(ys, ts, omega, observed, at, trend, rcond, complete):
     dtype = _float_dtype(ys, ts)
     ys = ys.astype(dtype)
     ts = ts.astype(dtype)
     omega = jnp.asarray(omega, dtype)
     p = 4 if trend else 3
-
-    obs = ~jnp.isnan(ys)
+    if complete:
+        obs = jnp.ones(ys.shape, bool)
+        ys = eqx.error_if(ys, jnp.any(jnp.isnan(ys)), "ys holds NaN but observed=True")
+    elif observed is None:
+        obs = ~jnp.isnan(ys)
+    else:
+        obs = observed
+        ys = eqx.error_if(ys, jnp.any(jnp.isnan(ys) & obs), "ys holds NaN where observed")
+    # ts and the mask are often compile-time constants (a simulated study): without the
+    # barrier XLA constant-folds the cumulative sums, which its folder evaluates in O(T²)
+    # (tens of seconds of compile time at T = 3e4)
+    ts, obs = jax.lax.optimization_barrier((ts, obs))
     w = obs.astype(dtype)
     cols = [jnp.cos(omega * ts), jnp.sin(omega * ts), jnp.ones_like(ts)]
     t0 = ts[0]
@@ -177,17 +244,31 @@ def running_lsq(
     span = jnp.where(span != 0, span, 1)
     if trend:
         cols.append((ts - t0) / span)
-    rows = jnp.stack([*cols, jnp.where(obs, ys, 0)], axis=-1) * w[:, None]
-    counts = jnp.cumsum(obs.astype(jnp.int32))
-
-    def step(R, inp):
-        row, n = inp
-        R = _givens_add_row(R, row)
-        return R, _lsq_outputs(R, n, rcond)
-
-    R0 = jnp.zeros((p + 1, p + 1), dtype)
-    _, (heading, sd, amp, coef, res) = jax.lax.scan(step, R0, (rows, counts))
+    X = jnp.stack(cols) * w  # (p, T), zero rows where missing
+    first = jnp.argmax(obs)
+    y_ref = jnp.where(obs[first], ys[first], 0)  # absorbed by the constant column
+    yc = jnp.where(obs, ys - y_ref, 0)
+    iu = [(i, j) for i in range(p) for j in range(i, p)]
+    terms = jnp.concatenate([jnp.stack([X[i] * X[j] for i, j in iu]), X * yc, (yc * yc)[None]])
+    if at is None:
+        sums = jnp.cumsum(terms, axis=1)  # one tree-ordered cumulative sum for all of them
+        counts = jnp.cumsum(obs.astype(jnp.int32))
+        # a missing step repeats the last observed step's sums exactly (the tree-ordered
+        # cumsum would round the same sum differently at different positions)
+        idx = jax.lax.cummax(jnp.where(obs, jnp.arange(ys.shape[0]), 0))
+        sums, counts = sums[:, idx], counts[idx]
+    else:
+        sums, counts = _sums_at(terms, obs, at)
+    nG = len(iu)
+    gram, b, yy = sums[:nG], sums[nG : nG + p], sums[-1]
+    G = [[None] * p for _ in range(p)]
+    for k, (i, j) in enumerate(iu):
+        G[i][j] = G[j][i] = gram[k]
+    R = _gram_factor(jnp.stack([jnp.stack(r) for r in G]), b, yy)
+    outs = jax.vmap(_lsq_outputs, in_axes=(-1, 0, None))(R, counts, rcond)
+    heading, sd, amp, coef, res = outs
     coef = coef.reshape(-1, p)
+    coef = coef.at[:, 2].add(jnp.where(jnp.isnan(coef[:, 2]), 0, y_ref))
     if trend:  # β_t' multiplies (t − t0)/span: c = β_t'/span, d(t=0) = β_1 − c t0
         c = coef[:, 3] / span
         coef = jnp.stack([coef[:, 0], coef[:, 1], coef[:, 2] - c * t0, c], axis=-1)

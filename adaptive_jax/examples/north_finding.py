@@ -230,24 +230,29 @@ def cfg_dtype():
     return jnp.result_type(float)
 
 
-def estimate_run(cfg: NorthFinding, K, ys):
-    """Adaptive bank and both LSQ baselines on one record; values at the saved steps."""
+def estimate_run(cfg: NorthFinding, K, ys, observed=True):
+    """Adaptive bank and both LSQ baselines on one record; values at the saved steps.
+
+    `observed` (as in `run_bank`): True declares the record complete (a simulated one), which
+    lets a vmapped batch of records share everything that does not depend on the data; None
+    reads missing measurements from ys' NaNs.
+    """
     ts = cfg.times().astype(ys.dtype)
-    res = run_bank(cfg.hypotheses_list(), ys, ts, save_every=cfg.save_stride)
+    res = run_bank(cfg.hypotheses_list(), ys, ts, save_every=cfg.save_stride, observed=observed)
     idx = res.saved_steps
     k = cfg.true_index if cfg.true_index is not None else 0
     Khat = res.theta_mean[k]["K"]
     Ksd = res.theta_sd[k]["K"]
-    lsq = running_lsq(ys, ts, cfg.omega)
-    lsq_t = running_lsq(ys, ts, cfg.omega, trend=True)
+    lsq = running_lsq(ys, ts, cfg.omega, observed=observed, at=idx)
+    lsq_t = running_lsq(ys, ts, cfg.omega, trend=True, observed=observed, at=idx)
     deg = 180.0 / math.pi
     return dict(
         error_deg=wrap_deg((Khat - K) * deg),
         sd_deg=Ksd * deg,
-        lsq_error_deg=wrap_deg((lsq.heading[idx] - K) * deg),
-        lsq_trend_error_deg=wrap_deg((lsq_t.heading[idx] - K) * deg),
-        lsq_sd_deg=lsq.heading_sd[idx] * deg,
-        lsq_trend_sd_deg=lsq_t.heading_sd[idx] * deg,
+        lsq_error_deg=wrap_deg((lsq.heading - K) * deg),
+        lsq_trend_error_deg=wrap_deg((lsq_t.heading - K) * deg),
+        lsq_sd_deg=lsq.heading_sd * deg,
+        lsq_trend_sd_deg=lsq_t.heading_sd * deg,
         sigma_w_mean=res.theta_mean[0]["sigma_w"],
         sigma_w_sd=res.theta_sd[0]["sigma_w"],
         probabilities=res.probabilities,
