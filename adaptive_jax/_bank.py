@@ -426,8 +426,9 @@ class HypothesisSummary(eqx.Module):
 
 
 def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
-    # Every reduction below is a full sum over the (Mc, Mm) node array, one per small-matrix
-    # entry: XLA:CPU fuses those well, where einsums contracting small leading axes are slow.
+    # The moments are two contractions over the (Mc, Mm) nodes, of the stacked per-node
+    # values (first moments) and of their centred deviations (second moments, two-pass for
+    # float32): a handful of passes over the nodes instead of one reduction per entry.
     logw = arrs.log_prior + _node_loglik(plan, arrs, carry)
     top = jax.lax.stop_gradient(jnp.max(logw))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
@@ -435,37 +436,43 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     Z = jnp.sum(w)
     logZ = jnp.where(Z > 0, jnp.log(jnp.where(Z > 0, Z, 1.0)) + top, -jnp.inf)
     mu = w / jnp.where(Z > 0, Z, 1.0)  # (Mc, Mm), sums to 1 (0 everywhere if logZ = -inf)
+    xs, Ps = _node_means(plan, arrs, carry)
+    feats = []
+    for vals, trig, period in zip(arrs.node_values, arrs.node_trig, plan.periods, strict=True):
+        feats.extend([vals] if period is None else list(trig))
+    feats.extend(xs[i] for i in range(plan.n))
+    first = _moments(mu, feats)
     means, sds, devs = {}, {}, []
-    for k, vals, trig, period in zip(
-        plan.names, arrs.node_values, arrs.node_trig, plan.periods, strict=True
-    ):
+    pos = 0
+    for k, vals, period in zip(plan.names, arrs.node_values, plan.periods, strict=True):
         if period is None:
-            mean = jnp.sum(mu * vals)
+            mean = first[pos]
             dev = vals - mean
+            pos += 1
         else:
-            mean = jnp.arctan2(jnp.sum(mu * trig[0]), jnp.sum(mu * trig[1]))
-            mean = mean * (period / (2 * math.pi))
+            mean = jnp.arctan2(first[pos], first[pos + 1]) * (period / (2 * math.pi))
             dev = _wrap(vals - mean, period)
+            pos += 2
         means[k] = mean
         devs.append(dev)
-    cov = _weighted_cov(mu, devs)
+    x_mean = first[pos:] if plan.n else jnp.zeros(0, mu.dtype)
+    d = len(devs)
+    full = _weighted_cov(mu, devs + [xs[i] - x_mean[i] for i in range(plan.n)])
+    cov = full[:d, :d]
     for i, k in enumerate(plan.names):
         sds[k] = jnp.sqrt(jnp.maximum(cov[i, i], 0.0))
     marg = {}
     if plan.product:
         order = plan.cov_axes + plan.mean_axes
-        full = mu.reshape(tuple(plan.axis_sizes[i] for i in order))
-        for pos, axis in enumerate(order):
-            others = tuple(j for j in range(len(order)) if j != pos)
-            marg[plan.names[axis]] = jnp.sum(full, axis=others)
-    xs, Ps = _node_means(plan, arrs, carry)
+        grid = mu.reshape(tuple(plan.axis_sizes[i] for i in order))
+        for pos_, axis in enumerate(order):
+            others = tuple(j for j in range(len(order)) if j != pos_)
+            marg[plan.names[axis]] = jnp.sum(grid, axis=others)
     mu_c = jnp.sum(mu, 1)
-    x_mean = jnp.stack([jnp.sum(mu * xs[i]) for i in range(plan.n)]) if plan.n else jnp.zeros(0)
-    dx = [xs[i] - x_mean[i] for i in range(plan.n)]
-    x_cov = _weighted_cov(mu, dx) + jnp.reshape(
+    x_cov = full[d:, d:] + jnp.reshape(
         jnp.stack([jnp.sum(mu_c * Ps[i, j]) for i in range(plan.n) for j in range(plan.n)])
         if plan.n
-        else jnp.zeros(0),
+        else jnp.zeros(0, mu.dtype),
         (plan.n, plan.n),
     )
     lw = None
@@ -474,17 +481,22 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     return HypothesisSummary(logZ, means, sds, cov, marg, x_mean, kf.symmetrize(x_cov), lw)
 
 
+def _moments(mu, feats):
+    """Σ μ f over all nodes for each array f of a list (shaped like μ): one contraction."""
+    if not feats:
+        return jnp.zeros(0, mu.dtype)
+    F = jnp.stack([jnp.broadcast_to(f, mu.shape) for f in feats]).reshape(len(feats), -1)
+    return jnp.matmul(F, mu.reshape(-1), precision=jax.lax.Precision.HIGHEST)
+
+
 def _weighted_cov(mu, devs):
     """Σ μ d_i d_j over all nodes, for a list of deviation arrays shaped like μ."""
     d = len(devs)
     if d == 0:
         return jnp.zeros((0, 0), mu.dtype)
-    ent = {}
-    for i in range(d):
-        wi = mu * devs[i]
-        for j in range(i, d):
-            ent[i, j] = ent[j, i] = jnp.sum(wi * devs[j])
-    return jnp.stack([jnp.stack([ent[i, j] for j in range(d)]) for i in range(d)])
+    D = jnp.stack([jnp.broadcast_to(v, mu.shape) for v in devs]).reshape(d, -1)
+    C = jnp.matmul(D * mu.reshape(-1), D.T, precision=jax.lax.Precision.HIGHEST)
+    return kf.symmetrize(C)
 
 
 def _to_grid_order(plan: _Plan, a):

@@ -10,6 +10,14 @@ final reduction) and an extrapolation to 1000 runs = compile + 1000 / (steady ru
 
     python benchmarks/montecarlo_speed.py --runs 200          # ~3-4 min here
     python benchmarks/montecarlo_speed.py --runs 1000 --chunk 32
+
+`--sharing` instead measures, side by side in one process (float64), what sharing the
+data-free work across a vmapped batch buys: `jax.jit(jax.vmap(run_fn))` at 1 and 32 runs
+(per-run cost and its ratio), the paper's bank (180 headings × 24 σ_w, T = 6000) at 1 and 128
+runs, each with `observed=True` (shared) and `observed=None` (per-run path), and the trace and
+compile times of the default bank and of the run function (`jit(...).lower`, `.compile`).
+
+    python benchmarks/montecarlo_speed.py --sharing --json sharing.json
 """
 
 from __future__ import annotations
@@ -34,14 +42,84 @@ from adaptive_jax.examples import north_finding as nf  # noqa: E402
 from adaptive_jax.examples import north_finding_mc as nfm  # noqa: E402
 
 
+def _timed(fn, arg):
+    """(trace s, compile s, run s of a warm call) of jax.jit(fn) at arg."""
+    f = jax.jit(fn)
+    t0 = time.perf_counter()
+    lowered = f.lower(arg)
+    t1 = time.perf_counter()
+    comp = lowered.compile()
+    t2 = time.perf_counter()
+    jax.block_until_ready(comp(arg))
+    t3 = time.perf_counter()
+    jax.block_until_ready(comp(arg))
+    return t1 - t0, t2 - t1, time.perf_counter() - t3
+
+
+def sharing(args):
+    import jax.numpy as jnp
+
+    from adaptive_jax import run_bank
+
+    info = {"machine": f"{platform.machine()} {os.cpu_count()} cores", "jax": jax.__version__}
+    info["load_average_start"] = os.getloadavg()
+    cfg = nf.NorthFinding(duration_s=args.duration)
+
+    def keys(R):
+        return jax.vmap(lambda r: jax.random.fold_in(jax.random.PRNGKey(0), r))(jnp.arange(R))
+
+    # the default bank on one record: trace and compile
+    ts = cfg.times()
+    y1 = nf.simulate_run(cfg, jax.random.PRNGKey(1))[2]
+    hyps = cfg.hypotheses_list()
+    tr, co, run = _timed(
+        lambda y: run_bank(hyps, y, ts, save_every=cfg.save_stride, observed=True).log_evidence,
+        y1,
+    )
+    info["bank_default"] = {"trace_s": tr, "compile_s": co, "run_s": run}
+    for obs in (True, None):
+        name = "shared" if obs else "per_run"
+        for R in (1, 32):
+            tr, co, run = _timed(jax.vmap(nfm.run_fn(cfg, observed=obs)), keys(R))
+            info[f"run_fn_{name}_R{R}"] = {
+                "trace_s": tr, "compile_s": co, "per_run_ms": 1e3 * run / R
+            }  # fmt: skip
+        a, b = info[f"run_fn_{name}_R32"], info[f"run_fn_{name}_R1"]
+        info[f"run_fn_{name}_ratio_32_over_1"] = a["per_run_ms"] / b["per_run_ms"]
+    # the paper's bank alone: 180 headings x 24 sigma_w, T = 6000
+    pcfg = nf.NorthFinding(duration_s=60.0, hypotheses="wiener")
+    pts = pcfg.times()
+    ph = pcfg.hypotheses_list()
+    for obs in (True, None):
+        name = "shared" if obs else "per_run"
+        for R in (1, 128):
+            ys = jax.vmap(lambda k: nf.simulate_run(pcfg, k)[2])(keys(R))
+            tr, co, run = _timed(
+                jax.vmap(
+                    lambda y, o=obs: run_bank(ph, y, pts, save_every=100, observed=o).log_evidence
+                ),
+                ys,
+            )
+            info[f"paper_bank_{name}_R{R}"] = {"compile_s": co, "per_run_ms": 1e3 * run / R}
+    info["load_average_end"] = os.getloadavg()
+    for k, v in info.items():
+        print(f"{k:>32}: {v}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(info, fh, indent=1)
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--sharing", action="store_true", help="batch sharing and compile times")
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--duration", type=float, default=300.0)
     ap.add_argument("--out", default=None, help="study folder (default: a temporary one)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.sharing:
+        return sharing(args)
     cfg = nf.NorthFinding(duration_s=args.duration)
     tmp = None
     out = args.out

@@ -174,9 +174,9 @@ def test_running_lsq_shared_gram_and_steps_equal_the_full_path():
     ys, ts = records(3000, R, seed=3)
     at = jnp.asarray([2999, 120, 999, 437])  # any order
     full = jax.vmap(lambda y: running_lsq(y, ts, OMEGA, trend=True))(ys)
-    part = jax.jit(
-        jax.vmap(lambda y: running_lsq(y, ts, OMEGA, trend=True, observed=True, at=at))
-    )(ys)
+    part = jax.jit(jax.vmap(lambda y: running_lsq(y, ts, OMEGA, trend=True, observed=True, at=at)))(
+        ys
+    )
     for a, b in zip(part, full, strict=True):
         np.testing.assert_allclose(a, b[:, np.asarray(at)], rtol=1e-9, atol=1e-13)
     with pytest.raises(eqx.EquinoxRuntimeError, match="observed"):

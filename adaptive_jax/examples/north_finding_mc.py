@@ -21,12 +21,16 @@ from ..montecarlo import Metrics, Quantity, monte_carlo
 from . import north_finding as nf
 
 
-def run_fn(cfg: nf.NorthFinding):
-    """key -> per-run outputs of `estimate_run`, plus heading_true (rad) and sigma_w_error."""
+def run_fn(cfg: nf.NorthFinding, observed=True):
+    """key -> per-run outputs of `estimate_run`, plus heading_true (rad) and sigma_w_error.
+
+    The simulated records are complete (`observed=True`): a vmapped chunk of runs computes
+    the bank's covariance side, the regressor recursions and the LSQ Gram sums once for the
+    chunk. `observed=None` gives the per-run path (for comparison; same results)."""
 
     def one(key):
         K, _, ys = nf.simulate_run(cfg, key)
-        out = nf.estimate_run(cfg, K, ys)
+        out = nf.estimate_run(cfg, K, ys, observed=observed)
         out["heading_true"] = K
         if cfg.drift == "wiener":
             out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
