@@ -400,6 +400,17 @@ def agreement(cfg: dict) -> dict:
 # Driver
 
 
+def paper_configs():
+    """The paper's grid (720 headings × 16 σ_w, T = 6000): automatic path against dynamax, and
+    the per-node path against dynamax at 256 × 16 (each in its own subprocess, side by side)."""
+    return [
+        {"path": "auto", "T": 6000, "nK": 720, "nS": 16},
+        {"path": "dynamax", "T": 6000, "nK": 720, "nS": 16, "max_reps": 1},
+        {"path": "general", "T": 6000, "nK": 256, "nS": 16, "max_reps": 1},
+        {"path": "dynamax", "T": 6000, "nK": 256, "nS": 16, "max_reps": 1},
+    ]
+
+
 def configs(quick: bool):
     cfgs = []
     if quick:
@@ -613,6 +624,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small set (~1-2 min)")
     ap.add_argument("--json", default=None, help="write raw results to this file")
     ap.add_argument("--no-check", action="store_true", help="skip the agreement check")
+    ap.add_argument("--paper", action="store_true", help="only the paper's grid vs dynamax")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker is not None:
@@ -638,8 +650,8 @@ def main(argv=None):
             print("agreement check failed:\n" + check["error"], flush=True)
             check = None
     rows = []
-    for cfg in configs(args.quick):
-        r = run_worker(cfg)
+    for cfg in paper_configs() if args.paper else configs(args.quick):
+        r = run_worker(cfg, timeout=1500 if args.paper else 600)
         rows.append(r)
         if "error" in r:
             print(f"{cfg}: ERROR\n{r['error']}", flush=True)
@@ -655,7 +667,18 @@ def main(argv=None):
     print()
     print(fmt_table(rows))
     print()
-    print(summary(rows, check))
+    if args.paper:
+        ok = {(r["path"], r["nK"], r["nS"]): r for r in rows if "error" not in r}
+        for path, grid in (("auto", (720, 16)), ("general", (256, 16))):
+            a, d = ok.get((path, *grid)), ok.get(("dynamax", *grid))
+            if a and d:
+                print(
+                    f"{path} vs dynamax at {grid[0]}×{grid[1]}: {d['run_s'] / a['run_s']:.0f}× "
+                    f"(run {a['run_s']:.3g} s vs {d['run_s']:.3g} s; compile "
+                    f"{a['compile_s']:.2f} s vs {d['compile_s']:.2f} s)"
+                )
+    else:
+        print(summary(rows, check))
     print(
         f"\ntotal wall time {time.perf_counter() - t_start:.0f} s; load average at the end "
         f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (load column: max 1-min load average "

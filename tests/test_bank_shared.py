@@ -156,9 +156,11 @@ def test_float32_log_evidence_holds_over_long_records(structure):
     assert r32.log_evidence.dtype == jnp.float32
     z32 = np.asarray(r32.log_evidence, float)
     z64 = np.asarray(r64.log_evidence)
-    # |log Z| reaches 5e4 here; one float32 ulp of it is 0.004 nats. Uncompensated sums
-    # drift by nats over these 1e4 steps (measured); compensated ones stay near 0.01.
-    assert np.max(np.abs(z32 - z64)) < 0.25
+    # |log Z| reaches 5e4 here; one float32 ulp of it is 0.004 nats. Measured over these 1e4
+    # steps: uncompensated sums drift by 13 nats on the regression path and 0.11 on the
+    # shared and general paths (their running scale); compensated ones by 0.003-0.01.
+    tol = 0.25 if structure == "auto" else 0.03
+    assert np.max(np.abs(z32 - z64)) < tol
     if structure == "auto":  # two hypotheses: their difference and the decision
         d32, d64 = z32[:, 0] - z32[:, 1], z64[:, 0] - z64[:, 1]
         assert np.max(np.abs(d32 - d64)) < 0.25
