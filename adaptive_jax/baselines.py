@@ -20,7 +20,6 @@ rates in any consistent unit (ω in radians per time unit of `ts`). None of them
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -217,7 +216,7 @@ def running_lsq(
     return _running_lsq(ys, ts, omega, None if complete else observed, at, trend, rcond, complete)
 
 
-@functools.partial(jax.jit, static_argnames=("trend", "rcond", "complete"))
+@eqx.filter_jit  # (not jax.jit: eqx.error_if reports its message only under filter_jit)
 def _running_lsq(ys, ts, omega, observed, at, trend, rcond, complete):
     dtype = _float_dtype(ys, ts)
     ys = ys.astype(dtype)
