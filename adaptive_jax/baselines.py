@@ -168,7 +168,8 @@ def running_lsq(
     g = ∇K = [b, −a, 0(, 0)] / (a² + b²),  SD(K̂) = sqrt(s² gᵀ (XᵀX)⁻¹ g).
 
     Computation: running Gram sums XᵀX, Xᵀy, yᵀy (cumulative sums, which XLA evaluates as a
-    tree: O(ε log T) rounding, not O(ε T)) and at each step the Cholesky factor of XᵀX, which
+    tree: O(ε log T) rounding, not O(ε T); with `at`, sums over the segments between the
+    requested steps and a prefix over the segments) and the Cholesky factor of XᵀX, which
     is the R of the QR factorisation of [X | y]; R_{pp}² = RSS. The data are re-centred on the
     first observed measurement (an exact shift of d, undone in `coefficients`), so yᵀy is of
     the order of RSS and float32 keeps its digits. The trend column uses (t − t_1)/(t_T − t_1)
