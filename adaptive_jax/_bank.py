@@ -134,6 +134,14 @@ def _build(h: Hypothesis, plan: _Plan, structure: str, dtype_name: str):
     return arrs, _init_carry(plan, arrs)
 
 
+def _without_pdf(h: Hypothesis) -> Hypothesis:
+    """h without its prior density callable (the bank needs only the weights; a new callable
+    must not recompile `_build`)."""
+    if getattr(h, "prior_pdf", None) is None:
+        return h
+    return eqx.tree_at(lambda x: x.prior_pdf, h, None)
+
+
 def _make_plans(hyps: Sequence[Hypothesis], structure: str, dtype) -> list[_Plan]:
     """The plans of a list of hypotheses (each must be a Hypothesis, labels distinct)."""
     plans, labels = [], set()
@@ -542,7 +550,7 @@ def bank_init(
             lph = jnp.asarray(np.log(pp), dtype)
     arrays, carries = [], []
     for h, plan in zip(hyps, plans, strict=True):
-        arrs, carry = _build(h, plan, structure, jnp.dtype(dtype).name)
+        arrs, carry = _build(_without_pdf(h), plan, structure, jnp.dtype(dtype).name)
         arrays.append(arrs)
         carries.append(carry)
     if len({p.m for p in plans}) != 1:

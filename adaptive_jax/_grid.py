@@ -121,7 +121,8 @@ class Hypothesis(eqx.Module):
         prior: None (uniform over nodes), an array of log-weights over the nodes (shape (M,) or
             the product grid's shape) that must normalise (logsumexp = 0), or a callable
             `theta -> log pdf`; then each node gets pdf × its cell volume, so a normalised pdf
-            makes the log-evidence a quadrature of ∫ L(θ) p(θ) dθ.
+            makes the log-evidence a quadrature of ∫ L(θ) p(θ) dθ. A callable is kept as
+            `prior_pdf`: grid refinement uses it as the prior density by default.
         name: label (default "h{index}" in the bank).
         fixed: `{name: value}` for model parameters that are not on the grid.
         circular: `{name: period}` for angle axes (a `circular_axis` declares itself).
@@ -134,6 +135,8 @@ class Hypothesis(eqx.Module):
     axis_values: tuple  # (M_a,) per axis (product) or (M,) per parameter (explicit)
     log_prior: jax.Array  # (M,) over nodes in C order of the axes
     fixed: dict
+    # the prior density θ -> log pdf when `prior` was a callable (refinement's default density)
+    prior_pdf: Any
     names: tuple = eqx.field(static=True)
     periods: tuple = eqx.field(static=True)  # period per axis, None if not circular
     product: bool = eqx.field(static=True)
@@ -189,6 +192,7 @@ class Hypothesis(eqx.Module):
         if extra:
             raise ValueError(f"grid axes {sorted(extra)} are not parameters of the model")
         self.log_prior = self._prior(prior)
+        self.prior_pdf = prior if callable(prior) else None
 
     @property
     def shape(self) -> tuple[int, ...]:

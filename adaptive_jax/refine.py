@@ -65,6 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
 
 from ._bank import BankResult, _make_plans, run_bank
 from ._grid import Hypothesis, Nodes, _log_cell_volume
@@ -73,8 +74,14 @@ __all__ = [
     "HypothesisRefinement",
     "LatticeNewton",
     "RefineReport",
+    "RefineResult",
+    "RefinedHypothesis",
+    "Refinement",
     "refine",
+    "refine_in_jit",
     "refine_schedule",
+    "result_codes",
+    "result_name",
     "run_refined",
 ]
 
@@ -157,6 +164,7 @@ class RefineReport:
 
     entries: tuple
     record_length: int
+    outcome: Any = None  # the traceable refinement's `Refinement` (result codes, arrays)
 
     def __getitem__(self, key) -> HypothesisRefinement:
         if isinstance(key, str):
@@ -749,46 +757,8 @@ def _node_log_targets(problem: _Problem, U, ys, ts):
 # Coarse-grid analysis
 
 
-def _local_maxima(logp: np.ndarray, periodic: Sequence[bool]):
-    """Flat indices of strict local maxima over the full 3^d neighbourhood."""
-    d = logp.ndim
-    is_max = np.ones(logp.shape, bool)
-    for shift in np.ndindex(*(3,) * d):
-        off = tuple(s - 1 for s in shift)
-        if not any(off):
-            continue
-        nb = logp
-        valid = np.ones(logp.shape, bool)
-        for ax, o in enumerate(off):
-            if o == 0:
-                continue
-            nb = np.roll(nb, -o, axis=ax)
-            if not periodic[ax]:
-                v = np.ones(logp.shape[ax], bool)
-                if o > 0:
-                    v[-o:] = False
-                else:
-                    v[:-o] = False
-                valid &= v.reshape([-1 if i == ax else 1 for i in range(d)])
-        is_max &= ~valid | (logp > nb)
-    return np.flatnonzero(is_max & np.isfinite(logp))
-
-
 # --------------------------------------------------------------------------------------------
 # New nodes
-
-
-def _same_optimum(fits, tol: float = 0.1) -> bool:
-    """All fits ended within `tol` Laplace SDs (Mahalanobis, first fit's Hessian) of the first."""
-    u0 = np.asarray(fits[0]["u"], dtype=float)
-    H = np.asarray(fits[0]["hessian"], dtype=float)
-    if not (np.all(np.isfinite(H)) and np.all(np.isfinite(u0))):
-        return False
-    for f in fits[1:]:
-        du = np.asarray(f["u"], dtype=float) - u0
-        if not (np.all(np.isfinite(du)) and abs(du @ H @ du) < tol**2):
-            return False
-    return True
 
 
 def _median_step(values, kind) -> float:
@@ -827,7 +797,669 @@ def _counts(num_nodes, cov_names):
 
 
 # --------------------------------------------------------------------------------------------
-# The public API
+# The traceable refinement: static shapes, failures as result codes, fallback by jnp.where
+
+
+class RefineResult(eqx.Enumeration):
+    """Outcome of refining one hypothesis (`RefinedHypothesis.result`)."""
+
+    successful = "refined: nodes on the Laplace region of the posterior"
+    multimodal = (
+        "several well-separated coarse local maxima of non-negligible weight lead to distinct "
+        "optima: coarse grid kept"
+    )
+    not_converged = (
+        "the optimiser stopped without success, or its Newton decrement exceeds the "
+        "tolerance: coarse grid kept"
+    )
+    hessian_not_pd = "−∇² log p is not positive definite at the optimum: coarse grid kept"
+    at_boundary = "the mode lies on the edge of the prior's support: coarse grid kept"
+    nonfinite = "non-finite objective, gradient or Hessian at the optimum: coarse grid kept"
+    too_wide = (
+        "the Laplace region spans more than an angle's period or overflows the "
+        "parametrisation: coarse grid kept"
+    )
+    outside_support = "every refined node lies outside the prior's support: coarse grid kept"
+
+
+# RefineResult item name -> the status string of `HypothesisRefinement`
+_STATUS_OF = {
+    "successful": "refined",
+    "multimodal": "multimodal",
+    "not_converged": "not_converged",
+    "hessian_not_pd": "hessian_not_pd",
+    "at_boundary": "at_boundary",
+    "nonfinite": "nonfinite",
+    "too_wide": "too_wide",
+    "outside_support": "nonfinite",
+}
+
+
+def result_name(result: RefineResult) -> str | np.ndarray:
+    """The item name(s) of a (concrete, possibly batched) `RefineResult`."""
+    names = {int(item._value): n for n, item in RefineResult._name_to_item.items()}
+    v = np.asarray(result._value)
+    if v.ndim == 0:
+        return names[int(v)]
+    return np.vectorize(lambda i: names[int(i)])(v)
+
+
+def result_codes() -> dict[str, int]:
+    """{item name: integer code} of `RefineResult` (the codes stored by Monte Carlo runs)."""
+    return {n: int(item._value) for n, item in RefineResult._name_to_item.items()}
+
+
+class RefinedHypothesis(eqx.Module):
+    """What the traceable refinement did with one hypothesis (a pytree; under `jax.vmap` every
+    field gains the batch axis). u = unconstrained coordinates of the covariance parameters
+    (`cov_names`), d of them; S = `max_starts` (1 + the extra optimiser starts), Q = the
+    number of coarse maxima kept for the report.
+
+    result: `RefineResult`; the bank runs on the refined nodes where it is `successful` and on
+    the coarse grid (the same node set, selected with `jnp.where`) elsewhere.
+    """
+
+    result: RefineResult
+    map_u: Float[Array, " d"]  # the optimiser's end point (the mode of the density of u)
+    hessian_u: Float[Array, "d d"]  # −∇²_u log p there (lattice fit, or autodiff)
+    laplace_cov_u: Float[Array, "d d"]  # its inverse (NaN where not positive definite)
+    grad_u: Float[Array, " d"]
+    log_target: Float[Array, ""]  # log p(θ_c | Y) + const at the end point (density of u)
+    decrement: Float[Array, ""]  # Newton decrement in posterior SDs
+    hessian_pd: Bool[Array, ""]
+    optimiser_result: Int[Array, ""]  # index into the optimistix RESULTS names (`_result_names`)
+    steps: Int[Array, ""]
+    start_u: Float[Array, " d"]  # best coarse node
+    at_edge: Bool[Array, ""]  # the best coarse node lies on the edge of its grid
+    num_modes: Int[Array, ""]  # coarse local maxima with weight ≥ mode_threshold of the top
+    mode_u: Float[Array, "Q d"]  # those maxima (heaviest first; rows past num_modes unused)
+    mode_weight: Float[Array, " Q"]  # their weight relative to the top
+    distinct_optima: Bool[Array, ""]  # the extra starts reached other optima
+    all_in_support: Bool[Array, ""]  # every refined node has a finite prior density
+    node_values: tuple  # refined covariance node values per cov name, before the fallback
+    node_log_weights: Array  # refined node log-weights (refined layout), before the fallback
+    name: str = eqx.field(static=True)
+    cov_names: tuple = eqx.field(static=True)
+    kinds: tuple = eqx.field(static=True)
+
+    @property
+    def refined(self) -> Bool[Array, "..."]:
+        """Whether the refined nodes replaced the coarse grid."""
+        return self.result == RefineResult.successful
+
+    def map_theta(self) -> dict:
+        """θ_c at the mode, {name: value}."""
+        return {
+            n: _from_u(k, self.map_u[..., i])
+            for i, (n, k) in enumerate(zip(self.cov_names, self.kinds, strict=True))
+        }
+
+
+class Refinement(eqx.Module):
+    """Per-hypothesis `RefinedHypothesis` outcomes of one refinement (a pytree): index by
+    position or hypothesis name; `codes()` gives the integer result codes (K,)."""
+
+    hypotheses: tuple
+
+    def __getitem__(self, key) -> RefinedHypothesis:
+        if isinstance(key, str):
+            for e in self.hypotheses:
+                if e.name == key:
+                    return e
+            raise KeyError(f"no hypothesis {key!r}; have {[e.name for e in self.hypotheses]}")
+        return self.hypotheses[key]
+
+    def __len__(self):
+        return len(self.hypotheses)
+
+    def __iter__(self):
+        return iter(self.hypotheses)
+
+    @property
+    def names(self) -> tuple:
+        return tuple(e.name for e in self.hypotheses)
+
+    def codes(self) -> Int[Array, "... K"]:
+        """Integer `RefineResult` codes, last axis over hypotheses (see `result_codes`)."""
+        return jnp.stack([e.result._value for e in self.hypotheses], -1)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Options:
+    """Static options of the traceable refinement (hashable: part of the compiled structure)."""
+
+    counts: tuple
+    width: float
+    rule: str
+    rotated: bool
+    solver: Any
+    lattice: bool
+    max_steps: int
+    newton_tol: float
+    mode_threshold: float
+    max_starts: int
+    exact_hessian: bool
+    retry_autodiff: bool  # a non-PD lattice Hessian is retried with the autodiff one
+
+
+class _Spec(eqx.Module):
+    """One hypothesis prepared for the traceable refinement: its objective and the coarse grid
+    as arrays (dynamic), its layout as static structure."""
+
+    h: Hypothesis
+    problem: _Problem
+    coarse_u: Array  # (Mc, d) coarse covariance nodes in u (C order of the cov axes)
+    coarse_u_logvol: Array  # (Mc,) their log cell volumes in u
+    spacing: Array  # (d,) coarse node steps in u: the first lattice's scale
+    mean_theta: dict  # mean name -> (Mm,) mean nodes (C order of the mean axes)
+    mean_logvol: Array  # (Mm,)
+    cov_axes: tuple = eqx.field(static=True)
+    mean_axes: tuple = eqx.field(static=True)
+    csize: tuple = eqx.field(static=True)  # coarse covariance shape (product) or (M,) (list)
+    product: bool = eqx.field(static=True)
+    periodic: tuple = eqx.field(static=True)
+    label: str = eqx.field(static=True)  # the hypothesis' bank label
+
+
+def _prepare(h: Hypothesis, plan, log_pdf, structure: str):
+    """The `_Spec` of one hypothesis, or (status, message) when it cannot be refined. Needs
+    concrete grid values (the coarse grid is configuration; only the record is traced)."""
+    names = h.names
+    cov_axes, mean_axes = plan.cov_axes, plan.mean_axes
+    if not h.product and mean_axes:
+        cov_axes = ()
+    if not cov_axes:
+        return ("no_covariance_axes", "only mean axes: the bank handles them exactly"), None
+    kinds = tuple(_transform_of(h.axis_values[a], h.periods[a]) for a in cov_axes)
+    if log_pdf is None:
+        log_pdf = getattr(h, "prior_pdf", None)
+    if log_pdf is None:
+        if not h.product:
+            return ("no_prior_pdf", "an explicit node list needs priors= (a log pdf)"), None
+        if any(k == "angle" for k in kinds):
+            return ("no_prior_pdf", "an angle covariance axis needs priors= (a log pdf)"), None
+        log_pdf = _grid_density(h, cov_axes, mean_axes)
+    cov_names = tuple(names[a] for a in cov_axes)
+    mean_names = tuple(names[a] for a in mean_axes)
+    mean_vols = [_log_cell_volume(np.asarray(h.axis_values[a]), h.periods[a]) for a in mean_axes]
+    if mean_vols:
+        mean_logvol = np.sum(
+            [m.reshape(-1) for m in np.meshgrid(*mean_vols, indexing="ij")], axis=0
+        )
+        mesh = np.meshgrid(*[np.asarray(h.axis_values[a]) for a in mean_axes], indexing="ij")
+        mean_theta = {n: jnp.asarray(m.reshape(-1)) for n, m in zip(mean_names, mesh, strict=True)}
+    else:
+        mean_logvol, mean_theta = np.zeros(1), {}
+    problem = _Problem(
+        h.model,
+        dict(h.fixed),
+        tuple(h.axis_values[a] for a in mean_axes),
+        jnp.asarray(mean_logvol),
+        log_pdf,
+        names,
+        cov_names,
+        mean_names,
+        tuple(h.periods[a] for a in mean_axes),
+        kinds,
+        structure,
+    )
+    if h.product:
+        u_axes = [
+            np.asarray(_to_u(k, jnp.asarray(h.axis_values[a])), dtype=float)
+            for a, k in zip(cov_axes, kinds, strict=True)
+        ]
+        U = np.stack([m.reshape(-1) for m in np.meshgrid(*u_axes, indexing="ij")], -1)
+        vol_u = [
+            _log_cell_volume(ua, h.periods[a] if k == "angle" else None)
+            for ua, a, k in zip(u_axes, cov_axes, kinds, strict=True)
+        ]
+        lv = sum(m.reshape(-1) for m in np.meshgrid(*vol_u, indexing="ij"))
+        csize = tuple(h.shape[a] for a in cov_axes)
+        spacing = [_median_step(h.axis_values[a], k) for a, k in zip(cov_axes, kinds, strict=True)]
+    else:
+        nodes = {k: np.asarray(v) for k, v in h.nodes().items()}
+        U = np.stack(
+            [np.asarray(_to_u(k, jnp.asarray(nodes[n])), dtype=float)
+             for n, k in zip(cov_names, kinds, strict=True)], -1
+        )  # fmt: skip
+        lv = np.zeros(U.shape[0])  # a list has no cells: its best node only starts the fit
+        csize = (U.shape[0],)
+        spacing = [
+            _median_step(np.unique(nodes[n]), k) if k != "angle" else 1.0
+            for n, k in zip(cov_names, kinds, strict=True)
+        ]
+    spec = _Spec(
+        h=h,
+        problem=problem,
+        coarse_u=jnp.asarray(U),
+        coarse_u_logvol=jnp.asarray(lv),
+        spacing=jnp.asarray(np.asarray(spacing, dtype=float)),
+        mean_theta=mean_theta,
+        mean_logvol=jnp.asarray(mean_logvol),
+        cov_axes=tuple(cov_axes),
+        mean_axes=tuple(mean_axes),
+        csize=csize,
+        product=h.product,
+        periodic=tuple(h.periods[a] is not None for a in cov_axes),
+        label=plan.label,
+    )
+    return None, spec
+
+
+def _local_max_mask(lp, periodic):
+    """Strict local maxima over the full 3^d neighbourhood (jnp; edges compare inward only)."""
+    d = lp.ndim
+    is_max = jnp.ones(lp.shape, bool)
+    for shift in np.ndindex(*(3,) * d):
+        off = tuple(s - 1 for s in shift)
+        if not any(off):
+            continue
+        nb = lp
+        valid = np.ones(lp.shape, bool)
+        for ax, o in enumerate(off):
+            if o == 0:
+                continue
+            nb = jnp.roll(nb, -o, axis=ax)
+            if not periodic[ax]:
+                v = np.ones(lp.shape[ax], bool)
+                if o > 0:
+                    v[-o:] = False
+                else:
+                    v[:-o] = False
+                valid &= v.reshape([-1 if i == ax else 1 for i in range(d)])
+        is_max = is_max & (jnp.asarray(~valid) | (lp > nb))
+    return is_max & jnp.isfinite(lp)
+
+
+def _fit_traced(problem, u0, spacing, ys, ts, opts: _Options):
+    """One optimisation from u0 (traceable): the lattice solver, or another minimiser on
+    forward-mode gradients whitened by the autodiff Hessian at the start."""
+    if opts.lattice:
+        out = _minimise_lattice(problem, u0, spacing, ys, ts, opts.solver, opts.max_steps)
+        if opts.exact_hessian:
+            _, g, H = _derivatives(problem, out["u"], ys, ts)
+            out = {**out, "grad": g, "hessian": H}
+        return out
+    v0, _, H0 = _derivatives(problem, u0, ys, ts)
+    ok = jnp.all(jnp.isfinite(H0)) & jnp.isfinite(v0)
+    w, V = jnp.linalg.eigh(jnp.where(ok, H0, jnp.eye(u0.shape[0], dtype=u0.dtype)))
+    w = jnp.abs(w)
+    w = jnp.maximum(w, 1e-8 * jnp.max(w) + 1e-300)
+    A = jnp.where(ok, V / jnp.sqrt(w)[None, :], jnp.diag(spacing))
+    g0 = jnp.where(jnp.isfinite(v0), -v0, 0.0)
+    u, code, steps = _minimise(problem, u0, A, g0, ys, ts, opts.solver, opts.max_steps)
+    v, g, H = _derivatives(problem, u, ys, ts)
+    return dict(
+        u=u, value=-v, grad=g, hessian=H, code=code, steps=steps,
+        decrement=jnp.asarray(jnp.nan, u.dtype), boundary=jnp.asarray(False),
+    )  # fmt: skip
+
+
+def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
+    """Refine one hypothesis inside jit: (combined hypothesis, RefinedHypothesis). The combined
+    hypothesis has the refined nodes where the refinement succeeded and the coarse grid
+    elsewhere, in one layout of static shape (padded with zero-weight copies of a node)."""
+    h, problem = spec.h, spec.problem
+    cov_names, kinds = problem.cov_names, problem.kinds
+    d = len(cov_names)
+    dtype = spec.coarse_u.dtype
+    U0 = spec.coarse_u
+
+    # 1. coarse posterior over the covariance nodes: start, local maxima, edge
+    if coarse_lw is None:
+        lt = jax.vmap(lambda u: problem.log_target(u, ys, ts))(U0)
+        cov_lp = lt + spec.coarse_u_logvol
+    elif spec.product:
+        full = jnp.transpose(
+            jnp.reshape(coarse_lw, h.shape), spec.cov_axes + spec.mean_axes
+        ).reshape(spec.csize + (-1,))
+        cov_lp = jax.scipy.special.logsumexp(full, axis=-1).reshape(-1)
+    else:
+        cov_lp = jnp.asarray(coarse_lw, dtype)
+    cov_lp = jnp.where(jnp.isfinite(cov_lp), cov_lp, -jnp.inf)
+    best = jnp.argmax(cov_lp)
+    top = cov_lp[best]
+    rel = jnp.exp(cov_lp - top)
+    if spec.product:
+        mask = _local_max_mask(cov_lp.reshape(spec.csize), spec.periodic).reshape(-1)
+        idx = jnp.unravel_index(best, spec.csize)
+        at_edge = jnp.asarray(False)
+        for j, n in enumerate(spec.csize):
+            if not spec.periodic[j] and n > 1:
+                at_edge = at_edge | (idx[j] == 0) | (idx[j] == n - 1)
+    else:
+        mask = jnp.arange(cov_lp.shape[0]) == best
+        at_edge = jnp.asarray(False)
+    mask = mask & (rel >= opts.mode_threshold)
+    num_modes = jnp.sum(mask)
+    Q = min(8, cov_lp.shape[0])
+    order = jnp.argsort(-jnp.where(mask, cov_lp, -jnp.inf))[:Q]
+    mode_u = U0[order]
+    mode_weight = jnp.where(mask[order], rel[order], 0.0)
+    start = U0[best]
+
+    # 2. optimise in u (from the best node; from the next maxima too where there are several)
+    fit = _fit_traced(problem, start, spec.spacing, ys, ts, opts)
+    distinct = jnp.asarray(False)
+    if opts.max_starts > 1 and cov_lp.shape[0] > 1:
+        extra = jnp.where(jnp.arange(cov_lp.shape[0]) == best, -jnp.inf, cov_lp)
+        extra = jnp.where(mask, extra, -jnp.inf)
+        n_extra = min(opts.max_starts - 1, cov_lp.shape[0] - 1)
+        eidx = jnp.argsort(-extra)[:n_extra]
+        evalid = jnp.isfinite(extra[eidx])
+
+        def others(_):
+            fits = jax.vmap(lambda u0: _fit_traced(problem, u0, spec.spacing, ys, ts, opts))(
+                U0[eidx]
+            )
+            du = fits["u"] - fit["u"][None, :]
+            H0 = fit["hessian"]
+            md = jnp.einsum("si,ij,sj->s", du, H0, du)
+            same = jnp.isfinite(md) & (jnp.abs(md) < 0.01)
+            same = same & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(fit["u"]))
+            return jnp.any(evalid & ~same)
+
+        distinct = jax.lax.cond(num_modes > 1, others, lambda _: jnp.asarray(False), None)
+    multimodal = (num_modes > 1) & distinct
+
+    u, H, grad = fit["u"], fit["hessian"], fit["grad"]
+    H = 0.5 * (H + H.T)
+    finite = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(grad))
+    eye = jnp.eye(d, dtype=dtype)
+
+    def is_pd(H):
+        ok = jnp.all(jnp.isfinite(H))
+        eig = jnp.linalg.eigvalsh(jnp.where(ok, H, eye))
+        return ok & (eig[0] > 1e-8 * jnp.maximum(jnp.abs(eig[-1]), 1.0))
+
+    pd = is_pd(H)
+    exact = jnp.asarray(opts.exact_hessian or not opts.lattice)
+    if opts.retry_autodiff:
+        # a lattice fit with points outside the support can leave a direction unfitted
+        def retry(_):
+            _, g2, H2 = _derivatives(problem, u, ys, ts)
+            H2 = 0.5 * (H2 + H2.T)
+            use = is_pd(H2) & jnp.all(jnp.isfinite(g2))
+            return jnp.where(use, H2, H), jnp.where(use, g2, grad), use
+
+        H, grad, used = jax.lax.cond(
+            finite & ~pd, retry, lambda _: (H, grad, jnp.asarray(False)), None
+        )
+        pd = pd | used
+        exact = exact | used
+    H_safe = jnp.where(pd, H, eye)
+    C = jnp.linalg.inv(H_safe)
+    C = 0.5 * (C + C.T)
+    dec_exact = jnp.sqrt(jnp.maximum(grad @ C @ grad, 0.0))
+    dec = jnp.where(exact, dec_exact, fit["decrement"]) if opts.lattice else dec_exact
+    ok_code = fit["code"] == _result_names().index("successful")
+    converged = ok_code & (dec <= opts.newton_tol)
+    too_wide = jnp.asarray(False)
+    for i, a in enumerate(spec.cov_axes):
+        if kinds[i] == "angle":
+            too_wide = too_wide | (2 * opts.width * jnp.sqrt(C[i, i]) > h.periods[a])
+
+    # 3. refined nodes in u and their log quadrature weights in u
+    rules = [_rule_nodes(opts.rule, c, opts.width) for c in opts.counts]
+    if opts.rotated:
+        wv, V = jnp.linalg.eigh(C)
+        wv = jnp.maximum(wv, 0.0)
+        L = V * jnp.sqrt(wv)[None, :]
+        Z = np.stack(np.meshgrid(*[r[0] for r in rules], indexing="ij"), -1).reshape(-1, d)
+        logq_z = sum(
+            np.meshgrid(*[r[1] for r in rules], indexing="ij")[i].reshape(-1) for i in range(d)
+        )
+        logq = jnp.asarray(logq_z, dtype) + jnp.sum(jnp.log(jnp.sqrt(wv)))
+        U = u[None, :] + jnp.asarray(Z, dtype) @ L.T
+        axes_u = None
+    else:
+        sd_u = jnp.sqrt(jnp.maximum(jnp.diag(C), 0.0))
+        axes_u = [u[i] + sd_u[i] * jnp.asarray(rules[i][0], dtype) for i in range(d)]
+        U = jnp.stack([m.reshape(-1) for m in jnp.meshgrid(*axes_u, indexing="ij")], -1)
+        logq_axes = [jnp.asarray(rules[i][1], dtype) + jnp.log(sd_u[i]) for i in range(d)]
+        logq = sum(m.reshape(-1) for m in jnp.meshgrid(*logq_axes, indexing="ij"))
+    logs = [i for i, k in enumerate(kinds) if k == "log"]
+    overflow = ~jnp.all(jnp.isfinite(U))
+    if logs:
+        overflow = overflow | (jnp.max(jnp.abs(U[:, logs])) > 700)
+    U = jnp.where(overflow | ~pd, jnp.broadcast_to(u, U.shape), U)
+    U = jnp.where(jnp.isfinite(U), U, 0.0)
+    logjac = _log_jac(kinds, U.T) if logs else jnp.zeros(U.shape[0], dtype)
+    th_c = {n: _from_u(k, U[:, i]) for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))}
+
+    # node weights: prior pdf × quadrature weight × |dθ/du| (× the mean nodes' cell volumes)
+    def pdf_at(tc):
+        def one(tm):
+            return jnp.asarray(problem.log_pdf({**problem.fixed, **tc, **tm}), dtype)
+
+        if spec.mean_theta:
+            return jax.vmap(one)(spec.mean_theta)
+        return one({})[None]
+
+    lp = jax.vmap(pdf_at)(th_c) + (logq + logjac)[:, None] + spec.mean_logvol[None, :]
+    any_in = jnp.any(jnp.isfinite(lp))
+    all_in = jnp.all(jnp.isfinite(lp))
+
+    R = RefineResult
+    result = R.successful
+    result = R.where(~any_in, R.outside_support, result)
+    result = R.where(overflow, R.too_wide, result)
+    result = R.where(too_wide, R.too_wide, result)
+    result = R.where(~converged, R.not_converged, result)
+    result = R.where(~pd, R.hessian_not_pd, result)
+    result = R.where(~finite, R.nonfinite, result)
+    if opts.lattice:
+        result = R.where(fit["boundary"], R.at_boundary, result)
+    result = R.where(multimodal, R.multimodal, result)
+    ok = result == R.successful
+
+    combined = _combine(spec, ok, th_c, axes_u, lp, opts)
+    outcome = RefinedHypothesis(
+        result=result,
+        map_u=u,
+        hessian_u=H,
+        laplace_cov_u=jnp.where(pd, C, jnp.nan),
+        grad_u=grad,
+        log_target=fit["value"],
+        decrement=dec,
+        hessian_pd=pd,
+        optimiser_result=fit["code"],
+        steps=fit["steps"],
+        start_u=start,
+        at_edge=at_edge,
+        num_modes=num_modes,
+        mode_u=mode_u,
+        mode_weight=mode_weight,
+        distinct_optima=distinct,
+        all_in_support=all_in,
+        node_values=tuple(
+            _from_u(k, axes_u[i]) if axes_u is not None else th_c[n]
+            for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
+        ),
+        node_log_weights=lp,
+        name=spec.label,
+        cov_names=cov_names,
+        kinds=kinds,
+    )
+    return combined, outcome
+
+
+def _pad(a, n, axis=0, fill=None):
+    """a padded to length n along axis with copies of its last entry (or `fill`)."""
+    k = a.shape[axis]
+    if k == n:
+        return a
+    last = jax.lax.slice_in_dim(a, k - 1, k, axis=axis)
+    shape = list(a.shape)
+    shape[axis] = n - k
+    extra = jnp.broadcast_to(last, shape) if fill is None else jnp.full(shape, fill, a.dtype)
+    return jnp.concatenate([a, extra], axis=axis)
+
+
+def _combine(spec: _Spec, ok, th_c, axes_u, lp, opts: _Options) -> Hypothesis:
+    """One hypothesis holding the refined nodes where `ok`, else the coarse grid: both laid
+    out in the same padded shape (padding = copies of the last node with log-weight −inf)."""
+    h, problem = spec.h, spec.problem
+    cov_names, kinds, names = problem.cov_names, problem.kinds, h.names
+    circ = {names[a]: h.periods[a] for a in spec.mean_axes if h.periods[a] is not None}
+    coarse_lp = jnp.asarray(h.log_prior, lp.dtype)
+    if spec.product and axes_u is not None:
+        # product layout: per covariance axis max(refined, coarse) nodes
+        sizes = [max(c, h.shape[a]) for c, a in zip(opts.counts, spec.cov_axes, strict=True)]
+        grid = {}
+        for i, (n, k, a) in enumerate(zip(cov_names, kinds, spec.cov_axes, strict=True)):
+            ref = _pad(_from_u(k, axes_u[i]), sizes[i])
+            crs = _pad(jnp.asarray(h.axis_values[a], ref.dtype), sizes[i])
+            grid[n] = jnp.where(ok, ref, crs)
+        mshape = tuple(h.shape[a] for a in spec.mean_axes)
+        w_ref = lp.reshape(tuple(opts.counts) + mshape)
+        w_crs = jnp.transpose(coarse_lp.reshape(h.shape), spec.cov_axes + spec.mean_axes).reshape(
+            tuple(h.shape[a] for a in spec.cov_axes) + mshape
+        )
+        for i, s in enumerate(sizes):
+            w_ref = _pad(w_ref, s, axis=i, fill=-jnp.inf)
+            w_crs = _pad(w_crs, s, axis=i, fill=-jnp.inf)
+        w = jnp.where(ok, w_ref, w_crs)
+        order = spec.cov_axes + spec.mean_axes
+        w = jnp.transpose(w, np.argsort(order)).reshape(-1)
+        full = {}
+        for a, n in enumerate(names):
+            full[n] = grid[n] if n in grid else h.axis_values[a]
+        new = Hypothesis(h.model, full, name=h.name, fixed=dict(h.fixed), circular=circ)
+    else:
+        # list layout over the covariance parameters (no mean axes here)
+        n_ref = lp.shape[0]
+        n_crs = h.num_nodes
+        size = max(n_ref, n_crs)
+        coarse_nodes = h.nodes()
+        vals = {}
+        for n in cov_names:
+            ref = _pad(th_c[n], size)
+            crs = _pad(jnp.asarray(coarse_nodes[n], ref.dtype), size)
+            vals[n] = jnp.where(ok, ref, crs)
+        w = jnp.where(ok, _pad(lp[:, 0], size, fill=-jnp.inf), _pad(coarse_lp, size, fill=-jnp.inf))
+        new = Hypothesis(h.model, Nodes(vals), name=h.name, fixed=dict(h.fixed), circular=circ)
+    new = eqx.tree_at(lambda x: x.log_prior, new, w)
+    return eqx.tree_at(lambda x: x.prior_pdf, new, problem.log_pdf, is_leaf=lambda x: x is None)
+
+
+def _options(h, spec: _Spec, *, num_nodes, width, rule, rotate, solver, max_steps, newton_tol,
+             mode_threshold, max_starts, exact_hessian, fallback):  # fmt: skip
+    cov_names = spec.problem.cov_names
+    if solver is None:  # the lattice grows as 5^d / 3^d: beyond 6 parameters, BFGS
+        solver = LatticeNewton() if len(cov_names) <= 6 else optx.BFGS(rtol=1e-5, atol=1e-5)
+    lattice = isinstance(solver, LatticeNewton)
+    if lattice and len(cov_names) > 6:
+        raise ValueError(
+            f"LatticeNewton handles up to 6 covariance parameters, {h.name} has "
+            f"{len(cov_names)}: pass solver=optx.BFGS(...)"
+        )
+    return _Options(
+        counts=tuple(_counts(num_nodes, cov_names)),
+        width=float(width),
+        rule=rule,
+        rotated=bool(rotate and len(cov_names) >= 2 and not spec.mean_axes),
+        solver=solver,
+        lattice=lattice,
+        max_steps=int(max_steps),
+        newton_tol=float(newton_tol),
+        mode_threshold=float(mode_threshold),
+        max_starts=int(max_starts),
+        exact_hessian=bool(exact_hessian),
+        retry_autodiff=bool(fallback == "grid" and lattice and not exact_hessian),
+    )
+
+
+_refine_jit = eqx.filter_jit(_refine_traced)
+
+
+def _check_common(width, rule, max_starts):
+    if not width > 0:
+        raise ValueError(f"width must be > 0, got {width}")
+    if rule not in ("regular", "gauss-hermite"):
+        raise ValueError(f"rule must be 'regular' or 'gauss-hermite', got {rule!r}")
+    if int(max_starts) != max_starts or max_starts < 1:
+        raise ValueError(f"max_starts must be a positive integer, got {max_starts}")
+
+
+def refine_in_jit(
+    hypotheses: Sequence[Hypothesis] | Hypothesis,
+    ys: Float[Array, "T m"] | Float[Array, " T"],
+    ts: Float[Array, " T"],
+    *,
+    num_nodes: int | dict = 7,
+    width: float = 4.0,
+    rule: str = "gauss-hermite",
+    rotate: bool = True,
+    priors: Sequence[Callable | None] | None = None,
+    solver: optx.AbstractMinimiser | None = None,
+    max_steps: int = 100,
+    newton_tol: float = 1e-2,
+    mode_threshold: float = 1e-3,
+    max_starts: int = 4,
+    structure: str = "auto",
+    coarse: Sequence | None = None,
+    exact_hessian: bool = False,
+) -> tuple[list[Hypothesis], Refinement]:
+    """The traceable refinement: `refine`'s computation with static shapes, for `jax.jit`,
+    `jax.vmap` over records and `monte_carlo`.
+
+    Per hypothesis: the coarse posterior over the covariance nodes (one batched pass), the
+    `LatticeNewton` (or other optimistix) minimisation of −log p(θ_c | Y) in u inside
+    optimistix' own loop (at most `max_steps` steps; from the `max_starts − 1` next coarse
+    local maxima too, where there are several), the Laplace covariance C = (−∇²_u log p)⁻¹, and
+    `num_nodes` refined nodes per covariance axis (Gauss–Hermite or regular in z, u = u* + L z)
+    with weights prior pdf × quadrature weight × |dθ/du| — as `refine` (its arguments are
+    these). Every failure is a `RefineResult` code, and the returned hypothesis then holds
+    the coarse grid: refined and coarse nodes share one layout of static shape, per covariance
+    axis max(num_nodes, coarse nodes) (padded with zero-weight copies of a node; a rotated grid
+    or a node list: max(refined, coarse) nodes in a list), selected with `jnp.where`. So the
+    returned hypotheses have the same structure whatever the data, and `run_bank` on them
+    compiles once.
+
+    The hypotheses are configuration: their grids must be concrete (build them outside the
+    traced function, or from constants inside it); ys and ts may be traced (batched under
+    `jax.vmap`: each record gets its own nodes). `coarse`: per hypothesis a (traced) array of
+    final node log-weights of a coarse `run_bank(..., save_nodes=True)`, or None.
+
+    Returns (hypotheses, Refinement). Hypotheses that cannot be refined at all (only mean
+    axes, no prior density) are returned unchanged, without an entry in the Refinement.
+    Raises ValueError for bad options (as `refine`).
+    """
+    hyps = [hypotheses] if isinstance(hypotheses, Hypothesis) else list(hypotheses)
+    priors = [None] * len(hyps) if priors is None else list(priors)
+    if len(priors) != len(hyps):
+        raise ValueError(
+            f"priors must have one entry per hypothesis ({len(hyps)}), got {len(priors)}"
+        )
+    coarse = [None] * len(hyps) if coarse is None else list(coarse)
+    if len(coarse) != len(hyps):
+        raise ValueError(
+            f"coarse must have one entry per hypothesis ({len(hyps)}), got {len(coarse)}"
+        )
+    _check_common(width, rule, max_starts)
+    ys = jnp.asarray(ys)
+    ts = jnp.asarray(ts)
+    plans = _make_plans(hyps, structure, jnp.result_type(float))
+    out, entries = [], []
+    for k, (h, plan) in enumerate(zip(hyps, plans, strict=True)):
+        why, spec = _prepare(h, plan, priors[k], structure)
+        if spec is None:
+            out.append(h)
+            continue
+        opts = _options(
+            h, spec, num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
+            max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
+            max_starts=max_starts, exact_hessian=exact_hessian, fallback=None,
+        )  # fmt: skip
+        new, entry = _refine_traced(spec, ys, ts, coarse[k], opts)
+        out.append(new)
+        entries.append(entry)
+    return out, Refinement(tuple(entries))
+
+
+# --------------------------------------------------------------------------------------------
+# The public host-side API: a thin wrapper over the traceable refinement
 
 
 def refine(
@@ -844,6 +1476,7 @@ def refine(
     max_steps: int = 100,
     newton_tol: float = 1e-2,
     mode_threshold: float = 1e-3,
+    max_starts: int = 4,
     structure: str = "auto",
     coarse: BankResult | Sequence | None = None,
     exact_hessian: bool = False,
@@ -851,6 +1484,11 @@ def refine(
     fallback_nodes: int = 5,
 ) -> tuple[list[Hypothesis], RefineReport]:
     """Refine each hypothesis' grid over its covariance parameters onto its Laplace region.
+
+    The computation is `refine_in_jit`'s (compiled once per hypothesis structure); this
+    wrapper reads its result codes into a `RefineReport`, returns the input hypothesis itself
+    where the refinement failed and the refined one without padding where it succeeded, and
+    adds the host-side `fallback="grid"`.
 
     Arguments:
         hypotheses: the current (coarse) hypotheses.
@@ -863,7 +1501,8 @@ def refine(
             Laplace covariance's principal axes (an explicit `Nodes` list); otherwise a product
             grid over the marginal SDs.
         priors: per hypothesis, a callable θ -> log prior pdf (θ holds fixed and grid
-            parameters), or None for the density implied by its grid (module docstring).
+            parameters), or None: the hypothesis' own density (`Hypothesis(prior=callable)`,
+            kept as `prior_pdf`), else the density implied by its grid (module docstring).
         solver: an optimistix minimiser; None: `LatticeNewton()` up to 6 covariance
             parameters, `optx.BFGS(rtol=1e-5, atol=1e-5)` beyond. `LatticeNewton` takes
             Newton steps from cubic fits on a lattice of points evaluated in one batched bank
@@ -875,8 +1514,9 @@ def refine(
             √(gᵀH⁻¹g), in posterior SDs (`LatticeNewton`: of its last step, i.e. the distance
             from the mode before that step; other solvers: at the optimum).
         mode_threshold: a secondary coarse local maximum counts when its weight is at least
-            this fraction of the top node's; the optimiser then also starts from it (up to 3
-            more starts), and distinct optima mean several modes: the coarse grid is kept.
+            this fraction of the top node's; the optimiser then also starts from it (up to
+            `max_starts` − 1 more starts), and distinct optima mean several modes: the coarse
+            grid is kept.
         structure: passed to `run_bank`.
         coarse: a `run_bank(hypotheses, ys, ts, save_nodes=True)` result to reuse for step 1,
             or one array per hypothesis of its final node log-weights (None: evaluate); by
@@ -892,7 +1532,7 @@ def refine(
             the posterior in u (along its principal axes where `rotate` applies), cut to the
             bounding box of the support, and move it to the grid posterior's mean and
             covariance until they settle (up to 6 batched passes): the truncated posterior,
-            status "truncated".
+            status "truncated". Host-side (its passes depend on the data): not traceable.
         fallback_nodes: cells per covariance axis of that grid.
 
     Returns (hypotheses, report): a refined hypothesis where the refinement succeeded and the
@@ -907,10 +1547,7 @@ def refine(
         raise ValueError(
             f"priors must have one entry per hypothesis ({len(hyps)}), got {len(priors)}"
         )
-    if not width > 0:
-        raise ValueError(f"width must be > 0, got {width}")
-    if rule not in ("regular", "gauss-hermite"):
-        raise ValueError(f"rule must be 'regular' or 'gauss-hermite', got {rule!r}")
+    _check_common(width, rule, max_starts)
     if fallback not in (None, "grid"):
         raise ValueError(f"fallback must be None or 'grid', got {fallback!r}")
     if int(fallback_nodes) != fallback_nodes or fallback_nodes < 2:
@@ -936,7 +1573,7 @@ def refine(
     else:
         coarse_lw = [None] * len(hyps)
     plans = _make_plans(hyps, structure, jnp.result_type(float))
-    out_h, entries = [], []
+    out_h, entries, outcomes = [], [], []
     for k, (h, plan) in enumerate(zip(hyps, plans, strict=True)):
         logw = None if coarse_lw[k] is None else np.asarray(coarse_lw[k], dtype=float)
         if logw is not None and logw.shape != (h.num_nodes,):
@@ -944,25 +1581,27 @@ def refine(
                 f"coarse log-weights of {h.name or k} must have shape ({h.num_nodes},), "
                 f"got {logw.shape}"
             )
-        nh, entry = _refine_one(
+        nh, entry, outcome = _refine_one(
             h, plan, logw, priors[k], ys_a, ts_a,
             num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
             max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
-            structure=structure, exact_hessian=exact_hessian, fallback=fallback,
-            fallback_nodes=int(fallback_nodes),
+            max_starts=max_starts, structure=structure, exact_hessian=exact_hessian,
+            fallback=fallback, fallback_nodes=int(fallback_nodes),
         )  # fmt: skip
         out_h.append(nh)
         entries.append(entry)
-    return out_h, RefineReport(tuple(entries), int(T))
+        if outcome is not None:
+            outcomes.append(outcome)
+    return out_h, RefineReport(tuple(entries), int(T), Refinement(tuple(outcomes)))
 
 
 def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotate, solver,
-                max_steps, newton_tol, mode_threshold, structure, exact_hessian, fallback,
-                fallback_nodes):  # fmt: skip
+                max_steps, newton_tol, mode_threshold, max_starts, structure, exact_hessian,
+                fallback, fallback_nodes):  # fmt: skip
     names = h.names
-    cov_axes, mean_axes = plan.cov_axes, plan.mean_axes
-    if not h.product and mean_axes:
-        cov_axes, mean_axes = (), mean_axes
+    why, spec = _prepare(h, plan, log_pdf, structure)
+    cov_axes = spec.cov_axes if spec is not None else ()
+    mean_axes = spec.mean_axes if spec is not None else plan.mean_axes
     cov_names = tuple(names[a] for a in cov_axes)
     mean_names = tuple(names[a] for a in mean_axes)
     kinds = tuple(_transform_of(h.axis_values[a], h.periods[a]) for a in cov_axes)
@@ -971,163 +1610,61 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         transforms=dict(zip(cov_names, kinds, strict=True)), start_theta=None, map_theta=None,
         map_u=None, laplace_cov_u=None, laplace_cov=None, laplace_sd=None, log_target=None,
         result=None, steps=None, newton_decrement=None, hessian_pd=None, multimodal=False,
-        modes=(), at_edge=False, num_nodes=h.num_nodes, log_pdf=log_pdf, message="",
+        modes=(), at_edge=False, num_nodes=h.num_nodes,
+        log_pdf=None if spec is None else spec.problem.log_pdf, message="",
     )  # fmt: skip
 
     def keep(status, message, **kw):
         return h, HypothesisRefinement(**{**base, **kw, "status": status, "message": message})
 
-    if not cov_axes:
-        return keep("no_covariance_axes", "only mean axes: the bank handles them exactly")
-    if log_pdf is None:
-        if not h.product:
-            return keep("no_prior_pdf", "an explicit node list needs priors= (a log pdf)")
-        if any(k == "angle" for k in kinds):
-            return keep("no_prior_pdf", "an angle covariance axis needs priors= (a log pdf)")
-        log_pdf = _grid_density(h, cov_axes, mean_axes)
-        base["log_pdf"] = log_pdf
-    nodes = {k: np.asarray(v) for k, v in h.nodes().items()}
+    if spec is None:
+        return (*keep(*why), None)
+    problem = spec.problem
+    opts = _options(
+        h, spec, num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
+        max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
+        max_starts=max_starts, exact_hessian=exact_hessian, fallback=fallback,
+    )  # fmt: skip
+    lw = None if logw is None else jnp.asarray(logw)
+    new_padded, oc = _refine_jit(spec, ys, ts, lw, opts)
+    oc = jax.device_get(oc)
+    code = result_name(oc.result)
 
-    # the objective: log p(θ_c | Y) + const in u, marginalised over the mean nodes
-    mean_vols = [_log_cell_volume(np.asarray(h.axis_values[a]), h.periods[a]) for a in mean_axes]
-    if mean_vols:
-        mesh = np.meshgrid(*mean_vols, indexing="ij")
-        mean_logvol = np.sum([m.reshape(-1) for m in mesh], axis=0)
-    else:
-        mean_logvol = np.zeros(1)
-    problem = _Problem(
-        h.model,
-        dict(h.fixed),
-        tuple(h.axis_values[a] for a in mean_axes),
-        jnp.asarray(mean_logvol),
-        log_pdf,
-        names,
-        cov_names,
-        mean_names,
-        tuple(h.periods[a] for a in mean_axes),
-        kinds,
-        structure,
-    )
-
-    # 1. coarse posterior over the covariance nodes: start, modes, edges
-    if h.product:
-        csize = tuple(h.shape[a] for a in cov_axes)
-        if logw is not None:
-            full = np.transpose(logw.reshape(h.shape), tuple(cov_axes) + tuple(mean_axes))
-            cov_lp = full.reshape(csize + (-1,))
-            top = np.max(cov_lp)
-            with np.errstate(divide="ignore"):
-                cov_lp = np.log(np.sum(np.exp(cov_lp - top), axis=-1)) + top
-        else:
-            # node mass = density in u × cell volume in u, all nodes in one batched pass
-            u_axes = [
-                np.asarray(_to_u(k, jnp.asarray(h.axis_values[a])), dtype=float)
-                for a, k in zip(cov_axes, kinds, strict=True)
-            ]
-            U = np.stack([m.reshape(-1) for m in np.meshgrid(*u_axes, indexing="ij")], -1)
-            lt = np.asarray(_node_log_targets(problem, jnp.asarray(U), ys, ts), dtype=float)
-            vol_u = [
-                _log_cell_volume(ua, h.periods[a] if k == "angle" else None)
-                for ua, a, k in zip(u_axes, cov_axes, kinds, strict=True)
-            ]
-            lv = sum(m.reshape(-1) for m in np.meshgrid(*vol_u, indexing="ij"))
-            cov_lp = (lt + lv).reshape(csize)
-        best = np.unravel_index(int(np.argmax(cov_lp)), csize)
-        start = {
-            n: float(np.asarray(h.axis_values[a])[i])
-            for n, a, i in zip(cov_names, cov_axes, best, strict=True)
+    def theta_of(u):
+        return {
+            n: float(_from_u(k, jnp.asarray(u[i])))
+            for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
         }
-        periodic = [h.periods[a] is not None for a in cov_axes]
-        at_edge = any(
-            (not periodic[j]) and csize[j] > 1 and best[j] in (0, csize[j] - 1)
-            for j in range(len(csize))
-        )
-        maxima = _local_maxima(cov_lp, periodic)
-        modes = []
-        for f in maxima:
-            rel = float(np.exp(cov_lp.reshape(-1)[f] - np.max(cov_lp)))
-            if rel >= mode_threshold:
-                ix = np.unravel_index(int(f), csize)
-                th = {
-                    n: float(np.asarray(h.axis_values[a])[i])
-                    for n, a, i in zip(cov_names, cov_axes, ix, strict=True)
-                }
-                modes.append((th, rel))
-        modes.sort(key=lambda m: -m[1])
-        spacing = np.array(
-            [_median_step(h.axis_values[a], k) for a, k in zip(cov_axes, kinds, strict=True)]
-        )
-    else:
-        if logw is None:
-            U = np.stack(
-                [np.asarray(_to_u(k, jnp.asarray(nodes[n])), dtype=float)
-                 for n, k in zip(cov_names, kinds, strict=True)], -1
-            )  # fmt: skip
-            logw = np.asarray(_node_log_targets(problem, jnp.asarray(U), ys, ts), dtype=float)
-        j = int(np.argmax(logw))
-        start = {n: float(nodes[n][j]) for n in cov_names}
-        at_edge, modes = False, [(start, 1.0)]
-        # the lattice starts at the list's typical step along each parameter
-        spacing = np.array(
-            [
-                _median_step(np.unique(nodes[n]), k) if k != "angle" else 1.0
-                for n, k in zip(cov_names, kinds, strict=True)
-            ]
-        )
-    base.update(start_theta=start, at_edge=at_edge, modes=tuple(modes), multimodal=len(modes) > 1)
 
-    # 2. optimise in u
-    if solver is None:  # the lattice grows as 5^d / 3^d: beyond 6 parameters, BFGS
-        solver = LatticeNewton() if len(cov_names) <= 6 else optx.BFGS(rtol=1e-5, atol=1e-5)
-    lattice = isinstance(solver, LatticeNewton)
-    if lattice and len(cov_names) > 6:
-        raise ValueError(
-            f"LatticeNewton handles up to 6 covariance parameters, {plan.label} has "
-            f"{len(cov_names)}: pass solver=optx.BFGS(...)"
-        )
-
-    def u_of(th):
-        return np.asarray(
-            [float(_to_u(k, jnp.asarray(th[n]))) for n, k in zip(cov_names, kinds, strict=True)]
-        )
-
-    def fit_from(th):
-        u0 = jnp.asarray(u_of(th))
-        if not lattice:
-            return jax.device_get(_fit(problem, u0, spacing, ys, ts, solver, int(max_steps)))
-        out = jax.device_get(
-            _minimise_lattice(problem, u0, jnp.asarray(spacing), ys, ts, solver, int(max_steps))
-        )
-        if exact_hessian:
-            _, g, H = jax.device_get(_derivatives(problem, jnp.asarray(out["u"]), ys, ts))
-            out = {**out, "grad": g, "hessian": H}
-        return out
-
-    fit = fit_from(start)
-    if len(modes) > 1:
-        # several coarse local maxima: optimise from each; distinct optima = several modes
-        # (coarse grids alias a curved ridge into separate maxima that share one optimum)
-        optima = [fit] + [fit_from(th) for th, _ in modes[1:4]]
-        if not _same_optimum(optima):
-            return keep(
-                "multimodal",
-                f"{len(modes)} separated coarse local maxima with weight ≥ {mode_threshold:g} of "
-                "the top lead to distinct optima: coarse grid kept",
-            )
-        base["multimodal"] = False
-        base["message"] = f"{len(modes)} coarse local maxima, one optimum"
-    u = np.asarray(fit["u"], dtype=float)
-    H = np.asarray(fit["hessian"], dtype=float)
-    grad = np.asarray(fit["grad"], dtype=float)
-    result = _result_names()[int(fit["code"])]
-    steps = int(fit["steps"])
-    theta_map = {
-        n: float(_from_u(k, u[i])) for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
-    }
+    start = theta_of(np.asarray(oc.start_u))
+    n_modes = int(oc.num_modes)
+    modes = [
+        (theta_of(np.asarray(oc.mode_u[i])), float(oc.mode_weight[i]))
+        for i in range(min(n_modes, oc.mode_u.shape[0]))
+    ]
     base.update(
-        map_theta=theta_map, map_u=u, result=result, steps=steps, log_target=float(fit["value"])
+        start_theta=start, at_edge=bool(oc.at_edge), modes=tuple(modes), multimodal=n_modes > 1
     )
+    if code == "multimodal":
+        return (*keep(
+            "multimodal",
+            f"{n_modes} separated coarse local maxima with weight ≥ {mode_threshold:g} of "
+            "the top lead to distinct optima: coarse grid kept",
+        ), oc)  # fmt: skip
+    if n_modes > 1:
+        base["multimodal"] = False
+        base["message"] = f"{n_modes} coarse local maxima, one optimum"
+    u = np.asarray(oc.map_u, dtype=float)
+    H = np.asarray(oc.hessian_u, dtype=float)
+    grad = np.asarray(oc.grad_u, dtype=float)
+    result = _result_names()[int(oc.optimiser_result)]
+    steps = int(oc.steps)
+    base.update(
+        map_theta=theta_of(u), map_u=u, result=result, steps=steps,
+        log_target=float(oc.log_target),
+    )  # fmt: skip
     mean_first = {names[a]: float(np.asarray(h.axis_values[a])[0]) for a in mean_axes}
+    spacing = np.asarray(spec.spacing, dtype=float)
 
     def truncated(c, cov, reason):
         """The local midpoint grid clipped to the support (fallback="grid")."""
@@ -1156,42 +1693,28 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         dg = np.diag(H) if np.all(np.isfinite(H)) else np.zeros(len(spacing))
         return np.diag(np.where(dg > 0, 1.0 / np.maximum(dg, 1e-300), spacing**2))
 
-    if lattice and bool(fit["boundary"]):
-        if fallback == "grid":
-            c = u if np.all(np.isfinite(u)) else u_of(start)
-            return truncated(c, diag_cov(H), "mode on the support's edge")
-        return keep(
+    grid_fb = fallback == "grid"
+    if code == "at_boundary":
+        if grid_fb:
+            c = u if np.all(np.isfinite(u)) else np.asarray(oc.start_u, dtype=float)
+            return (*truncated(c, diag_cov(H), "mode on the support's edge"), oc)
+        return (*keep(
             "at_boundary",
             "the posterior's mode lies on the edge of the prior's support (the optimiser's "
             "steps kept leaving it): no Laplace region, coarse grid kept",
-        )
-    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(H)) and np.all(np.isfinite(grad))):
-        return keep("nonfinite", "non-finite objective, gradient or Hessian at the optimum")
-    eig = np.linalg.eigvalsh(H)
-    # curvature below 1e-8 (a Laplace SD in u above 1e4) counts as flat, not as a mode
-    pd = bool(eig[0] > 1e-8 * max(abs(eig[-1]), 1.0))
-    if not pd and fallback == "grid" and lattice and not exact_hessian:
-        # a lattice fit with points outside the support can leave a direction unfitted
-        _, g2, H2 = jax.device_get(_derivatives(problem, jnp.asarray(u), ys, ts))
-        g2, H2 = np.asarray(g2, dtype=float), np.asarray(H2, dtype=float)
-        if np.all(np.isfinite(H2)) and np.all(np.isfinite(g2)):
-            e2 = np.linalg.eigvalsh(H2)
-            if e2[0] > 1e-8 * max(abs(e2[-1]), 1.0):
-                H, grad, eig, pd, exact_hessian = H2, g2, e2, True, True
-                base["message"] = "lattice Hessian not positive definite: autodiff Hessian"
+        ), oc)  # fmt: skip
+    if code == "nonfinite":
+        return (*keep("nonfinite", "non-finite objective, gradient or Hessian at the optimum"), oc)
+    pd = bool(oc.hessian_pd)
     base["hessian_pd"] = pd
-    if not pd and fallback == "grid":
-        return truncated(u, diag_cov(H), "−∇² log p not positive definite")
     if not pd:
-        dec = float(np.linalg.norm(grad))
-        base["newton_decrement"] = dec
-        return keep("hessian_not_pd", f"−∇² log p has eigenvalues {eig}: coarse grid kept")
-    C = np.linalg.inv(H)
-    C = 0.5 * (C + C.T)
-    if lattice and not exact_hessian:
-        dec = float(fit["decrement"])  # the last step's (its fit is at the pre-step centre)
-    else:
-        dec = float(math.sqrt(max(grad @ C @ grad, 0.0)))
+        if grid_fb:
+            return (*truncated(u, diag_cov(H), "−∇² log p not positive definite"), oc)
+        base["newton_decrement"] = float(np.linalg.norm(grad))
+        eig = np.linalg.eigvalsh(H) if np.all(np.isfinite(H)) else H
+        return (*keep("hessian_not_pd", f"−∇² log p has eigenvalues {eig}: coarse grid kept"), oc)
+    C = np.asarray(oc.laplace_cov_u, dtype=float)
+    dec = float(oc.decrement)
     J = np.diag([math.exp(u[i]) if k == "log" else 1.0 for i, k in enumerate(kinds)])
     Ct = J @ C @ J
     base.update(
@@ -1200,51 +1723,49 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         laplace_cov=Ct,
         laplace_sd={n: float(math.sqrt(Ct[i, i])) for i, n in enumerate(cov_names)},
     )
-    if (result != "successful" or dec > newton_tol) and fallback == "grid":
-        return truncated(u, C, f"optimiser: {result}, Newton decrement {dec:.3g} SD")
-    if result != "successful" or dec > newton_tol:
-        return keep(
+    if code == "not_converged":
+        if grid_fb:
+            return (*truncated(u, C, f"optimiser: {result}, Newton decrement {dec:.3g} SD"), oc)
+        return (*keep(
             "not_converged",
             f"optimiser: {result} after {steps} steps, Newton decrement {dec:.3g} SD",
-        )
-    for i, (a, k) in enumerate(zip(cov_axes, kinds, strict=True)):
-        if k == "angle" and 2 * width * math.sqrt(C[i, i]) > h.periods[a]:
-            return keep("too_wide", f"the Laplace region of {names[a]} spans more than a period")
-
-    # 3. new nodes in u, quadrature weights in u
-    counts = _counts(num_nodes, cov_names)
-    rules = [_rule_nodes(rule, c, width) for c in counts]
-    d = len(cov_names)
-    rotated = rotate and d >= 2 and not mean_axes
-    if rotated:
-        wv, V = np.linalg.eigh(C)
-        L = V * np.sqrt(wv)[None, :]
-        Z = np.stack(np.meshgrid(*[r[0] for r in rules], indexing="ij"), -1).reshape(-1, d)
-        logq = sum(
-            np.meshgrid(*[r[1] for r in rules], indexing="ij")[i].reshape(-1) for i in range(d)
-        ) + float(np.sum(np.log(np.sqrt(wv))))
-        U = u[None, :] + Z @ L.T
-    else:
-        sd_u = np.sqrt(np.diag(C))
-        axes_u = [u[i] + sd_u[i] * rules[i][0] for i in range(d)]
-        U = np.stack([m.reshape(-1) for m in np.meshgrid(*axes_u, indexing="ij")], -1)
-    logs = [i for i, k in enumerate(kinds) if k == "log"]
-    if not np.all(np.isfinite(U)) or (logs and np.max(np.abs(U[:, logs])) > 700):
-        return keep("too_wide", "the Laplace region overflows the parametrisation")
-    if rotated:
-        new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq)
-    else:
-        logq_axes = [rules[i][1] + math.log(sd_u[i]) for i in range(d)]
-        logq = sum(m.reshape(-1) for m in np.meshgrid(*logq_axes, indexing="ij"))
-        new = _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u)
-    lp_new = np.asarray(new.log_prior)
-    if fallback == "grid" and not np.all(np.isfinite(lp_new)):
-        return truncated(u, C, "Laplace nodes outside the prior's support")
-    if not np.any(np.isfinite(lp_new)):
-        return keep("nonfinite", "every refined node lies outside the prior's support")
+        ), oc)  # fmt: skip
+    if code == "too_wide":
+        return (*keep(
+            "too_wide",
+            "the Laplace region spans more than an angle's period or overflows the "
+            "parametrisation",
+        ), oc)  # fmt: skip
+    if grid_fb and not bool(oc.all_in_support):
+        return (*truncated(u, C, "Laplace nodes outside the prior's support"), oc)
+    if code == "outside_support":
+        return (*keep("nonfinite", "every refined node lies outside the prior's support"), oc)
+    new = _unpadded(h, spec, opts, oc)
     base["num_nodes"] = new.num_nodes
-    entry = HypothesisRefinement(**{**base, "status": "refined"})
-    return new, entry
+    return new, HypothesisRefinement(**{**base, "status": "refined"}), oc
+
+
+def _unpadded(h: Hypothesis, spec: _Spec, opts: _Options, oc: RefinedHypothesis) -> Hypothesis:
+    """The refined hypothesis (concrete, no padding) from a successful traced outcome."""
+    problem = spec.problem
+    names, cov_names = h.names, problem.cov_names
+    circ = {names[a]: h.periods[a] for a in spec.mean_axes if h.periods[a] is not None}
+    lw = np.asarray(oc.node_log_weights, dtype=float)  # (refined cov nodes, Mm)
+    if opts.rotated:
+        grid = Nodes({n: np.asarray(v) for n, v in zip(cov_names, oc.node_values, strict=True)})
+        w = lw[:, 0]
+    else:
+        axes = dict(zip(cov_names, (np.asarray(v) for v in oc.node_values), strict=True))
+        grid = {
+            n: axes[n] if n in axes else np.asarray(h.axis_values[a]) for a, n in enumerate(names)
+        }
+        mshape = tuple(h.shape[a] for a in spec.mean_axes) if h.product else ()
+        full = lw.reshape(tuple(opts.counts) + mshape)
+        order = spec.cov_axes + spec.mean_axes if h.product else tuple(range(len(cov_names)))
+        w = np.transpose(full, np.argsort(order)).reshape(-1)
+    new = Hypothesis(h.model, grid, name=h.name, fixed=dict(h.fixed), circular=circ)
+    new = eqx.tree_at(lambda x: x.log_prior, new, jnp.asarray(w))
+    return eqx.tree_at(lambda x: x.prior_pdf, new, problem.log_pdf, is_leaf=lambda x: x is None)
 
 
 def _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u=None):
@@ -1283,7 +1804,9 @@ def _new_hypothesis(h, problem, cov_axes, mean_axes, U, logq, axes_u=None):
                 grid[n] = np.asarray(_from_u(kinds[i], jnp.asarray(axes_u[i])))
             else:
                 grid[n] = np.asarray(h.axis_values[a])
-    return Hypothesis(h.model, grid, prior=qprior, name=h.name, fixed=dict(h.fixed), circular=circ)
+    new = Hypothesis(h.model, grid, prior=qprior, name=h.name, fixed=dict(h.fixed), circular=circ)
+    # a later refinement uses the original density, not the node-specific quadrature weights
+    return eqx.tree_at(lambda x: x.prior_pdf, new, problem.log_pdf)
 
 
 def _support_box(problem, mean_first, c, L, lo, hi, max_points=20000, passes=3):
