@@ -46,6 +46,8 @@ from ._bank import bank_summary as bank_summary
 from ._bank import bank_update as bank_update
 from ._bank import continue_bank as continue_bank
 from ._bank import run_bank as run_bank
+from ._bank import SharedEstimates as SharedEstimates
+from ._bank import shared_estimates as shared_estimates
 
 # Monte Carlo studies
 from .montecarlo import Metrics as Metrics
@@ -69,4 +71,8 @@ from .refine import RefineReport as RefineReport
 from .refine import refine as refine
 from .refine import refine_schedule as refine_schedule
 from .refine import run_refined as run_refined
+from .refine import Refinement as Refinement
+from .refine import RefinedHypothesis as RefinedHypothesis
+from .refine import RefineResult as RefineResult
+from .refine import refine_in_jit as refine_in_jit
 # isort: on

@@ -42,6 +42,12 @@ def _north_finding_parser(sub):
     p.add_argument("--json", default=None, help="write a machine-readable summary here")
     p.add_argument("--float32", action="store_true", help="single precision throughout")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine each run's sigma_w and Gauss-Markov (sigma, tau) grids on its record "
+        "(the heading stays on its grid)",
+    )
     return p
 
 
@@ -61,6 +67,7 @@ def _north_finding_config(args):
             sigma_w=args.sigma_w,
             drift=args.drift,
             hypotheses=args.hypotheses,
+            refine=bool(getattr(args, "refine", False)),
         )
     except ValueError as err:
         raise SystemExit(f"error: {err}") from err
@@ -115,6 +122,33 @@ def north_finding(args) -> int:
             f"{_fmt(None if ptrue is None else float(ptrue[i]), '.3f'):>8} "
             f"{_fmt(None if dec is None else float(dec[i]), '.2f'):>8}"
         )
+    print(
+        "adaptive = model average over the hypotheses; most probable hypothesis' estimate: "
+        + ", ".join(
+            f"{t[i]:.0f} s RMSE {summary['most_probable_rmse_deg'][i]:.2f} / SD "
+            f"{summary['most_probable_rms_sd_deg'][i]:.2f}"
+            for i in rows
+        )
+    )
+    print(
+        "true hypothesis' estimate (oracle, for comparison): "
+        + ", ".join(
+            f"{t[i]:.0f} s RMSE {summary['true_hypothesis_rmse_deg'][i]:.2f} / SD "
+            f"{summary['true_hypothesis_rms_sd_deg'][i]:.2f}"
+            for i in rows
+        )
+    )
+    if "sigma_w_rmse" in summary:
+        print(
+            "sigma_w (Wiener hypothesis), RMSE / RMS SD: "
+            + ", ".join(
+                f"{t[i]:.0f} s {summary['sigma_w_rmse'][i]:.3g} / "
+                f"{summary['sigma_w_rms_sd'][i]:.3g}"
+                for i in rows
+            )
+        )
+    if "refine_result_counts" in summary:
+        print(f"refinement results (runs): {summary['refine_result_counts']}")
     print(f"(wall time {wall:.1f} s, compile included)")
 
     if args.plot:
@@ -214,6 +248,11 @@ def _montecarlo_parser(sub):
     q.add_argument("--seed", type=int, default=0, help="run r uses fold_in(PRNGKey(seed), r)")
     q.add_argument("--float32", action="store_true", help="single precision throughout")
     q.add_argument("--chunk", type=int, default=32, help="runs per chunk / compiled batch (32)")
+    q.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine each run's sigma_w and Gauss-Markov (sigma, tau) grids on its record",
+    )
     q.add_argument("--resume", action="store_true", help="continue the study in --out")
     q.add_argument("--quiet", action="store_true", help="no progress line")
     q.add_argument(
@@ -270,6 +309,9 @@ def montecarlo(args) -> int:
         f"adaptive RMSE {q['rmse'][-1]:.3g} deg, RMS SD {q['rms_sd'][-1]:.3g} deg, "
         f"LSQ RMSE {res.quantities['lsq']['rmse'][-1]:.3g} deg"
     )
+    counts = nfm.refine_counts(res, cfg)
+    if counts:
+        print(f"refinement results over {res.runs} runs: {counts}")
     print(f"report: adaptive-jax report {args.out} --plot study.png --json study.json")
     return 0
 

@@ -965,6 +965,12 @@ def _prepare(h: Hypothesis, plan, log_pdf, structure: str):
     """The `_Spec` of one hypothesis, or (status, message) when it cannot be refined. Needs
     concrete grid values (the coarse grid is configuration; only the record is traced)."""
     names = h.names
+    if any(isinstance(x, jax.core.Tracer) for x in (*h.axis_values, h.log_prior)):
+        raise ValueError(
+            f"hypothesis {plan.label!r}: its grid and prior weights must be concrete arrays, got "
+            "traced ones; build the hypotheses outside the traced function (the grid is "
+            "configuration, only the record is traced)"
+        )
     cov_axes, mean_axes = plan.cov_axes, plan.mean_axes
     if not h.product and mean_axes:
         cov_axes = ()
@@ -1443,7 +1449,10 @@ def refine_in_jit(
     plans = _make_plans(hyps, structure, jnp.result_type(float))
     out, entries = [], []
     for k, (h, plan) in enumerate(zip(hyps, plans, strict=True)):
-        why, spec = _prepare(h, plan, priors[k], structure)
+        # the grid is configuration: its derived constants are computed now, even inside a
+        # traced function (they must not become part of the traced program)
+        with jax.ensure_compile_time_eval():
+            why, spec = _prepare(h, plan, priors[k], structure)
         if spec is None:
             out.append(h)
             continue
@@ -1995,3 +2004,21 @@ def run_refined(
         kw.setdefault("structure", run_bank_kwargs["structure"])
     hyps, reports = refine_schedule(hypotheses, ys, ts, refine_at=refine_at, priors=priors, **kw)
     return run_bank(hyps, ys, ts, **run_bank_kwargs), reports
+
+
+def _run_bank_refined(hypotheses, ys, ts, opts: dict, bank_kwargs: dict) -> BankResult:
+    """`run_bank(..., refine=opts)`: the traceable refinement and the bank on its grids, or
+    with `refine_at` / `fallback` the host-side schedule (`run_refined`)."""
+    opts = dict(opts)
+    refine_at = opts.pop("refine_at", None)
+    priors = opts.pop("priors", None)
+    opts.setdefault("structure", bank_kwargs.get("structure", "auto"))
+    if refine_at is not None or opts.get("fallback") is not None:
+        res, reports = run_refined(
+            hypotheses, ys, ts, refine_at=refine_at, priors=priors, refine_kwargs=opts,
+            **bank_kwargs,
+        )  # fmt: skip
+        return dataclasses.replace(res, refinement=tuple(r.outcome for r in reports))
+    hyps, outcome = refine_in_jit(hypotheses, ys, ts, priors=priors, **opts)
+    res = run_bank(hyps, ys, ts, **bank_kwargs)
+    return dataclasses.replace(res, refinement=(outcome,))

@@ -47,10 +47,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _models as md
-from .._bank import run_bank
+from .._bank import run_bank, shared_estimates
 from .._filter import kalman_filter, simulate
 
-__all__ = ["NorthFinding", "heading_bound", "run_study", "simulate", "summarise"]
+__all__ = [
+    "NorthFinding",
+    "heading_bound",
+    "refine_options",
+    "run_study",
+    "simulate",
+    "summarise",
+]
 from .._grid import Hypothesis, circular_axis, log_axis
 from ..baselines import running_lsq
 
@@ -80,6 +87,9 @@ class NorthFinding:
     n_markov_tau: int = 11
     markov_tau_range: tuple = (0.1, 10.0)
     save_every_s: float = 1.0
+    # grid refinement of the covariance axes on each record (σ_w; σ_m, τ), heading untouched
+    refine: bool = False
+    refine_width: float = 8.0  # half-width of the refined regular grids, in Laplace SDs
 
     def __post_init__(self):
         for name in ("duration_s", "dt_s", "sigma_v", "bias_sd", "markov_tau_s", "save_every_s"):
@@ -100,6 +110,8 @@ class NorthFinding:
             raise ValueError("duration_s must cover at least two samples")
         if self.save_stride < 1:
             raise ValueError("save_every_s must be at least one sample")
+        if not (math.isfinite(self.refine_width) and self.refine_width > 0):
+            raise ValueError(f"refine_width must be finite and > 0, got {self.refine_width}")
 
     # derived quantities -----------------------------------------------------------------
     @property
@@ -230,20 +242,57 @@ def cfg_dtype():
     return jnp.result_type(float)
 
 
+def refine_options(cfg: NorthFinding) -> dict:
+    """`run_bank(..., refine=...)` options of the job: per hypothesis as many refined nodes
+    per covariance axis as the coarse grid has (so the fallback onto the coarse grid needs no
+    padding and the refined bank costs what the fixed one does), on a regular grid over
+    ±`refine_width` Laplace SDs of the whole record's posterior. Regular rather than
+    Gauss–Hermite: the posterior at the early saved steps is wider than the record's, and a
+    regular grid ±8 SDs wide still holds it (σ_w: 0.7 SD spacing; σ_m, τ: 1.6 SD) where 7
+    Gauss–Hermite nodes reach ±3.8 SDs only. One optimiser start (`max_starts=1`): extra starts
+    would run in every record under `vmap`; the number of coarse maxima is still reported."""
+    return dict(
+        num_nodes={
+            "sigma_w": cfg.n_sigma_w,
+            "markov_sigma": cfg.n_markov_sigma,
+            "markov_tau": cfg.n_markov_tau,
+        },
+        rule="regular",
+        width=cfg.refine_width,
+        max_starts=1,
+    )
+
+
 def estimate_run(cfg: NorthFinding, K, ys):
-    """Adaptive bank and both LSQ baselines on one record; values at the saved steps."""
+    """Adaptive bank and both LSQ baselines on one record; values at the saved steps.
+
+    Heading (deg, no oracle): `error_deg` / `sd_deg` the model average over the hypotheses
+    (`adaptive_jax.shared_estimates`: K is on both grids), `map_error_deg` / `map_sd_deg` the
+    estimate of the most probable hypothesis at each saved step (the paper's rule), and
+    `true_hyp_error_deg` / `true_hyp_sd_deg` the true hypothesis' (an oracle: it needs the
+    truth, kept for comparison). σ_w (and σ_m, τ with both hypotheses): the posterior under
+    its own hypothesis. With `cfg.refine`, the bank runs on grids refined on the record
+    (`refine_result_<hypothesis>`: its `RefineResult` code, 0 = refined).
+    """
     ts = cfg.times().astype(ys.dtype)
-    res = run_bank(cfg.hypotheses_list(), ys, ts, save_every=cfg.save_stride)
+    with jax.ensure_compile_time_eval():  # the grids are configuration, even inside a trace
+        hyps = cfg.hypotheses_list()
+    res = run_bank(
+        hyps, ys, ts, save_every=cfg.save_stride, refine=refine_options(cfg) if cfg.refine else None
+    )
     idx = res.saved_steps
     k = cfg.true_index if cfg.true_index is not None else 0
-    Khat = res.theta_mean[k]["K"]
-    Ksd = res.theta_sd[k]["K"]
+    shared = shared_estimates(res, params=("K",))
+    deg = 180.0 / math.pi
     lsq = running_lsq(ys, ts, cfg.omega)
     lsq_t = running_lsq(ys, ts, cfg.omega, trend=True)
-    deg = 180.0 / math.pi
-    return dict(
-        error_deg=wrap_deg((Khat - K) * deg),
-        sd_deg=Ksd * deg,
+    out = dict(
+        error_deg=wrap_deg((shared.average_theta_mean["K"] - K) * deg),
+        sd_deg=shared.average_theta_sd["K"] * deg,
+        map_error_deg=wrap_deg((shared.best_theta_mean["K"] - K) * deg),
+        map_sd_deg=shared.best_theta_sd["K"] * deg,
+        true_hyp_error_deg=wrap_deg((res.theta_mean[k]["K"] - K) * deg),
+        true_hyp_sd_deg=res.theta_sd[k]["K"] * deg,
         lsq_error_deg=wrap_deg((lsq.heading[idx] - K) * deg),
         lsq_trend_error_deg=wrap_deg((lsq_t.heading[idx] - K) * deg),
         lsq_sd_deg=lsq.heading_sd[idx] * deg,
@@ -251,9 +300,19 @@ def estimate_run(cfg: NorthFinding, K, ys):
         sigma_w_mean=res.theta_mean[0]["sigma_w"],
         sigma_w_sd=res.theta_sd[0]["sigma_w"],
         probabilities=res.probabilities,
+        log_evidence=res.log_evidence,
         decision=res.decision,
         decision_step=res.decision_step,
     )
+    if cfg.hypotheses == "both":
+        for n in ("markov_sigma", "markov_tau"):
+            out[f"{n}_mean"] = res.theta_mean[1][n]
+            out[f"{n}_sd"] = res.theta_sd[1][n]
+    if cfg.refine:  # scalars per run (a study keeps them among its per-run final values)
+        ref = res.refinement[0]
+        for n in cfg.hypothesis_names:
+            out[f"refine_result_{n}"] = ref[n].result._value
+    return out
 
 
 def saved_times(cfg: NorthFinding) -> np.ndarray:
@@ -303,6 +362,21 @@ def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, pr
     return res.per_run
 
 
+def _code_counts(runs: dict, names) -> dict:
+    """{hypothesis: {RefineResult name: number of runs}} from the per-run codes
+    `refine_result_<hypothesis>` (R,)."""
+    from ..refine import result_codes
+
+    by_code = {v: k for k, v in result_codes().items()}
+    out = {}
+    for n in names:
+        vals, counts = np.unique(np.asarray(runs[f"refine_result_{n}"]), return_counts=True)
+        out[n] = {
+            by_code.get(int(v), str(int(v))): int(c) for v, c in zip(vals, counts, strict=True)
+        }
+    return out
+
+
 def summarise(cfg: NorthFinding, runs: dict, bound_rad=None) -> dict:
     """Accuracy curves over runs at the saved steps (units in the key names)."""
     t = saved_times(cfg)
@@ -324,7 +398,17 @@ def summarise(cfg: NorthFinding, runs: dict, bound_rad=None) -> dict:
         "bound_deg": bound,
         "sigma_w_posterior_mean": np.mean(runs["sigma_w_mean"], axis=0),
         "adaptive_max_abs_error_deg": np.max(np.abs(runs["error_deg"]), axis=0),
+        "most_probable_rmse_deg": rms(runs["map_error_deg"]),
+        "most_probable_rms_sd_deg": rms(runs["map_sd_deg"]),
+        "true_hypothesis_rmse_deg": rms(runs["true_hyp_error_deg"]),
+        "true_hypothesis_rms_sd_deg": rms(runs["true_hyp_sd_deg"]),
     }
+    if cfg.drift == "wiener":
+        err = np.asarray(runs["sigma_w_mean"], dtype=float) - cfg.sigma_w
+        out["sigma_w_rmse"] = rms(err)
+        out["sigma_w_rms_sd"] = rms(runs["sigma_w_sd"])
+    if cfg.refine:
+        out["refine_result_counts"] = _code_counts(runs, cfg.hypothesis_names)
     k = cfg.true_index
     if k is not None:
         out["true_hypothesis_probability_mean"] = np.mean(runs["probabilities"][:, :, k], 0)

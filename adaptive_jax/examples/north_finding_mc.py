@@ -3,9 +3,18 @@
 One run = `north_finding.simulate_run` (uniform random true heading) + `estimate_run` (the
 adaptive bank and both LSQ baselines) at a `NorthFinding` config. Quantities:
 
-- adaptive: heading error (wrapped to (−180, 180] deg) and the bank's computed SD;
+- adaptive: heading error (wrapped to (−180, 180] deg) and computed SD of the model average over
+  the hypotheses (no oracle); adaptive_most_probable: the most probable hypothesis' estimate at
+  each saved step (the paper's rule); adaptive_true_hypothesis: the true hypothesis' estimate
+  (an oracle: it needs the truth; for comparison only);
 - lsq, lsq_trend: least squares on [cos, sin, 1] and [cos, sin, 1, t], errors and formal SDs;
-- sigma_w (Wiener truth only): posterior mean of σ_w − true σ_w and its posterior SD, deg/s.
+- sigma_w (Wiener truth only): posterior mean of σ_w − true σ_w and its posterior SD, deg/s;
+  markov_sigma, markov_tau (Gauss–Markov truth, both hypotheses): alike under h2.
+
+With `cfg.refine` every run refines its own grids (`north_finding.refine_options`) inside the
+compiled batch; each run stores its `RefineResult` code per hypothesis as
+`refine_result_<hypothesis>`, and
+`refine_counts(result)` counts them over the study's runs.
 
 The exact Cramér–Rao bound of the heading (`heading_bound`, deg, at the saved steps) is stored
 in study.json as extra["bounds"]["adaptive"] when the study is created.
@@ -30,6 +39,9 @@ def run_fn(cfg: nf.NorthFinding):
         out["heading_true"] = K
         if cfg.drift == "wiener":
             out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
+        elif cfg.hypotheses == "both":
+            out["markov_sigma_error"] = out["markov_sigma_mean"] - cfg.markov_sigma
+            out["markov_tau_error"] = out["markov_tau_mean"] - cfg.markov_tau_s
         return out
 
     return one
@@ -43,11 +55,16 @@ def saved_steps(cfg: nf.NorthFinding) -> np.ndarray:
 def metrics(cfg: nf.NorthFinding) -> Metrics:
     q = {
         "adaptive": Quantity("error_deg", "sd_deg", "deg"),
+        "adaptive_most_probable": Quantity("map_error_deg", "map_sd_deg", "deg"),
+        "adaptive_true_hypothesis": Quantity("true_hyp_error_deg", "true_hyp_sd_deg", "deg"),
         "lsq": Quantity("lsq_error_deg", "lsq_sd_deg", "deg"),
         "lsq_trend": Quantity("lsq_trend_error_deg", "lsq_trend_sd_deg", "deg"),
     }
     if cfg.drift == "wiener":
         q["sigma_w"] = Quantity("sigma_w_error", "sigma_w_sd", "deg/s")
+    elif cfg.hypotheses == "both":
+        q["markov_sigma"] = Quantity("markov_sigma_error", "markov_sigma_sd", "deg/s")
+        q["markov_tau"] = Quantity("markov_tau_error", "markov_tau_sd", "s")
     return Metrics(
         quantities=q,
         probabilities="probabilities",
@@ -66,7 +83,16 @@ def settings(cfg: nf.NorthFinding, seed: int) -> dict:
 
 def bound_extra(cfg: nf.NorthFinding) -> dict:
     b = np.degrees(np.asarray(nf.heading_bound(cfg)))[saved_steps(cfg)]
-    return {"bounds": {"adaptive": b.tolist()}, "bound_label": "Cramér–Rao bound"}
+    bounds = {n: b.tolist() for n in ("adaptive", "adaptive_most_probable")}
+    return {"bounds": bounds, "bound_label": "Cramér–Rao bound"}
+
+
+def refine_counts(result, cfg: nf.NorthFinding) -> dict:
+    """{hypothesis: {RefineResult name: runs}} over a refined study's runs (from the per-run
+    final values), or {} for a fixed-grid study."""
+    if not cfg.refine:
+        return {}
+    return nf._code_counts(result.final, cfg.hypothesis_names)
 
 
 def study(cfg: nf.NorthFinding, runs: int, seed: int = 0, *, bound: bool = True, **kwargs):
