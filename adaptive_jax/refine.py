@@ -67,7 +67,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._bank import BankResult, _make_plans, run_bank
+from ._bank import BankResult, _make_plans, _record_dtype, run_bank
 from ._grid import Hypothesis, Nodes, _log_cell_volume
 
 __all__ = [
@@ -430,7 +430,7 @@ class _Problem(eqx.Module):
         top = jax.lax.stop_gradient(jnp.max(total))
         top = jnp.where(jnp.isfinite(top), top, 0.0)
         lse = jnp.log(jnp.sum(jnp.exp(total - top))) + top
-        return lse + _log_jac(self.kinds, u)
+        return (lse + _log_jac(self.kinds, u)).astype(u.dtype)
 
 
 def _fwd_value_grad(fn):
@@ -644,7 +644,7 @@ class LatticeNewton(optx.AbstractMinimiser):
         centre = int(np.flatnonzero(np.all(Zl == 0, axis=1))[0])
         h = state.h
         U = y[None, :] + (h * jnp.asarray(Zl, dt)) @ state.A.T
-        F = jax.vmap(lambda u: fn(u, args)[0])(U)
+        F = jax.vmap(lambda u: fn(u, args)[0])(U).astype(dt)
         fin = jnp.isfinite(F)
         F0 = jnp.min(jnp.where(fin, F, jnp.inf))
         dF = jnp.where(fin, F - F0, 0.0)
@@ -961,9 +961,10 @@ class _Spec(eqx.Module):
     label: str = eqx.field(static=True)  # the hypothesis' bank label
 
 
-def _prepare(h: Hypothesis, plan, log_pdf, structure: str):
+def _prepare(h: Hypothesis, plan, log_pdf, structure: str, dtype):
     """The `_Spec` of one hypothesis, or (status, message) when it cannot be refined. Needs
-    concrete grid values (the coarse grid is configuration; only the record is traced)."""
+    concrete grid values (the coarse grid is configuration; only the record is traced).
+    `dtype`: the record's (the optimisation runs in it: float32 data, float32 lattice)."""
     names = h.names
     if any(isinstance(x, jax.core.Tracer) for x in (*h.axis_values, h.log_prior)):
         raise ValueError(
@@ -1037,9 +1038,9 @@ def _prepare(h: Hypothesis, plan, log_pdf, structure: str):
     spec = _Spec(
         h=h,
         problem=problem,
-        coarse_u=jnp.asarray(U),
-        coarse_u_logvol=jnp.asarray(lv),
-        spacing=jnp.asarray(np.asarray(spacing, dtype=float)),
+        coarse_u=jnp.asarray(U, dtype),
+        coarse_u_logvol=jnp.asarray(lv, dtype),
+        spacing=jnp.asarray(np.asarray(spacing, dtype=float), dtype),
         mean_theta=mean_theta,
         mean_logvol=jnp.asarray(mean_logvol),
         cov_axes=tuple(cov_axes),
@@ -1452,7 +1453,7 @@ def refine_in_jit(
         # the grid is configuration: its derived constants are computed now, even inside a
         # traced function (they must not become part of the traced program)
         with jax.ensure_compile_time_eval():
-            why, spec = _prepare(h, plan, priors[k], structure)
+            why, spec = _prepare(h, plan, priors[k], structure, _record_dtype(ys))
         if spec is None:
             out.append(h)
             continue
@@ -1608,7 +1609,7 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
                 max_steps, newton_tol, mode_threshold, max_starts, structure, exact_hessian,
                 fallback, fallback_nodes):  # fmt: skip
     names = h.names
-    why, spec = _prepare(h, plan, log_pdf, structure)
+    why, spec = _prepare(h, plan, log_pdf, structure, _record_dtype(ys))
     cov_axes = spec.cov_axes if spec is not None else ()
     mean_axes = spec.mean_axes if spec is not None else plan.mean_axes
     cov_names = tuple(names[a] for a in cov_axes)

@@ -1,28 +1,33 @@
-"""Fixed grids against refined grids (adaptive_jax.refine), DESIGN.md §5.
+"""Fixed against refined grids at Monte Carlo scale, on the same simulated runs.
 
-Two problems, Monte Carlo over records simulated at a fixed truth:
+The north-finding job (`examples.north_finding`, default 300 s, Wiener truth, both drift
+hypotheses unless --hypotheses wiener): every run r (key fold_in(PRNGKey(seed), r)) goes
+through the fixed-grid bank and through the refined bank (`NorthFinding(refine=True)`: each run
+refines its σ_w and (σ_m, τ) grids on its own record inside the compiled batch,
+`run_bank(..., refine=...)`; the heading stays on its grid), both as `jax.jit(jax.vmap(...))`
+over chunks of runs. Per estimator, at every saved step, over the runs where it is finite:
 
-- "north": the north-finding Wiener hypothesis (examples.north_finding.NorthFinding,
-  hypotheses="wiener"); the σ_w axis is fixed (log-spaced over sigma_w_range, log-uniform prior)
-  or refined from a 5-node coarse grid; the heading axis (a mean axis) is untouched;
-- "gm": Gauss–Markov (σ, τ) + white noise; both axes fixed (n × n) or refined (n × n rotated
-  Gauss–Hermite nodes) from a 5 × 5 coarse grid.
+- σ_w under the Wiener hypothesis (Wiener truth): RMSE, RMS SD, RMSE / RMS SD with its Monte
+  Carlo interval ratio × (1 ± 1.96/√(2n)), mean NEES with its χ² interval;
+- heading K, model average over the hypotheses (no oracle) and the true hypothesis' (oracle):
+  the same, and the Cramér–Rao bound;
+- log-evidence of the Wiener hypothesis against a fine fixed reference grid (`--ref-nodes`
+  σ_w cells tiling the same support, the same heading grid) on the first `--ref-runs` runs:
+  RMS and max error;
+- per-run time (warm: compile excluded, measured apart), and per hypothesis how many runs each
+  `RefineResult` code took.
 
-Per grid: RMSE of the posterior mean θ̂ (relative to the truth), RMS of the reported posterior SD,
-their ratio (calibration), RMSE of the filtered state x̂ at the end (RMS over its components;
-north finding also the heading K, in degrees), RMS log-evidence error against a very fine fixed
-grid, and warm wall
-time per record (refined: `refine` — coarse posterior, optimisation, Laplace grid — plus the
-bank pass on the refined grid; compile excluded by timing runs after the first). Refined rows
-use the default solver (`LatticeNewton`); "refined-bfgs" rows use optimistix BFGS on
-forward-mode gradients with the autodiff Hessian, for comparison.
+`--known-theta` adds the bank with the true drift parameters known (the true hypothesis' grid
+is the single true node): the heading posterior given θ, against which the heading calibration
+of the fixed and refined banks is read.
 
-    python benchmarks/grid_vs_refinement.py [--runs 20] [--problems north gm] [--png PATH]
+    python benchmarks/grid_vs_refinement.py [--runs 500] [--chunk 16] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -33,241 +38,225 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import optimistix as optx  # noqa: E402
 
-import adaptive_jax as aj  # noqa: E402
-from adaptive_jax.examples.north_finding import NorthFinding  # noqa: E402
-from adaptive_jax.refine import refine  # noqa: E402
-
-
-def log_uniform(names_ranges):
-    log_norm = sum(math.log(math.log(hi / lo)) for lo, hi in names_ranges.values())
-
-    def prior(th):
-        lp = -log_norm
-        ok = True
-        for k, (lo, hi) in names_ranges.items():
-            lp = lp - jnp.log(th[k])
-            ok = ok & (th[k] >= lo) & (th[k] <= hi)
-        return jnp.where(ok, lp, -jnp.inf)
-
-    return prior
+from adaptive_jax._bank import run_bank  # noqa: E402
+from adaptive_jax.examples import north_finding as nf  # noqa: E402
+from adaptive_jax.examples import north_finding_mc as nfm  # noqa: E402
+from adaptive_jax.montecarlo import chi2_quantile, ratio_interval  # noqa: E402
 
 
-def log_midpoints(lo, hi, num):
-    du = math.log(hi / lo) / num
-    return np.exp(math.log(lo) + (np.arange(num) + 0.5) * du)
+def stats(err, sd):
+    """RMSE, RMS SD, ratio and its interval, NEES and its χ² interval per saved step."""
+    err = np.asarray(err, dtype=float)
+    sd = np.asarray(sd, dtype=float)
+    ok = np.isfinite(err) & np.isfinite(sd) & (sd > 0)
+    n = ok.sum(0)
+    e2 = np.where(ok, err, 0.0) ** 2
+    s2 = np.where(ok, sd, 1.0) ** 2
+    rmse = np.sqrt(e2.sum(0) / n)
+    rms_sd = np.sqrt(np.where(ok, s2, 0.0).sum(0) / n)
+    ratio = rmse / rms_sd
+    lo, hi = ratio_interval(ratio, n)
+    nees = np.where(ok, e2 / s2, 0.0).sum(0) / n
+    nn = int(n.min())
+    return dict(
+        count=n,
+        rmse=rmse,
+        rms_sd=rms_sd,
+        ratio=ratio,
+        ratio_lo=lo,
+        ratio_hi=hi,
+        nees=nees,
+        nees_lo=chi2_quantile(0.025, nn) / nn,
+        nees_hi=chi2_quantile(0.975, nn) / nn,
+    )
 
 
-def timed(fn):
+def reference_cfg(cfg: nf.NorthFinding, nodes: int) -> nf.NorthFinding:
+    """The Wiener hypothesis alone on `nodes` log-spaced σ_w nodes whose cells tile exactly the
+    support of the coarse grid's implied log-uniform prior (its outer cell edges)."""
+    lo, hi = cfg.sigma_w_range
+    half = 0.5 * math.log(hi / lo) / (cfg.n_sigma_w - 1)
+    a, b = math.log(lo) - half, math.log(hi) + half
+    du = (b - a) / nodes
+    return dataclasses.replace(
+        cfg,
+        hypotheses="wiener",
+        n_sigma_w=nodes,
+        sigma_w_range=(math.exp(a + du / 2), math.exp(b - du / 2)),
+        refine=False,
+    )
+
+
+def known_theta_cfg(cfg: nf.NorthFinding) -> nf.NorthFinding:
+    """The true hypothesis' covariance parameters known: its grid is the single true node
+    (the heading, and the other hypothesis' grid, as in `cfg`). Its heading posterior is then
+    the exact one given θ: calibrated on average over the uniformly drawn headings, which
+    separates the effect of not knowing θ from that of the grid."""
+    if cfg.drift == "wiener":
+        return dataclasses.replace(cfg, n_sigma_w=1, sigma_w_range=(cfg.sigma_w, cfg.sigma_w))
+    return dataclasses.replace(
+        cfg,
+        n_markov_sigma=1,
+        markov_sigma_range=(cfg.markov_sigma, cfg.markov_sigma),
+        n_markov_tau=1,
+        markov_tau_range=(cfg.markov_tau_s, cfg.markov_tau_s),
+    )
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=500)
+    ap.add_argument("--chunk", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--duration", type=float, default=300.0)
+    ap.add_argument("--drift", choices=("wiener", "markov"), default="wiener")
+    ap.add_argument("--hypotheses", choices=("both", "wiener"), default="both")
+    ap.add_argument("--ref-runs", type=int, default=16)
+    ap.add_argument("--ref-nodes", type=int, default=400)
+    ap.add_argument("--time-budget", type=float, default=None, help="stop after this many s")
+    ap.add_argument(
+        "--known-theta",
+        action="store_true",
+        help="also the bank with the true hypothesis' drift parameters known (one node)",
+    )
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    base = nf.NorthFinding(duration_s=args.duration, drift=args.drift, hypotheses=args.hypotheses)
+    cfgs = {"fixed": base, "refined": dataclasses.replace(base, refine=True)}
+    if args.known_theta:
+        cfgs["known_theta"] = known_theta_cfg(base)
+    ref_cfg = reference_cfg(base, args.ref_nodes)
+    root = jax.random.PRNGKey(args.seed)
+    t_saved = nf.saved_times(base)
+
+    fns = {name: jax.jit(jax.vmap(nfm.run_fn(c))) for name, c in cfgs.items()}
+    ts_ref = ref_cfg.times()
+    ref_hyps = ref_cfg.hypotheses_list()
+
+    def ref_one(key):
+        _, _, ys = nf.simulate_run(base, key)
+        return run_bank(ref_hyps, ys, ts_ref, save_every=base.save_stride).log_evidence[:, 0]
+
+    ref_fn = jax.jit(jax.vmap(ref_one))
+
+    def keys_of(lo, n):
+        return jax.vmap(lambda r: jax.random.fold_in(root, r))(jnp.arange(lo, lo + n))
+
+    compile_s, per_run, outs = {}, {n: [] for n in fns}, {n: [] for n in fns}
+    k0 = keys_of(0, args.chunk)
+    for name, f in fns.items():
+        t = time.perf_counter()
+        fns[name] = f.lower(k0).compile()
+        compile_s[name] = time.perf_counter() - t
+        print(f"compiled {name} in {compile_s[name]:.1f} s", flush=True)
+    t_start = time.perf_counter()
+    done = 0
+    while done < args.runs:
+        n = min(args.chunk, args.runs - done)
+        keys = keys_of(done, args.chunk)  # a constant batch shape; the tail is dropped
+        for name, f in fns.items():
+            t = time.perf_counter()
+            out = jax.block_until_ready(f(keys))
+            per_run[name].append((time.perf_counter() - t) / args.chunk)
+            outs[name].append({k: np.asarray(v)[:n] for k, v in out.items()})
+        done += n
+        el = time.perf_counter() - t_start
+        print(f"{done}/{args.runs} runs, {el:.0f} s", flush=True)
+        if args.time_budget is not None and el > args.time_budget:
+            print(f"time budget reached: {done} runs", flush=True)
+            break
+    R = done
+    data = {n: {k: np.concatenate([o[k] for o in v]) for k in v[0]} for n, v in outs.items()}
+
+    # fine reference log-evidence of the Wiener hypothesis on the first runs
+    nref = min(args.ref_runs, R)
     t = time.perf_counter()
-    out = fn()
-    jax.block_until_ready(jax.tree.leaves(out))
-    return out, time.perf_counter() - t
+    ref = np.concatenate(
+        [np.asarray(ref_fn(keys_of(lo, min(8, nref - lo)))) for lo in range(0, nref, 8)]
+    )
+    ref_s = time.perf_counter() - t
 
+    bound = np.degrees(np.asarray(nf.heading_bound(base)))[nfm.saved_steps(base)]
+    report = {
+        "settings": {**vars(args), "runs_done": R},
+        "time_s": t_saved.tolist(),
+        "compile_s": compile_s,
+        "reference_s": ref_s,
+        "per_run_s": {n: float(np.median(v)) for n, v in per_run.items()},
+        "bound_deg": bound.tolist(),
+        "estimators": {},
+    }
+    wi = base.hypothesis_names.index("wiener")
+    for name, d in data.items():
+        est = {
+            "heading_model_average": stats(d["error_deg"], d["sd_deg"]),
+            "heading_most_probable": stats(d["map_error_deg"], d["map_sd_deg"]),
+            "heading_true_hypothesis": stats(d["true_hyp_error_deg"], d["true_hyp_sd_deg"]),
+        }
+        if base.drift == "wiener":
+            est["sigma_w"] = stats(d["sigma_w_error"], d["sigma_w_sd"])
+        else:
+            for p in ("markov_sigma", "markov_tau"):
+                if f"{p}_error" in d:
+                    est[p] = stats(d[f"{p}_error"], d[f"{p}_sd"])
+        lz = d["log_evidence"][:nref, :, wi]
+        dz = lz - ref
+        est["log_evidence_error"] = {
+            "runs": nref,
+            "rms": np.sqrt(np.mean(dz**2, 0)),
+            "max_abs": np.max(np.abs(dz), 0),
+        }
+        if cfgs[name].refine:
+            est["refine_result_counts"] = nf._code_counts(d, base.hypothesis_names)
+        report["estimators"][name] = est
 
-def evaluate(problem, runs, fixed_sizes, refined_sizes, fine_size):
-    """Per method: dict of arrays over runs (errors, sds, log-evidence, times)."""
-    names = problem["names"]
-    truth = problem["truth"]
-    prior = problem["prior"]
-    out = {}
-
-    def record(key, r, logz_ref, wall, run, truth_x):
-        d = out.setdefault(key, {"err": [], "sd": [], "dz": [], "time": [], "x": [], "k": []})
-        # the filtered state at the end against the simulated one (RMS over its components)
-        dx = np.asarray(r.x_mean[0][-1]) - truth_x["x"]
-        d["x"].append(float(np.sqrt(np.mean(dx**2))))
-        if truth_x.get("K") is not None:  # the heading (a mean axis), wrapped, in degrees
-            dk = float(r.theta_mean[0]["K"][-1]) - truth_x["K"]
-            d["k"].append(math.degrees((dk + math.pi) % (2 * math.pi) - math.pi))
-        d["err"].append([float(r.theta_mean[0][k][-1]) / truth[k] - 1 for k in names])
-        d["sd"].append([float(r.theta_sd[0][k][-1]) / truth[k] for k in names])
-        d["dz"].append(float(r.log_evidence[-1, 0]) - logz_ref)
-        if run > 0:  # the first run compiles
-            d["time"].append(wall)
-
-    for run in range(runs):
-        ys, ts, truth_x = problem["simulate"](run)
-        T = len(ts)
-        fine = problem["hyp"](problem["fixed_axes"](fine_size))
-        rf = aj.run_bank([fine], ys, ts, save_every=T)
-        logz_ref = float(rf.log_evidence[-1, 0])
-        for n in fixed_sizes:
-            h = problem["hyp"](problem["fixed_axes"](n))
-            r, wall = timed(lambda h=h, ys=ys, ts=ts, T=T: aj.run_bank([h], ys, ts, save_every=T))
-            record(("fixed", n), r, logz_ref, wall, run, truth_x)
-        coarse = problem["hyp"](problem["fixed_axes"](5))
-        methods = [("refined", n, None) for n in refined_sizes]
-        methods.append(("refined-bfgs", refined_sizes[0], optx.BFGS(rtol=1e-5, atol=1e-5)))
-        for kind, n, solver in methods:
-
-            def go(n=n, coarse=coarse, ys=ys, ts=ts, T=T, solver=solver):
-                hyps, rep = refine([coarse], ys, ts, num_nodes=n, priors=[prior], solver=solver)
-                return aj.run_bank(hyps, ys, ts, save_every=T), rep
-
-            (r, rep), wall = timed(go)
-            if not rep.all_refined:
-                print(f"  run {run} {kind} {n}: {rep}")
-            record((kind, n), r, logz_ref, wall, run, truth_x)
-        print(f"  run {run + 1}/{runs} done", flush=True)
-    rows = []
-    for (kind, n), d in out.items():
-        err, sd = np.array(d["err"]), np.array(d["sd"])
-        rmse = np.sqrt(np.mean(err**2, 0))
-        rsd = np.sqrt(np.mean(sd**2, 0))
-        nodes = n ** len(names) if problem["per_axis"] else n
-        rows.append(
-            dict(
-                kind=kind,
-                n=n,
-                nodes=int(nodes),
-                rmse={k: float(v) for k, v in zip(names, rmse, strict=True)},
-                rms_sd={k: float(v) for k, v in zip(names, rsd, strict=True)},
-                ratio={k: float(v) for k, v in zip(names, rmse / rsd, strict=True)},
-                dz_rms=float(np.sqrt(np.mean(np.square(d["dz"])))),
-                x_rmse=float(np.sqrt(np.mean(np.square(d["x"])))),
-                k_rmse_deg=float(np.sqrt(np.mean(np.square(d["k"])))) if d["k"] else None,
-                time_s=float(np.median(d["time"])) if d["time"] else float("nan"),
+    rows = [int(np.searchsorted(t_saved, s - 1e-9)) for s in (10, 16, 60, 300)]
+    rows = [i for i in rows if i < len(t_saved)]
+    print(f"\n{R} runs, {base.duration_s:g} s, truth {base.drift}, hypotheses {args.hypotheses}")
+    print(f"per-run s (warm): {report['per_run_s']}; compile s: {compile_s}")
+    for name, est in report["estimators"].items():
+        print(f"--- {name}")
+        for q, s in est.items():
+            if q in ("refine_result_counts", "log_evidence_error"):
+                continue
+            for i in rows:
+                print(
+                    f"{q:>24} t={t_saved[i]:5.0f}  RMSE {s['rmse'][i]:.4g}  RMS SD "
+                    f"{s['rms_sd'][i]:.4g}  ratio {s['ratio'][i]:.3f} "
+                    f"[{s['ratio_lo'][i]:.3f}, {s['ratio_hi'][i]:.3f}]  NEES {s['nees'][i]:.3g}"
+                    f" [{s['nees_lo']:.3g}, {s['nees_hi']:.3g}]  n={int(s['count'][i])}"
+                )
+        le = est["log_evidence_error"]
+        print(
+            "       log-evidence error (Wiener, vs fine reference, "
+            f"{le['runs']} runs): "
+            + ", ".join(
+                f"t={t_saved[i]:.0f} RMS {le['rms'][i]:.3g} max {le['max_abs'][i]:.3g}"
+                for i in rows
             )
         )
-    return rows
+        if "refine_result_counts" in est:
+            print(f"       refinement results: {est['refine_result_counts']}")
+    print("bound (deg): " + ", ".join(f"t={t_saved[i]:.0f} {bound[i]:.3g}" for i in rows))
+    ratio = report["per_run_s"]["refined"] / report["per_run_s"]["fixed"]
+    if "sigma_w" in report["estimators"].get("known_theta", {}):
+        del report["estimators"]["known_theta"]["sigma_w"]  # a single node: no posterior
+    print(f"refined / fixed per-run time: {ratio:.2f}")
+    report["refined_over_fixed_time"] = ratio
+    if args.json:
 
+        def js(x):
+            if isinstance(x, dict):
+                return {k: js(v) for k, v in x.items()}
+            if isinstance(x, np.ndarray | np.generic):
+                return x.tolist()
+            return x
 
-def north_problem(duration_s):
-    cfg = NorthFinding(duration_s=duration_s, hypotheses="wiener", n_heading=90)
-    lo, hi = cfg.sigma_w_range
-    prior_sw = log_uniform({"sigma_w": (lo, hi)})
-
-    def prior(th):
-        return prior_sw(th) - math.log(2 * math.pi)
-
-    model = cfg.hypotheses_list()[0].model
-    K = aj.circular_axis(cfg.n_heading)
-    truth_model = cfg.truth_model()
-    ts = cfg.times()
-
-    def simulate(run):
-        key = jax.random.PRNGKey(run)
-        k1, k2 = jax.random.split(key)
-        Ktrue = jax.random.uniform(k1, (), minval=-math.pi, maxval=math.pi)
-        xs, ys = aj.simulate(truth_model, {"K": Ktrue}, k2, ts)
-        return ys[:, 0], ts, {"x": np.asarray(xs[-1]), "K": float(Ktrue)}
-
-    return dict(
-        names=["sigma_w"],
-        truth={"sigma_w": cfg.sigma_w},
-        prior=prior,
-        per_axis=False,
-        hyp=lambda axes: aj.Hypothesis(model, {"K": K, **axes}, prior=prior, name="wiener"),
-        fixed_axes=lambda n: {"sigma_w": log_midpoints(lo, hi, n)},
-        simulate=simulate,
-        label=f"north finding σ_w ({cfg.num_steps} samples, {cfg.n_heading} headings)",
-    )
-
-
-def gm_problem(T):
-    s, tau, sv = 0.8, 4.0, 0.3
-    ranges = {"s": (0.05, 5.0), "tau": (0.3, 30.0)}
-    prior = log_uniform(ranges)
-    model = aj.GaussMarkov(aj.Param("s"), aj.Param("tau")) + aj.WhiteNoise(sv)
-    ts = jnp.arange(T, dtype=float)
-
-    def simulate(run):
-        xs, ys = aj.simulate(model, {"s": s, "tau": tau}, jax.random.PRNGKey(1000 + run), ts)
-        return ys[:, 0], ts, {"x": np.asarray(xs[-1])}
-
-    return dict(
-        names=["s", "tau"],
-        truth={"s": s, "tau": tau},
-        prior=prior,
-        per_axis=True,
-        hyp=lambda axes: aj.Hypothesis(model, axes, prior=prior, name="gm"),
-        fixed_axes=lambda n: {k: log_midpoints(*ranges[k], n) for k in ranges},
-        simulate=simulate,
-        label=f"Gauss–Markov (σ, τ) + white noise ({T} samples)",
-    )
-
-
-def table(rows, names):
-    head = "| grid | n | nodes | " + " | ".join(
-        f"RMSE {k} (rel) | RMS SD {k} | RMSE/RMS SD {k}" for k in names
-    )
-    heading = rows[0]["k_rmse_deg"] is not None
-    head += " | RMSE x̂ (end)" + (" | RMSE K, deg" if heading else "")
-    head += " | RMS log-evidence error | wall s/record |"
-    sep = "|" + "---|" * (3 + 3 * len(names) + 3 + heading)
-    lines = [head, sep]
-    for r in rows:
-        cells = [r["kind"], str(r["n"]), str(r["nodes"])]
-        for k in names:
-            cells += [f"{r['rmse'][k]:.4g}", f"{r['rms_sd'][k]:.4g}", f"{r['ratio'][k]:.3f}"]
-        cells += [f"{r['x_rmse']:.4g}"]
-        if r["k_rmse_deg"] is not None:
-            cells += [f"{r['k_rmse_deg']:.4g}"]
-        cells += [f"{r['dz_rms']:.3g}", f"{r['time_s']:.3g}"]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def figure(results, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(results), 4, figsize=(16, 3.6 * len(results)), squeeze=False)
-    for row, (label, names, rows) in zip(axes, results, strict=True):
-        for kind, style in (("fixed", "o-"), ("refined", "s-"), ("refined-bfgs", "x")):
-            rs = [r for r in rows if r["kind"] == kind]
-            x = [r["nodes"] for r in rs]
-            for k in names:
-                row[0].loglog(x, [r["rmse"][k] for r in rs], style, label=f"{kind} {k}")
-                row[1].semilogx(x, [r["ratio"][k] for r in rs], style, label=f"{kind} {k}")
-            row[2].loglog(x, [max(r["dz_rms"], 1e-12) for r in rs], style, label=kind)
-            row[3].loglog(x, [r["time_s"] for r in rs], style, label=kind)
-        row[1].axhspan(0.85, 1.15, color="0.9")
-        for ax, t in zip(
-            row,
-            ("RMSE of θ̂ / θ", "RMSE / RMS reported SD", "RMS log-evidence error", "wall s/record"),
-            strict=True,
-        ):
-            ax.set_title(f"{t}\n{label}", fontsize=9)
-            ax.set_xlabel("nodes")
-            ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--runs", type=int, default=20)
-    p.add_argument("--duration", type=float, default=60.0, help="north-finding record, s")
-    p.add_argument("--gm-length", type=int, default=500)
-    p.add_argument("--png", default="benchmarks/grid_vs_refinement.png")
-    p.add_argument("--json", default=None)
-    p.add_argument("--problems", nargs="+", choices=("north", "gm"), default=["north", "gm"])
-    a = p.parse_args(argv)
-    t0 = time.perf_counter()
-    results = []
-    if "north" in a.problems:
-        north = north_problem(a.duration)
-        print(north["label"], flush=True)
-        rows = evaluate(north, a.runs, [5, 20, 50, 200, 500], [5, 9, 15], fine_size=4000)
-        results.append((north["label"], north["names"], rows))
-    if "gm" in a.problems:
-        gm = gm_problem(a.gm_length)
-        print(gm["label"], flush=True)
-        rows = evaluate(gm, a.runs, [5, 10, 20, 50], [5, 7], fine_size=150)
-        results.append((gm["label"], gm["names"], rows))
-    for label, names, rows in results:
-        print(f"\n{label}\n{table(rows, names)}")
-    if a.png:
-        figure(results, a.png)
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump([{"label": lab, "rows": rows} for lab, _, rows in results], f, indent=1)
-    print(f"\ntotal {time.perf_counter() - t0:.0f} s")
+        with open(args.json, "w") as fh:
+            json.dump(js(report), fh, indent=1)
+        print(f"written to {args.json}")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ match its posterior mean, SD and log-evidence better than fixed grids of 10·M n
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -14,7 +15,14 @@ import pytest
 import reference as ref
 
 import adaptive_jax as aj
-from adaptive_jax.refine import LatticeNewton, refine, refine_schedule, run_refined
+from adaptive_jax.refine import (
+    LatticeNewton,
+    refine,
+    refine_in_jit,
+    refine_schedule,
+    result_codes,
+    run_refined,
+)
 
 P = aj.Param
 
@@ -420,7 +428,7 @@ def test_schedule_and_one_call_mode(harmonic_problem):
     # the same through run_bank(..., refine=...)
     res3 = aj.run_bank([coarse], ys, ts, refine={"refine_at": [75, 150, 300], "num_nodes": 7})
     np.testing.assert_allclose(res3.log_evidence, direct.log_evidence, rtol=1e-12)
-    assert len(res3.refinement) == 3 and res3.refinement[-1]["h"].refined
+    assert len(res3.refinement) == 3 and bool(res3.refinement[-1]["h"].refined)
     assert aj.run_bank([coarse], ys, ts).refinement is None
     with pytest.raises(ValueError, match="refine"):
         aj.run_bank([coarse], ys, ts, refine="yes")
@@ -443,3 +451,123 @@ def test_bad_arguments_raise_value_error(problem_1d):
         refine([h], ys, ts, fallback="laplace")
     with pytest.raises(ValueError, match="fallback_nodes"):
         refine([h], ys, ts, fallback="grid", fallback_nodes=1)
+
+
+# --------------------------------------------------------------------------------------------
+# The traceable refinement: jit, vmap over records, failures as codes, no recompilation
+
+
+def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
+    """run_bank(refine=...) under jax.jit(jax.vmap(...)) over three records — two that refine,
+    one without data (flat posterior: Hessian not positive definite) — against the host path
+    record by record and the exact quadrature; the failed record runs on the coarse grid
+    without disturbing the others; the hypothesis' own (callable) prior is used by default;
+    new data do not recompile."""
+    model, ys, ts, exact = problem_1d
+    T = len(ts)
+    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 9)}, prior=PRIOR1)
+    rng = np.random.default_rng(3)
+    Y = np.stack([ys, -0.4 + 1.7 * rng.normal(size=T), np.full(T, np.nan)])
+
+    @jax.jit
+    def run(Y):
+        def one(y):
+            r = aj.run_bank([h], y, ts, save_every=T, refine={"num_nodes": 5})
+            o = r.refinement[0][0]
+            return dict(
+                code=o.result._value,
+                u=o.map_u,
+                C=o.laplace_cov_u,
+                z=r.log_evidence[-1, 0],
+                m=r.theta_mean[0]["sigma"][-1],
+                s=r.theta_sd[0]["sigma"][-1],
+            )
+
+        return jax.vmap(one)(Y)
+
+    out = jax.device_get(run(jnp.asarray(Y)))
+    codes = result_codes()
+    assert out["code"].tolist() == [codes["successful"]] * 2 + [codes["hessian_not_pd"]]
+    for i in range(2):
+        hyps, rep = refine([h], Y[i], ts, num_nodes=5)
+        assert rep[0].status == "refined", rep
+        np.testing.assert_allclose(out["u"][i], rep[0].map_u, rtol=1e-9)
+        np.testing.assert_allclose(out["C"][i], rep[0].laplace_cov_u, rtol=1e-7)
+        z, mom = bank_moments(hyps, Y[i], ts, ["sigma"])
+        assert out["z"][i] == pytest.approx(z, abs=1e-9)
+        assert out["m"][i] == pytest.approx(mom["sigma"][0], rel=1e-9)
+        assert out["s"][i] == pytest.approx(mom["sigma"][1], rel=1e-7)
+    z0, mom0 = exact
+    assert abs(out["z"][0] - z0) < 1e-3
+    assert abs(out["m"][0] - mom0["sigma"][0]) < 1e-3 * mom0["sigma"][1]
+    assert out["s"][0] == pytest.approx(mom0["sigma"][1], rel=1e-3)
+    zc, momc = bank_moments([h], Y[2], ts, ["sigma"])  # the fallback: the coarse grid
+    assert out["z"][2] == pytest.approx(zc, abs=1e-12)
+    assert out["m"][2] == pytest.approx(momc["sigma"][0], rel=1e-12)
+    run(jnp.asarray(Y[::-1] * 1.1))
+    assert run._cache_size() == 1
+
+
+def test_padded_product_layout_and_fallback_with_a_mean_axis(harmonic_problem):
+    """Fewer refined σ nodes (4) than coarse ones (6), a heading mean axis kept: refined and
+    coarse share one padded product layout (zero-weight copies of a node); under vmap a
+    record that refines equals the host path's unpadded hypothesis, a record without data
+    equals the coarse grid."""
+    model, ys, ts = harmonic_problem
+    K = aj.circular_axis(24)
+    coarse = aj.Hypothesis(model, {"K": K, "sigma": aj.log_axis(0.01, 10.0, 6)}, name="h")
+    Y = jnp.stack([jnp.asarray(ys), jnp.full(len(ts), jnp.nan)])
+
+    def one(y):
+        hyps, oc = refine_in_jit([coarse], y, ts, num_nodes=4)
+        r = aj.run_bank(hyps, y, ts, save_every=len(ts))
+        return oc["h"].result._value, r.log_evidence[-1, 0], r.theta_mean[0], r.theta_sd[0]
+
+    code, z, m, s = jax.device_get(jax.jit(jax.vmap(one))(Y))
+    codes = result_codes()
+    assert code.tolist() == [codes["successful"], codes["hessian_not_pd"]]
+    hyps, rep = refine([coarse], ys, ts, num_nodes=4)
+    assert rep["h"].status == "refined" and hyps[0].shape == (24, 4), rep
+    z1, m1 = bank_moments(hyps, ys, ts, ["K", "sigma"])
+    assert z[0] == pytest.approx(z1, abs=1e-9)
+    for k in ("K", "sigma"):
+        assert m[k][0] == pytest.approx(m1[k][0], rel=1e-9)
+        assert s[k][0] == pytest.approx(m1[k][1], rel=1e-7)
+    z2, m2 = bank_moments([coarse], np.full(len(ts), np.nan), ts, ["K", "sigma"])
+    assert z[1] == pytest.approx(z2, abs=1e-12)
+    assert m["sigma"][1] == pytest.approx(m2["sigma"][0], rel=1e-12)
+
+
+def test_own_callable_prior_is_used_by_default_against_quadrature(problem_2d):
+    """A Gauss–Markov (σ, τ) hypothesis with a callable log-uniform prior and no `priors=`:
+    the refined 7 × 7 grid's log-evidence is within 0.05 nats of the quadrature (the grid-
+    implied density instead would put it off by the coarse grid's interpolation error)."""
+    model, ys, ts, exact = problem_2d
+    axes = {"s": ref.log_midpoints(SLO, SHI, 5), "tau": ref.log_midpoints(TLO, THI, 5)}
+    coarse = aj.Hypothesis(model, axes, prior=prior2)
+    assert coarse.prior_pdf is prior2
+    hyps, rep = refine([coarse], ys, ts, num_nodes=7)
+    assert rep[0].status == "refined" and rep[0].log_pdf is prior2, rep
+    assert hyps[0].prior_pdf is prior2  # a later refinement uses the same density
+    z, mom = bank_moments(hyps, ys, ts, ["s", "tau"])
+    assert abs(z - exact[0]) < 0.05, (z, exact[0])
+    for k in ("s", "tau"):
+        assert abs(mom[k][0] - exact[1][k][0]) < 0.05 * exact[1][k][1]
+
+
+def test_traced_refinement_in_float32(problem_1d):
+    """A float32 record: the refinement runs in float32 (its lattice at ±0.5 SD), converges,
+    and its refined posterior agrees with the exact one to float32's digits."""
+    model, ys, ts, exact = problem_1d
+    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 9)}, prior=PRIOR1)
+
+    def one(y):
+        r = aj.run_bank([h], y, ts.astype(np.float32), save_every=len(ts), refine={"num_nodes": 5})
+        o = r.refinement[0][0]
+        return o.result._value, o.map_u, r.theta_mean[0]["sigma"][-1], r.theta_sd[0]["sigma"][-1]
+
+    code, u, m, s = jax.device_get(jax.jit(one)(jnp.asarray(ys, jnp.float32)))
+    assert u.dtype == np.float32 and np.asarray(m).dtype == np.float32
+    assert int(code) == result_codes()["successful"]
+    m0, s0 = exact[1]["sigma"]
+    assert abs(float(m) - m0) < 0.02 * s0 and float(s) == pytest.approx(s0, rel=0.02)
