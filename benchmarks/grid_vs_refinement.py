@@ -195,7 +195,9 @@ def main():
             "heading_most_probable": stats(d["map_error_deg"], d["map_sd_deg"]),
             "heading_true_hypothesis": stats(d["true_hyp_error_deg"], d["true_hyp_sd_deg"]),
         }
-        if base.drift == "wiener":
+        if name == "known_theta":  # a single node: no parameter posterior
+            pass
+        elif base.drift == "wiener":
             est["sigma_w"] = stats(d["sigma_w_error"], d["sigma_w_sd"])
         else:
             for p in ("markov_sigma", "markov_tau"):
@@ -241,8 +243,6 @@ def main():
             print(f"       refinement results: {est['refine_result_counts']}")
     print("bound (deg): " + ", ".join(f"t={t_saved[i]:.0f} {bound[i]:.3g}" for i in rows))
     ratio = report["per_run_s"]["refined"] / report["per_run_s"]["fixed"]
-    if "sigma_w" in report["estimators"].get("known_theta", {}):
-        del report["estimators"]["known_theta"]["sigma_w"]  # a single node: no posterior
     print(f"refined / fixed per-run time: {ratio:.2f}")
     report["refined_over_fixed_time"] = ratio
     if args.json:
