@@ -261,7 +261,14 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
     assert png.stat().st_size > 0
     rep = json.loads(js.read_text())
     assert rep["runs"] == 3 and rep["hypotheses"] == ["wiener", "markov"]
-    assert set(rep["quantities"]) == {"adaptive", "lsq", "lsq_trend", "sigma_w"}
+    assert set(rep["quantities"]) == {
+        "adaptive",  # the model average over the hypotheses (no oracle)
+        "adaptive_most_probable",
+        "adaptive_true_hypothesis",
+        "lsq",
+        "lsq_trend",
+        "sigma_w",
+    }
     assert len(rep["time"]) == 2 and len(rep["extra"]["bounds"]["adaptive"]) == 2
     assert rep["settings"]["config"]["sigma_w"] == 3e-3
     assert len(rep["final"]["error_deg"]) == 3

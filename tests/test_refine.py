@@ -465,7 +465,8 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
     new data do not recompile."""
     model, ys, ts, exact = problem_1d
     T = len(ts)
-    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 9)}, prior=PRIOR1)
+    # the coarse grid and options of the 1-D test above: the host path's compilation is shared
+    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 5)}, prior=PRIOR1)
     rng = np.random.default_rng(3)
     Y = np.stack([ys, -0.4 + 1.7 * rng.normal(size=T), np.full(T, np.nan)])
 
@@ -489,7 +490,7 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
     codes = result_codes()
     assert out["code"].tolist() == [codes["successful"]] * 2 + [codes["hessian_not_pd"]]
     for i in range(2):
-        hyps, rep = refine([h], Y[i], ts, num_nodes=5)
+        hyps, rep = refine([h], Y[i], ts, num_nodes=5, priors=[PRIOR1])
         assert rep[0].status == "refined", rep
         np.testing.assert_allclose(out["u"][i], rep[0].map_u, rtol=1e-9)
         np.testing.assert_allclose(out["C"][i], rep[0].laplace_cov_u, rtol=1e-7)
@@ -509,25 +510,26 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
 
 
 def test_padded_product_layout_and_fallback_with_a_mean_axis(harmonic_problem):
-    """Fewer refined σ nodes (4) than coarse ones (6), a heading mean axis kept: refined and
+    """More refined σ nodes (7) than coarse ones (6), a heading mean axis kept: refined and
     coarse share one padded product layout (zero-weight copies of a node); under vmap a
-    record that refines equals the host path's unpadded hypothesis, a record without data
-    equals the coarse grid."""
+    record that refines equals the host path's hypothesis, a record without data equals the
+    coarse grid. (The grids of the mean-axis test above: the host compilation is shared.)"""
     model, ys, ts = harmonic_problem
-    K = aj.circular_axis(24)
-    coarse = aj.Hypothesis(model, {"K": K, "sigma": aj.log_axis(0.01, 10.0, 6)}, name="h")
+    K = aj.circular_axis(36)
+    coarse = aj.Hypothesis(model, {"K": K, "sigma": aj.log_axis(0.01, 10.0, 6)})
     Y = jnp.stack([jnp.asarray(ys), jnp.full(len(ts), jnp.nan)])
 
     def one(y):
-        hyps, oc = refine_in_jit([coarse], y, ts, num_nodes=4)
+        hyps, oc = refine_in_jit([coarse], y, ts, num_nodes=7)
+        assert hyps[0].shape == (36, 7)  # static: the padded layout
         r = aj.run_bank(hyps, y, ts, save_every=len(ts))
-        return oc["h"].result._value, r.log_evidence[-1, 0], r.theta_mean[0], r.theta_sd[0]
+        return oc["h0"].result._value, r.log_evidence[-1, 0], r.theta_mean[0], r.theta_sd[0]
 
     code, z, m, s = jax.device_get(jax.jit(jax.vmap(one))(Y))
     codes = result_codes()
     assert code.tolist() == [codes["successful"], codes["hessian_not_pd"]]
-    hyps, rep = refine([coarse], ys, ts, num_nodes=4)
-    assert rep["h"].status == "refined" and hyps[0].shape == (24, 4), rep
+    hyps, rep = refine([coarse], ys, ts, num_nodes=7)
+    assert rep["h0"].status == "refined" and hyps[0].shape == (36, 7), rep
     z1, m1 = bank_moments(hyps, ys, ts, ["K", "sigma"])
     assert z[0] == pytest.approx(z1, abs=1e-9)
     for k in ("K", "sigma"):
@@ -540,13 +542,14 @@ def test_padded_product_layout_and_fallback_with_a_mean_axis(harmonic_problem):
 
 def test_own_callable_prior_is_used_by_default_against_quadrature(problem_2d):
     """A Gauss–Markov (σ, τ) hypothesis with a callable log-uniform prior and no `priors=`:
-    the refined 7 × 7 grid's log-evidence is within 0.05 nats of the quadrature (the grid-
-    implied density instead would put it off by the coarse grid's interpolation error)."""
+    the refined 5 × 5 grid's log-evidence is within 0.05 nats of the quadrature (the grid-
+    implied density instead would put it off by the coarse grid's interpolation error).
+    (The grid of the 2-D test above: the compilation is shared.)"""
     model, ys, ts, exact = problem_2d
     axes = {"s": ref.log_midpoints(SLO, SHI, 5), "tau": ref.log_midpoints(TLO, THI, 5)}
     coarse = aj.Hypothesis(model, axes, prior=prior2)
     assert coarse.prior_pdf is prior2
-    hyps, rep = refine([coarse], ys, ts, num_nodes=7)
+    hyps, rep = refine([coarse], ys, ts, num_nodes=5)
     assert rep[0].status == "refined" and rep[0].log_pdf is prior2, rep
     assert hyps[0].prior_pdf is prior2  # a later refinement uses the same density
     z, mom = bank_moments(hyps, ys, ts, ["s", "tau"])
@@ -559,7 +562,7 @@ def test_traced_refinement_in_float32(problem_1d):
     """A float32 record: the refinement runs in float32 (its lattice at ±0.5 SD), converges,
     and its refined posterior agrees with the exact one to float32's digits."""
     model, ys, ts, exact = problem_1d
-    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 9)}, prior=PRIOR1)
+    h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 5)}, prior=PRIOR1)
 
     def one(y):
         r = aj.run_bank([h], y, ts.astype(np.float32), save_every=len(ts), refine={"num_nodes": 5})
