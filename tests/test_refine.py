@@ -574,3 +574,52 @@ def test_traced_refinement_in_float32(problem_1d):
     assert int(code) == result_codes()["successful"]
     m0, s0 = exact[1]["sigma"]
     assert abs(float(m) - m0) < 0.02 * s0 and float(s) == pytest.approx(s0, rel=0.02)
+
+
+# --------------------------------------------------------------------------------------------
+# No oracle: the most probable hypothesis' estimate and the model average
+
+
+def test_shared_estimates_most_probable_and_model_average(harmonic_problem):
+    """Two hypotheses sharing the heading K and the walk state (white noise 0.4 — the truth —
+    and 0.7): the most probable one's estimates, and the model average against its closed
+    form computed here in numpy from the per-hypothesis posteriors (circular for K)."""
+    model, ys, ts = harmonic_problem
+    K = aj.circular_axis(36)
+    hs = [
+        aj.Hypothesis(
+            aj.Harmonic(1.0, 0.3, P("K")) + aj.RandomWalk(0.05) + aj.WhiteNoise(s), {"K": K}
+        )
+        for s in (0.4, 0.7)
+    ]
+    r = aj.run_bank(hs, ys[:40], ts[:40], save_every=4)
+    se = aj.shared_estimates(r)
+    p = np.asarray(r.probabilities)
+    assert se.param_names == ("K",) and se.state_names == ("x0",)
+    np.testing.assert_array_equal(np.asarray(se.most_probable), np.argmax(p, 1))
+    assert np.any((p[:, 0] > 0.05) & (p[:, 0] < 0.95))  # both hypotheses matter somewhere
+    m = np.stack([np.asarray(r.theta_mean[k]["K"]) for k in range(2)], 1)
+    s = np.stack([np.asarray(r.theta_sd[k]["K"]) for k in range(2)], 1)
+    best = np.argmax(p, 1)
+    rows = np.arange(len(p))
+    np.testing.assert_allclose(se.best_theta_mean["K"], m[rows, best], rtol=1e-12)
+    mbar = np.arctan2(np.sum(p * np.sin(m), 1), np.sum(p * np.cos(m), 1))
+    dev = np.angle(np.exp(1j * (m - mbar[:, None])))
+    np.testing.assert_allclose(se.average_theta_mean["K"], mbar, atol=1e-12)
+    np.testing.assert_allclose(
+        se.average_theta_sd["K"], np.sqrt(np.sum(p * (s**2 + dev**2), 1)), rtol=1e-10
+    )
+    x = np.stack([np.asarray(r.x_mean[k])[:, 0] for k in range(2)], 1)
+    P0 = np.stack([np.asarray(r.x_cov[k])[:, 0, 0] for k in range(2)], 1)
+    xbar = np.sum(p * x, 1)
+    np.testing.assert_allclose(se.average_x_mean[:, 0], xbar, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(
+        se.average_x_cov[:, 0, 0], np.sum(p * (P0 + (x - xbar[:, None]) ** 2), 1), rtol=1e-10
+    )
+    # an explicit mapping: a component only the first hypothesis has is its own estimate
+    se1 = aj.shared_estimates(r, states={"walk": (0, None)})
+    np.testing.assert_allclose(se1.average_x_mean[:, 0], x[:, 0], rtol=1e-12)
+    with pytest.raises(ValueError, match="one index"):
+        aj.shared_estimates(r, states={"walk": (0,)})
+    with pytest.raises(ValueError, match="no hypothesis"):
+        aj.shared_estimates(r, params=("sigma",))
