@@ -509,6 +509,7 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
     assert run._cache_size() == 1
 
 
+@pytest.mark.slow  # a second large compilation (jit of vmap); the 1-D case above runs by default
 def test_padded_product_layout_and_fallback_with_a_mean_axis(harmonic_problem):
     """More refined σ nodes (7) than coarse ones (6), a heading mean axis kept: refined and
     coarse share one padded product layout (zero-weight copies of a node); under vmap a
