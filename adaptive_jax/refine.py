@@ -26,6 +26,16 @@ each hypothesis by one laid over its Laplace approximation:
    volume of each node in the original parameter space, so re-running the bank gives the
    posterior and a log-evidence that is a quadrature of ∫ L(θ) p(θ) dθ over the refined region.
 
+One computation, traceable. Steps 1-4 are `refine_in_jit`: static shapes (a fixed number of
+refined nodes per covariance axis, at most `max_steps` optimiser steps inside optimistix' own
+loop, a fixed number of optimiser starts), every failure a `RefineResult` code in the returned
+pytree, and the fallback an array computation — refined and coarse nodes share one padded
+layout and `jnp.where` selects the coarse grid where the code is not `successful`. It runs
+under `jax.jit`, `jax.vmap` over records and inside `monte_carlo`; new data never recompile.
+`refine` is a host-side wrapper over the same compiled function: it reads the codes into a
+`RefineReport`, returns the input hypothesis where the refinement failed, and adds the
+host-only `fallback="grid"` and `refine_schedule`.
+
 No Laplace region. Where the mode lies on the edge of the prior's support (a grid-implied
 prior's outer cell edge, a τ at the end of its range), where −∇² log p is not positive definite,
 or where the optimiser stops short, there is no Gaussian to lay nodes on, and by default the
@@ -42,9 +52,10 @@ mean nodes at once (the regression path: one Riccati recursion per θ_c) and whi
 θ_c. The refined hypothesis is the product of the refined covariance axes and the untouched
 mean axes, so the bank still marginalises over the mean parameters exactly on their grid.
 
-Prior density. The new weights need the prior *density* at off-grid points. Pass it with
-`priors=[log_pdf, ...]` (θ -> log pdf, the same callables `Hypothesis(prior=...)` takes); for a
-hypothesis without one, the density implied by its grid is used: log weight − log cell volume,
+Prior density. The new weights need the prior *density* at off-grid points. By default it is
+the hypothesis' own (`Hypothesis(prior=callable)` keeps the callable as `prior_pdf`); pass
+another with `priors=[log_pdf, ...]` (θ -> log pdf); for a hypothesis whose prior is a weight
+array, the density implied by its grid is used: log weight − log cell volume,
 interpolated linearly in u between the covariance nodes (extrapolated into the outer half-cells),
 −inf beyond the outer cell edges (the coarse grid's cells are the prior's support) and
 normalised to unit mass there. A uniform prior over a `log_axis` so implies the log-uniform
