@@ -70,3 +70,22 @@ from .refine import refine as refine
 from .refine import refine_schedule as refine_schedule
 from .refine import run_refined as run_refined
 # isort: on
+
+# isort: off
+# exact error analysis of linear estimators against a truth model (covariance analysis)
+from .error_analysis import AbstractLinearEstimator as AbstractLinearEstimator
+from .error_analysis import ErrorAnalysis as ErrorAnalysis
+from .error_analysis import FixedGainEstimator as FixedGainEstimator
+from .error_analysis import HeadingError as HeadingError
+from .error_analysis import KalmanEstimator as KalmanEstimator
+from .error_analysis import LinearError as LinearError
+from .error_analysis import LinearEstimator as LinearEstimator
+from .error_analysis import LSQEstimator as LSQEstimator
+from .error_analysis import error_covariance as error_covariance
+
+# adaptive Kalman filter baselines (noise statistics estimated on line)
+from .adaptive_kf import AdaptiveKFResult as AdaptiveKFResult
+from .adaptive_kf import covariance_matching as covariance_matching
+from .adaptive_kf import sage_husa as sage_husa
+from .adaptive_kf import vb_akf as vb_akf
+# isort: on

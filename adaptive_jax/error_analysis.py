@@ -1,0 +1,480 @@
+"""Exact error analysis of linear estimators against a truth model (covariance analysis).
+
+A linear estimator carries a state s_i (k,) updated from the measurements by
+
+    s_i = A_i s_{i−1} + B_i y_i + c_i,        s_0 given (deterministic),
+
+and reports the estimate x̂_i = D_i s_i (k̂,) with its own computed covariance P_i. Run on
+measurements of a truth model (eqs (2)-(3) at θ_true),
+
+    x_i = Φ x_{i−1} + Γ w_i,    y_i = H x_i + χ + Ψ v_i,
+
+the joint z_i = [x_i; s_i] is linear Gaussian:
+
+    z_i = [[Φ, 0], [BHΦ, A]] z_{i−1} + [[Γ, 0], [BHΓ, BΨ]] [w_i; v_i] + [0; Bχ + c],
+
+with z_0 ~ N([x0; s_0], blockdiag(P0, 0)). Its mean and covariance are propagated exactly (one
+covariance recursion of dimension n + k, no Monte Carlo). An error function e = f(x, x̂, t)
+— linear, e = M x − N x̂ (`LinearError`), or nonlinear and linearised at the mean, such as the
+heading error atan2(−b̂, â) − K (`HeadingError`) — then has the true mean
+
+    E e_i = f(E x_i, D_i E s_i),     cov e_i = J_i cov(z_i) J_iᵀ,   J_i = [∂f/∂x, ∂f/∂x̂ D_i],
+
+exact for a linear f (a wrong χ in the estimator gives a non-zero mean: its bias), next to the
+covariance the estimator computes for itself, (∂f/∂x̂) P_i (∂f/∂x̂)ᵀ.
+
+Estimators: `KalmanEstimator` (a Kalman filter designed on another model or θ:
+A_i = (I − K_i Hᶠ) Φᶠ, B_i = K_i, c_i = −K_i χᶠ from its own Riccati recursion),
+`FixedGainEstimator`, `LSQEstimator` (running least squares on given regressors; state = the
+normal-equation sums Σ Xᵀy) and `LinearEstimator` (any given (A, B, c) recursion).
+
+`error_covariance` is an `eqx.filter_jit` function: vmap it over θ_true or over estimator
+settings, differentiate it with respect to either (e.g. the sensitivity of the true error
+variance to a mis-set σ in the design).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from . import _kalman as kf
+from ._filter import time_steps
+from ._models import AbstractModel, Theta
+
+__all__ = [
+    "AbstractLinearEstimator",
+    "ErrorAnalysis",
+    "FixedGainEstimator",
+    "HeadingError",
+    "KalmanEstimator",
+    "LSQEstimator",
+    "LinearError",
+    "LinearEstimator",
+    "error_covariance",
+]
+
+
+class EstimatorStep(eqx.Module):
+    """One step of a linear estimator: s_i = A s_{i−1} + B y_i + c, x̂_i = D s_i."""
+
+    A: Float[Array, "k k"]
+    B: Float[Array, "k m"]
+    c: Float[Array, " k"]
+    D: Float[Array, "khat k"]
+    P: Float[Array, "khat khat"] | None  # the estimator's own covariance of x̂_i (None: none)
+    valid: Bool[Array, ""]  # False where x̂_i is undetermined (e.g. LSQ with too few rows)
+
+
+class AbstractLinearEstimator(eqx.Module):
+    """A linear recursion s_i = A_i s_{i−1} + B_i y_i + c_i with estimate x̂_i = D_i s_i.
+
+    Subclasses implement `init(dtype) -> (s_0, carry_0)` and
+    `step(carry, t, dt) -> (carry, EstimatorStep)`; the carry holds whatever the matrices
+    depend on (a Riccati covariance, normal-equation sums, a step counter), never the data.
+    """
+
+    def init(self, dtype):
+        raise NotImplementedError
+
+    def step(self, carry, t, dt):
+        raise NotImplementedError
+
+
+def _arrays(theta: Theta) -> dict:
+    """θ with array values (a Python float would be a static, recompiling jit argument)."""
+    return {k: jnp.asarray(v) for k, v in dict(theta).items()}
+
+
+def _design_matrices(model: AbstractModel, theta: Theta, t, dt, dtype):
+    Phi, Gamma = model.transition(theta, t, dt)
+    H, Psi = model.observation(theta, t)
+    chi = model.chi(theta, t)
+    return tuple(jnp.asarray(a).astype(dtype) for a in (Phi, Gamma, H, Psi, chi))
+
+
+class KalmanEstimator(AbstractLinearEstimator):
+    """The Kalman filter of a design model at θ_design (which may differ from the truth).
+
+    Its own Riccati recursion (eq. (5), Joseph form) gives P_{i|i−1} = Φᶠ P_{i−1} Φᶠᵀ + ΓᶠΓᶠᵀ,
+    K_i = P_{i|i−1} Hᶠᵀ (Hᶠ P_{i|i−1} Hᶠᵀ + ΨᶠΨᶠᵀ)⁻¹ and P_i; as a linear recursion
+    A_i = (I − K_i Hᶠ) Φᶠ, B_i = K_i, c_i = −K_i χᶠ, D_i = I, s_0 = x0ᶠ, own covariance P_i.
+    The filter's state (dimension nᶠ) need not match the truth's.
+    """
+
+    model: AbstractModel
+    theta: dict
+
+    def __init__(self, model: AbstractModel, theta: Theta):
+        model.check(theta)
+        self.model = model
+        self.theta = _arrays(theta)
+
+    def init(self, dtype):
+        x0, P0 = self.model.initial(self.theta)
+        return x0.astype(dtype), P0.astype(dtype)
+
+    def step(self, P, t, dt):
+        Phi, Gamma, H, Psi, chi = _design_matrices(self.model, self.theta, t, dt, P.dtype)
+        Pp = kf.predict_cov(P, Phi, Gamma)
+        R = Psi @ Psi.T
+        _, K, _ = kf.gain(Pp, H, R)
+        Pn = kf.joseph_cov(Pp, K, H, R)
+        n = P.shape[0]
+        A = (jnp.eye(n, dtype=P.dtype) - K @ H) @ Phi
+        step = EstimatorStep(A, K, -K @ chi, jnp.eye(n, dtype=P.dtype), Pn, jnp.array(True))
+        return Pn, step
+
+
+class FixedGainEstimator(AbstractLinearEstimator):
+    """A filter of a design model with a fixed gain K (nᶠ, m), e.g. a steady-state gain.
+
+    x̂_i = Φᶠ x̂_{i−1} + K (y_i − Hᶠ Φᶠ x̂_{i−1} − χᶠ): A = (I − K Hᶠ) Φᶠ, B = K, c = −K χᶠ.
+    Its own covariance is what the design model implies for that gain (Joseph form):
+    P_i = (I − K Hᶠ)(Φᶠ P_{i−1} Φᶠᵀ + ΓᶠΓᶠᵀ)(I − K Hᶠ)ᵀ + K ΨᶠΨᶠᵀ Kᵀ.
+    """
+
+    model: AbstractModel
+    theta: dict
+    gain: Float[Array, "n m"]
+
+    def __init__(self, model: AbstractModel, theta: Theta, gain):
+        dims = model.check(theta)
+        gain = jnp.asarray(gain)
+        if gain.shape != (dims["n"], dims["m"]):
+            raise ValueError(
+                f"gain must have shape (n, m) = ({dims['n']}, {dims['m']}) of the design "
+                f"model, got {gain.shape}"
+            )
+        self.model = model
+        self.theta = _arrays(theta)
+        self.gain = gain
+
+    def init(self, dtype):
+        x0, P0 = self.model.initial(self.theta)
+        return x0.astype(dtype), P0.astype(dtype)
+
+    def step(self, P, t, dt):
+        Phi, Gamma, H, Psi, chi = _design_matrices(self.model, self.theta, t, dt, P.dtype)
+        K = self.gain.astype(P.dtype)
+        Pn = kf.joseph_cov(kf.predict_cov(P, Phi, Gamma), K, H, Psi @ Psi.T)
+        n = P.shape[0]
+        A = (jnp.eye(n, dtype=P.dtype) - K @ H) @ Phi
+        step = EstimatorStep(A, K, -K @ chi, jnp.eye(n, dtype=P.dtype), Pn, jnp.array(True))
+        return Pn, step
+
+
+class LSQEstimator(AbstractLinearEstimator):
+    """Running least squares y_j ≈ X(t_j) β over j ≤ i, for given regressors X(t) (m, p).
+
+    State s_i = Σ_{j≤i} X_jᵀ y_j (the normal-equation right-hand side): A = I, B = X_iᵀ, c = 0.
+    The normal matrix S_i = Σ X_jᵀ X_j is deterministic (carried, not estimated); the estimate
+    is β̂_i = S_i⁻¹ s_i (D_i = S_i⁻¹) and the estimator's own covariance the formal one for a
+    white noise of SD `noise_sd`, σ² S_i⁻¹ (running LSQ's RSS-based s² is a nonlinear function
+    of the data, so it is replaced by the nominal σ here). A step is invalid (`valid` False,
+    the estimate and its error NaN) while S_i is numerically singular:
+    sqrt(λ_min/λ_max) ≤ `rcond`.
+
+    `regressors(t)` returns (m, p) (or (p,) for m = 1); a column scaling (e.g. a trend column
+    (t − t_1)/(t_T − t_1)) changes β but not any function of the fit.
+    """
+
+    regressors: Callable = eqx.field(static=True)
+    noise_sd: Any
+    rcond: float = eqx.field(static=True)
+
+    def __init__(self, regressors: Callable, noise_sd=1.0, *, rcond: float = 1e-6):
+        if not callable(regressors):
+            raise ValueError(f"regressors must be a callable t -> (m, p), got {regressors!r}")
+        self.regressors = regressors
+        self.noise_sd = jnp.asarray(noise_sd)
+        self.rcond = float(rcond)
+
+    def _X(self, t, dtype):
+        X = jnp.asarray(self.regressors(t)).astype(dtype)
+        return X[None, :] if X.ndim == 1 else X
+
+    def init(self, dtype):
+        p = jax.eval_shape(lambda: self._X(jnp.zeros((), dtype), dtype)).shape[1]
+        return jnp.zeros(p, dtype), jnp.zeros((p, p), dtype)
+
+    def step(self, S, t, dt):
+        X = self._X(t, S.dtype)
+        p = S.shape[0]
+        S = S + X.T @ X
+        lam = jnp.linalg.eigvalsh(S)
+        valid = (lam[0] > 0) & (lam[0] > self.rcond**2 * lam[-1])
+        Sinv = jnp.linalg.inv(jnp.where(valid, S, jnp.eye(p, dtype=S.dtype)))
+        Sinv = jnp.where(valid, kf.symmetrize(Sinv), jnp.nan)
+        sd2 = jnp.asarray(self.noise_sd, S.dtype) ** 2
+        step = EstimatorStep(
+            jnp.eye(p, dtype=S.dtype), X.T, jnp.zeros(p, S.dtype), Sinv, sd2 * Sinv, valid
+        )
+        return S, step
+
+
+class LinearEstimator(AbstractLinearEstimator):
+    """Any given recursion s_i = A_i s_{i−1} + B_i y_i + c_i, x̂_i = D_i s_i.
+
+    A (k, k), B (k, m), c (k,), D (k̂, k) and the own covariance P (k̂, k̂) are each either
+    constant or given per step with a leading axis of length T (`per_step=True`, all of
+    them then). D defaults to I, c to 0; P may be None (no own covariance).
+    """
+
+    A: Any
+    B: Any
+    c: Any
+    D: Any
+    P: Any
+    s0: Any
+    per_step: bool = eqx.field(static=True)
+
+    def __init__(self, A, B, c=None, s0=None, *, D=None, P=None, per_step: bool = False):
+        A, B = jnp.asarray(A), jnp.asarray(B)
+        lead = A.shape[:1] if per_step else ()
+        nd = len(lead)
+        if A.ndim != 2 + nd or A.shape[nd] != A.shape[nd + 1]:
+            raise ValueError(f"A must have shape {lead + ('k', 'k')}, got {A.shape}")
+        k = A.shape[nd]
+        if B.ndim != 2 + nd or B.shape[: nd + 1] != lead + (k,):
+            raise ValueError(f"B must have shape {lead + (k, 'm')}, got {B.shape}")
+        c = jnp.zeros(lead + (k,), A.dtype) if c is None else jnp.asarray(c)
+        if c.shape != lead + (k,):
+            raise ValueError(f"c must have shape {lead + (k,)}, got {c.shape}")
+        D = jnp.broadcast_to(jnp.eye(k, dtype=A.dtype), lead + (k, k)) if D is None else D
+        D = jnp.asarray(D)
+        if D.ndim != 2 + nd or D.shape[:nd] != lead or D.shape[nd + 1] != k:
+            raise ValueError(f"D must have shape {lead + ('khat', k)}, got {D.shape}")
+        if P is not None:
+            P = jnp.asarray(P)
+            kh = D.shape[nd]
+            if P.shape != lead + (kh, kh):
+                raise ValueError(f"P must have shape {lead + (kh, kh)}, got {P.shape}")
+        s0 = jnp.zeros(k, A.dtype) if s0 is None else jnp.asarray(s0)
+        if s0.shape != (k,):
+            raise ValueError(f"s0 must have shape ({k},), got {s0.shape}")
+        self.A, self.B, self.c, self.D, self.P, self.s0 = A, B, c, D, P, s0
+        self.per_step = per_step
+
+    def init(self, dtype):
+        return self.s0.astype(dtype), jnp.zeros((), jnp.int32)
+
+    def step(self, i, t, dt):
+        def at(a):
+            if a is None:
+                return None
+            a = a[i] if self.per_step else a
+            return a.astype(jnp.result_type(t))
+
+        step = EstimatorStep(
+            at(self.A), at(self.B), at(self.c), at(self.D), at(self.P), jnp.array(True)
+        )
+        return i + 1, step
+
+
+# --------------------------------------------------------------------------------------------
+# Error functions
+
+
+class LinearError(eqx.Module):
+    """e = M x − N x̂ for fixed M (p, n) and N (p, k̂) (e.g. M = N = I: minus the error)."""
+
+    M: Float[Array, "p n"]
+    N: Float[Array, "p khat"]
+
+    def __init__(self, M, N):
+        self.M, self.N = jnp.atleast_2d(jnp.asarray(M)), jnp.atleast_2d(jnp.asarray(N))
+        if self.M.ndim != 2 or self.N.ndim != 2 or self.M.shape[0] != self.N.shape[0]:
+            raise ValueError(
+                f"M and N must be (p, n) and (p, khat), got {self.M.shape} and {self.N.shape}"
+            )
+
+    def __call__(self, x, xhat, t):
+        return self.M.astype(x.dtype) @ x - self.N.astype(x.dtype) @ xhat
+
+
+class HeadingError(eqx.Module):
+    """K̂ − K for K̂ = atan2(−b̂, â) (the LSQ heading): â = x̂[a_index], b̂ = x̂[b_index].
+
+    Written as atan2(−b̂ cos K − â sin K, â cos K − b̂ sin K), the wrapped difference, so it is
+    smooth at the truth; linearised at the mean by `error_covariance`.
+    """
+
+    heading: Any
+    a_index: int = eqx.field(static=True, default=0)
+    b_index: int = eqx.field(static=True, default=1)
+
+    def __call__(self, x, xhat, t):
+        a, b = xhat[self.a_index], xhat[self.b_index]
+        K = jnp.asarray(self.heading, xhat.dtype)
+        c, s = jnp.cos(K), jnp.sin(K)
+        return jnp.reshape(jnp.arctan2(-b * c - a * s, a * c - b * s), (1,))
+
+
+# --------------------------------------------------------------------------------------------
+# The analysis
+
+
+class ErrorAnalysis(eqx.Module):
+    """Output of `error_covariance` over T steps for an error function of size p."""
+
+    mean: Float[Array, "T p"]  # E e_i: the true error mean (bias)
+    covariance: Float[Array, "T p p"]  # cov e_i: the true error covariance
+    estimator_covariance: Float[Array, "T p p"] | None  # what the estimator computes for e_i
+    valid: Bool[Array, " T"]  # the estimate is determined and the recursion finite
+
+    @property
+    def rmse(self) -> Float[Array, "T p"]:
+        """sqrt(E e²) per component: sqrt(mean² + variance)."""
+        return jnp.sqrt(self.mean**2 + jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
+
+    @property
+    def sd(self) -> Float[Array, "T p"]:
+        return jnp.sqrt(jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
+
+    @property
+    def estimator_sd(self) -> Float[Array, "T p"]:
+        if self.estimator_covariance is None:
+            raise ValueError("this estimator computes no covariance of its own")
+        return jnp.sqrt(jnp.diagonal(self.estimator_covariance, axis1=-2, axis2=-1))
+
+
+def _check_shapes(truth, truth_theta, estimator, function, dtype):
+    dims = truth.check(truth_theta)
+    t = jnp.zeros((), dtype)
+    try:
+        s0, carry = jax.eval_shape(lambda: estimator.init(dtype))
+        _, st = jax.eval_shape(lambda c: estimator.step(c, t, t + 1), carry)
+    except (TypeError, IndexError) as err:
+        raise ValueError(f"estimator could not be evaluated: {err}") from err
+    k = s0.shape[0]
+    if st.B.shape[1] != dims["m"]:
+        raise ValueError(
+            f"estimator gain B has shape {st.B.shape} (measurement dim {st.B.shape[1]}) but "
+            f"the truth's H has shape ({dims['m']}, {dims['n']}) (measurement dim {dims['m']})"
+        )
+    if st.A.shape != (k, k) or st.D.shape[1] != k:
+        raise ValueError(f"estimator A {st.A.shape} / D {st.D.shape} do not match its state ({k},)")
+    khat = st.D.shape[0]
+    x = jax.ShapeDtypeStruct((dims["n"],), dtype)
+    xh = jax.ShapeDtypeStruct((khat,), dtype)
+    if isinstance(function, LinearError) and (
+        function.M.shape[1] != dims["n"] or function.N.shape[1] != khat
+    ):
+        raise ValueError(
+            f"error function e = M x − N x̂ has M {function.M.shape} and N {function.N.shape}, "
+            f"but the truth state has shape ({dims['n']},) and the estimate ({khat},)"
+        )
+    try:
+        e = jax.eval_shape(function, x, xh, t)
+    except (TypeError, IndexError, ValueError) as err:
+        raise ValueError(
+            f"error function does not take a truth state of shape ({dims['n']},) and an "
+            f"estimate of shape ({khat},): {err}"
+        ) from err
+    if e.ndim != 1:
+        raise ValueError(f"error function must return shape (p,), got {e.shape}")
+    return dims
+
+
+@eqx.filter_jit
+def error_covariance(
+    truth: AbstractModel,
+    truth_theta: Theta,
+    estimator: AbstractLinearEstimator,
+    ts: Float[Array, " T"],
+    function: Callable | None = None,
+    *,
+    unroll: int = 1,
+) -> ErrorAnalysis:
+    """True error mean and covariance of a linear estimator run on the truth at θ_true.
+
+    Propagates the joint mean and covariance of z_i = [x_i; s_i] exactly (module docstring)
+    and returns, at every step i, E e_i, cov e_i and the estimator's own covariance of e_i for
+    e = f(x, x̂, t) (`function`; default `LinearError(I, I)`, e = x − x̂, which needs an
+    estimate of the truth's state dimension). A nonlinear f is linearised at the mean
+    (E x_i, D_i E s_i); a linear one is exact.
+
+    Computation: one `lax.scan` steps the estimator's own recursion (a Kalman design's
+    Riccati) and the joint mean and covariance together; the error function and its Jacobians
+    are then evaluated for all steps at once (vmap).
+
+    Args:
+        truth: the truth model (eqs (2)-(3)).
+        truth_theta: its parameters θ_true (a dict; vmap over its values).
+        estimator: an `AbstractLinearEstimator`.
+        ts: measurement times (T,).
+        function: e = f(x (n,), x̂ (k̂,), t) -> (p,).
+        unroll: scan unroll factor (speed only).
+
+    Returns:
+        `ErrorAnalysis`: mean (T, p), covariance (T, p, p), estimator_covariance (T, p, p) or
+        None, valid (T,) (False where the estimate is undetermined or the recursion is
+        non-finite; mean and covariance are NaN there).
+
+    Raises ValueError at trace time when the estimator's measurement dimension differs from the
+    truth's, or the error function does not fit the truth state and the estimate (naming both
+    shapes).
+    """
+    ts = jnp.asarray(ts)
+    if ts.ndim != 1 or ts.shape[0] < 1:
+        raise ValueError(f"ts must have shape (T,) with T >= 1, got {ts.shape}")
+    ts = ts.astype(jnp.result_type(ts.dtype, float))
+    dtype = ts.dtype
+    n_truth = truth.check(truth_theta)["n"]
+    if function is None:
+        function = LinearError(jnp.eye(n_truth, dtype=dtype), jnp.eye(n_truth, dtype=dtype))
+    dims = _check_shapes(truth, truth_theta, estimator, function, dtype)
+    n = dims["n"]
+    x0, P0 = truth.initial(truth_theta)
+    s0, carry0 = estimator.init(dtype)
+    k = s0.shape[0]
+    mu0 = jnp.concatenate([x0.astype(dtype), s0])
+    Sig0 = jnp.zeros((n + k, n + k), dtype).at[:n, :n].set(P0.astype(dtype))
+
+    zeros_nk = jnp.zeros((n, k), dtype)
+
+    def step(state, inp):
+        mu, Sig, carry = state
+        t, dt = inp
+        Phi, Gamma, H, Psi, chi = _design_matrices(truth, truth_theta, t, dt, dtype)
+        carry, st = estimator.step(carry, t, dt)
+        BH = kf.mm(st.B, H)
+        F = jnp.concatenate(
+            [jnp.concatenate([Phi, zeros_nk], 1), jnp.concatenate([kf.mm(BH, Phi), st.A], 1)], 0
+        )
+        G = jnp.concatenate(
+            [
+                jnp.concatenate([Gamma, jnp.zeros((n, Psi.shape[1]), dtype)], 1),
+                jnp.concatenate([kf.mm(BH, Gamma), kf.mm(st.B, Psi)], 1),
+            ],
+            0,
+        )
+        mu = kf.mv(F, mu) + jnp.concatenate([jnp.zeros(n, dtype), kf.mv(st.B, chi) + st.c])
+        Sig = kf.predict_cov(Sig, F, G)
+        return (mu, Sig, carry), (mu, Sig, st.D, st.P, st.valid)
+
+    _, (mu, Sig, D, P, valid) = jax.lax.scan(
+        step, (mu0, Sig0, carry0), (ts, time_steps(ts)), unroll=unroll
+    )
+
+    def out(m, S, t, D, P, valid):
+        mx, ms = m[:n], m[n:]
+        xhat = D @ ms
+        e = function(mx, xhat, t)
+        Jx, Jh = jax.jacfwd(function, argnums=(0, 1))(mx, xhat, t)
+        J = jnp.concatenate([Jx, Jh @ D], 1)
+        cov = kf.symmetrize(J @ S @ J.T)
+        own = None if P is None else kf.symmetrize(Jh @ P @ Jh.T)
+        ok = valid & jnp.all(jnp.isfinite(cov)) & jnp.all(jnp.isfinite(e))
+        nan = jnp.asarray(jnp.nan, dtype)
+        own = None if own is None else jnp.where(ok, own, nan)
+        return jnp.where(ok, e, nan), jnp.where(ok, cov, nan), own, ok
+
+    mean, cov, own, valid = jax.vmap(out)(mu, Sig, ts, D, P, valid)
+    return ErrorAnalysis(mean, cov, own, valid)

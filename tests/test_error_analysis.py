@@ -1,0 +1,403 @@
+"""Exact error analysis against the dense joint Gaussian of the stacked sequence and Monte Carlo.
+
+References: the dense stacked Gaussian is built here in numpy from the model's matrices
+(`reference.sample_model`) and an independent loop for the estimator's matrices; Monte Carlo
+uses `simulate` (the truth's law) and the estimators as run on data (`kalman_filter`,
+`running_lsq`), not the error-analysis recursion.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from reference import sample_model
+
+import adaptive_jax as aj
+from adaptive_jax.baselines import running_lsq
+
+OMEGA = 2 * math.pi / 2.0  # one turn in 2 s
+AMP = 1.0
+
+
+# --------------------------------------------------------------------------------------------
+# cases: (truth, θ_true, estimator, function, dense-reference estimator matrices)
+
+
+def _lg(Phi, Q, H, R, P0, x0=None):
+    Phi, Q, H, R, P0 = (np.asarray(a, float) for a in (Phi, Q, H, R, P0))
+    x0 = np.zeros(Phi.shape[0]) if x0 is None else np.asarray(x0, float)
+    return aj.LinearGaussian(Phi, np.linalg.cholesky(Q), H, np.sqrt(R), x0, P0)
+
+
+def mismatched_kf_case():
+    """Truth and design differ in Φ and in Q (2 states, 1 measurement)."""
+    H = [[1.0, 1.0]]
+    truth = _lg(
+        [[0.95, 0.1], [0.0, 0.9]], [[0.04, 0.01], [0.01, 0.09]], H, [[0.25]], np.eye(2), [1, -0.5]
+    )
+    design = _lg([[1.0, 0.0], [0.0, 0.7]], [[0.01, 0.0], [0.0, 0.3]], H, [[0.25]], 2 * np.eye(2))
+    return truth, {}, design, {}
+
+
+def gm_truth_rw_design_case():
+    truth = aj.GaussMarkov(1.0, 5.0) + aj.WhiteNoise(0.5)
+    design = aj.RandomWalk(0.3, initial_sigma=1.0) + aj.WhiteNoise(0.5)
+    return truth, {}, design, {}
+
+
+def harmonic_truth(heading=0.7):
+    """y = A cos(ωt + K) + d + ξ + v: state [d, ξ], the heading in χ."""
+    model = (
+        aj.Harmonic(AMP, OMEGA, aj.Param("K"))
+        + aj.RandomConstant(0.5)
+        + aj.RandomWalk(0.05)
+        + aj.WhiteNoise(0.3)
+    )
+    return model, {"K": jnp.asarray(heading)}
+
+
+def lsq_regressors(trend, t_end):
+    def X(t):
+        cols = [jnp.cos(OMEGA * t), jnp.sin(OMEGA * t), jnp.ones_like(t)]
+        if trend:
+            cols.append(t / t_end)
+        return jnp.stack(cols)
+
+    return X
+
+
+def lsq_coefficient_error(heading):
+    """β̂ − [a, b, d] (affine in (x, x̂): exact), a = A cos K, b = −A sin K."""
+
+    def f(x, xhat, t):
+        truth = jnp.stack([AMP * jnp.cos(heading), -AMP * jnp.sin(heading), x[0]])
+        return xhat[:3] - truth
+
+    return f
+
+
+# --------------------------------------------------------------------------------------------
+# dense reference
+
+
+def dense_error_moments(mats, est_mats, lin_f):
+    """Mean and covariance of e_i for every i, from the linear map of the stacked base noise.
+
+    Base vector ε = [ξ_0, w_1, v_1, ..., w_T, v_T] ~ N(0, I); every x_i and s_i is an offset
+    plus a matrix times ε, built step by step; e_i = Mx x_i + Ms s_i + o_i.
+    """
+    T = len(mats["Phi"])
+    n = mats["x0"].shape[0]
+    q = mats["Gamma"][0].shape[1]
+    r = mats["Psi"][0].shape[1]
+    dim = n + T * (q + r)
+    w0, V0 = np.linalg.eigh(mats["P0"])
+    x_off = mats["x0"].copy()
+    x_lin = np.zeros((n, dim))
+    x_lin[:, :n] = V0 * np.sqrt(np.clip(w0, 0, None))
+    s_off, k = est_mats["s0"].copy(), est_mats["s0"].shape[0]
+    s_lin = np.zeros((k, dim))
+    means, covs = [], []
+    for i in range(T):
+        col = n + i * (q + r)
+        x_off = mats["Phi"][i] @ x_off
+        x_lin = mats["Phi"][i] @ x_lin
+        x_lin[:, col : col + q] += mats["Gamma"][i]
+        y_off = mats["H"][i] @ x_off + mats["chi"][i]
+        y_lin = mats["H"][i] @ x_lin
+        y_lin[:, col + q : col + q + r] += mats["Psi"][i]
+        A, B, c = est_mats["A"][i], est_mats["B"][i], est_mats["c"][i]
+        s_off = A @ s_off + B @ y_off + c
+        s_lin = A @ s_lin + B @ y_lin
+        Mx, Ms, o = lin_f(i)
+        e_off = Mx @ x_off + Ms @ s_off + o
+        e_lin = Mx @ x_lin + Ms @ s_lin
+        means.append(e_off)
+        covs.append(e_lin @ e_lin.T)
+    return np.array(means), np.array(covs)
+
+
+def numpy_kf_matrices(dmats):
+    """A_i, B_i, c_i of a Kalman filter from its own textbook Riccati loop."""
+    P = dmats["P0"]
+    out = {"A": [], "B": [], "c": [], "P": [], "s0": dmats["x0"]}
+    for i in range(len(dmats["Phi"])):
+        Phi, G, H, Psi = (dmats[k][i] for k in ("Phi", "Gamma", "H", "Psi"))
+        Pp = Phi @ P @ Phi.T + G @ G.T
+        K = Pp @ H.T @ np.linalg.inv(H @ Pp @ H.T + Psi @ Psi.T)
+        P = (np.eye(len(P)) - K @ H) @ Pp
+        out["A"].append((np.eye(len(P)) - K @ H) @ Phi)
+        out["B"].append(K)
+        out["c"].append(-K @ dmats["chi"][i])
+        out["P"].append(P)
+    return out
+
+
+def rel_err(a, b):
+    scale = np.max(np.abs(b))
+    assert scale > 0
+    return np.max(np.abs(np.asarray(a) - b)) / scale
+
+
+@pytest.mark.parametrize("case", [mismatched_kf_case, gm_truth_rw_design_case])
+def test_kalman_estimator_equals_dense_joint_gaussian(case):
+    truth, th, design, dth = case()
+    ts = jnp.arange(1, 9) * 0.5
+    res = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
+    mats = sample_model(truth, th, ts)
+    est = numpy_kf_matrices(sample_model(design, dth, ts))
+    n = mats["x0"].shape[0]
+    mean, cov = dense_error_moments(mats, est, lambda i: (np.eye(n), -np.eye(n), np.zeros(n)))
+    if np.any(mean):  # the GM truth has a zero mean
+        assert rel_err(res.mean, mean) < 1e-9
+    else:
+        assert np.all(np.asarray(res.mean) == 0)
+    assert rel_err(res.covariance, cov) < 1e-9
+    assert rel_err(res.estimator_covariance, np.array(est["P"])) < 1e-9
+    assert bool(jnp.all(res.valid))
+
+
+@pytest.mark.parametrize("trend", [False, True])
+def test_lsq_estimator_equals_dense_joint_gaussian(trend):
+    truth, th = harmonic_truth()
+    ts = jnp.arange(1, 13) * 0.25
+    X = lsq_regressors(trend, 3.0)
+    est = aj.LSQEstimator(X, 0.3)
+    res = aj.error_covariance(truth, th, est, ts, lsq_coefficient_error(0.7))
+    mats = sample_model(truth, th, ts)
+    p = 4 if trend else 3
+    Xs = [np.asarray(X(jnp.asarray(t)))[None, :] for t in np.asarray(ts)]
+    est_m = {"A": [np.eye(p)] * len(Xs), "B": [x.T for x in Xs], "c": [np.zeros(p)] * len(Xs)}
+    est_m["s0"] = np.zeros(p)
+    S = np.cumsum([x.T @ x for x in Xs], axis=0)
+    a, b = AMP * math.cos(0.7), -AMP * math.sin(0.7)
+
+    def lin_f(i):
+        Sinv = np.linalg.pinv(S[i]) if i + 1 >= p else np.full((p, p), np.nan)
+        Mx = np.zeros((3, 2))
+        Mx[2, 0] = -1.0
+        return Mx, Sinv[:3], np.array([-a, -b, 0.0])
+
+    mean, cov = dense_error_moments(mats, est_m, lin_f)
+    ok = np.arange(len(ts)) >= p  # well-determined steps (the first p are singular or near)
+    assert not bool(res.valid[p - 2])
+    assert bool(jnp.all(res.valid[ok]))
+    # LSQ is unbiased: both means are rounding noise, compared on the error's scale
+    scale = np.sqrt(np.max(np.diagonal(cov[ok], axis1=1, axis2=2)))
+    assert np.max(np.abs(np.asarray(res.mean[ok]) - mean[ok])) < 1e-9 * scale
+    assert rel_err(res.covariance[ok], cov[ok]) < 1e-9
+    own = 0.09 * np.array([np.linalg.inv(S[i])[:3, :3] for i in np.nonzero(ok)[0]])
+    assert rel_err(res.estimator_covariance[ok], own) < 1e-9
+
+
+def test_linear_estimator_equals_kalman_estimator_and_wrong_chi_bias():
+    """The generic (A, B, c) recursion with the KF's matrices gives the KF's analysis; a wrong
+    χ in the design gives the bias −(Σ-propagated) K χ error, here checked by the dense loop."""
+    truth, th, design, dth = mismatched_kf_case()
+    ts = jnp.arange(1, 7) * 0.5
+    est = numpy_kf_matrices(sample_model(design, dth, ts))
+    chi = 0.3  # the design believes a constant offset in y that is not there
+    est["c"] = [c - B @ np.array([chi]) for c, B in zip(est["c"], est["B"], strict=True)]
+    gen = aj.LinearEstimator(
+        np.array(est["A"]),
+        np.array(est["B"]),
+        np.array(est["c"]),
+        P=np.array(est["P"]),
+        per_step=True,
+    )
+    res = aj.error_covariance(truth, th, gen, ts)
+    mats = sample_model(truth, th, ts)
+    mean, cov = dense_error_moments(mats, est, lambda i: (np.eye(2), -np.eye(2), np.zeros(2)))
+    assert rel_err(res.mean, mean) < 1e-9 and rel_err(res.covariance, cov) < 1e-9
+    assert np.max(np.abs(mean)) > 0.05  # the bias is there
+    design_chi = aj.LinearGaussian(
+        design.Phi, design.Gamma, design.H, design.Psi, design.x0, design.P0, chi=jnp.array([chi])
+    )
+    res2 = aj.error_covariance(truth, th, aj.KalmanEstimator(design_chi, dth), ts)
+    assert rel_err(res2.mean, mean) < 1e-9 and rel_err(res2.covariance, cov) < 1e-9
+
+
+def test_fixed_gain_estimator_equals_generic_recursion():
+    truth, th, design, dth = mismatched_kf_case()
+    ts = jnp.arange(1, 7) * 0.5
+    K = np.array([[0.3], [0.2]])
+    res = aj.error_covariance(truth, th, aj.FixedGainEstimator(design, dth, K), ts)
+    d = sample_model(design, dth, ts)
+    A = (np.eye(2) - K @ d["H"][0]) @ d["Phi"][0]
+    mats = sample_model(truth, th, ts)
+    est = {"A": [A] * 6, "B": [K] * 6, "c": [np.zeros(2)] * 6, "s0": np.zeros(2)}
+    mean, cov = dense_error_moments(mats, est, lambda i: (np.eye(2), -np.eye(2), np.zeros(2)))
+    assert rel_err(res.covariance, cov) < 1e-9
+    P, own = d["P0"], []
+    for i in range(6):
+        Phi, G = d["Phi"][i], d["Gamma"][i]
+        Pp = Phi @ P @ Phi.T + G @ G.T
+        IKH = np.eye(2) - K @ d["H"][i]
+        P = IKH @ Pp @ IKH.T + K @ d["Psi"][i] @ d["Psi"][i].T @ K.T
+        own.append(P)
+    assert rel_err(res.estimator_covariance, np.array(own)) < 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# Monte Carlo
+
+
+def _mc_check(errors, res, saved, runs):
+    """Sample mean and variance of each error component within 3 standard errors at every
+    saved step (SE of the mean σ/√N, of the variance σ²√(2/(N−1)))."""
+    err = np.asarray(errors)[:, saved]
+    mean_mc = err.mean(0)
+    var_mc = err.var(0, ddof=1)
+    var = np.asarray(jnp.diagonal(res.covariance, axis1=-2, axis2=-1))[saved]
+    mean = np.asarray(res.mean)[saved]
+    se_mean = np.sqrt(var / runs)
+    se_var = var * np.sqrt(2 / (runs - 1))
+    assert np.all(np.abs(mean_mc - mean) < 3 * se_mean), (mean_mc, mean, se_mean)
+    assert np.all(np.abs(var_mc - var) < 3 * se_var), (var_mc, var, se_var)
+
+
+def _kf_mc(case, runs, T, seed):
+    truth, th, design, dth = case()
+    ts = jnp.arange(1, T + 1) * 0.5
+    res = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
+    keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+
+    def one(key):
+        xs, ys = aj.simulate(truth, th, key, ts)
+        return xs - aj.kalman_filter(design, dth, ys, ts).means
+
+    return res, jax.jit(jax.vmap(one))(keys)
+
+
+SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    "case, runs",
+    [
+        (mismatched_kf_case, 400),
+        pytest.param(mismatched_kf_case, 2000, marks=SLOW),
+        pytest.param(gm_truth_rw_design_case, 2000, marks=SLOW),
+    ],
+)
+def test_kalman_estimator_matches_monte_carlo(case, runs):
+    res, errs = _kf_mc(case, runs, 40, seed=1)
+    _mc_check(errs, res, np.arange(0, 40, 4), runs)
+
+
+def _lsq_mc(trend, runs, T, seed, heading=0.7):
+    truth, th = harmonic_truth(heading)
+    dt = 0.05
+    ts = jnp.arange(1, T + 1) * dt
+    est = aj.LSQEstimator(lsq_regressors(trend, float(ts[-1] - ts[0])), 0.3)
+    # running_lsq's trend column is (t − t_1)/(t_T − t_1); the fit's coefficients a, b, d at
+    # t = 0 do not depend on that scaling or shift
+    res = aj.error_covariance(truth, th, est, ts, lsq_coefficient_error(heading))
+    res_h = aj.error_covariance(truth, th, est, ts, aj.HeadingError(heading))
+    keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+
+    def one(key):
+        xs, ys = aj.simulate(truth, th, key, ts)
+        fit = running_lsq(ys[:, 0], ts, OMEGA, trend=trend)
+        truth_c = jnp.stack(
+            [
+                jnp.full_like(ts, AMP * math.cos(heading)),
+                jnp.full_like(ts, -AMP * math.sin(heading)),
+                xs[:, 0],
+            ],
+            -1,
+        )
+        head = jnp.angle(jnp.exp(1j * (fit.heading - heading)))
+        return fit.coefficients[:, :3] - truth_c, head[:, None]
+
+    e, h = jax.jit(jax.vmap(one))(keys)
+    return res, res_h, e, h
+
+
+@pytest.mark.parametrize(
+    "trend, runs",
+    [
+        (False, 400),
+        pytest.param(False, 2000, marks=SLOW),
+        pytest.param(True, 2000, marks=SLOW),
+    ],
+)
+def test_lsq_estimator_matches_monte_carlo(trend, runs):
+    T = 200
+    res, res_h, e, h = _lsq_mc(trend, runs, T, seed=3)
+    saved = np.arange(39, T, 20)
+    _mc_check(e, res, saved, runs)
+    _mc_check(h, res_h, saved[2:], runs)  # linearised heading: once its SD is small
+
+
+# --------------------------------------------------------------------------------------------
+# transformations and bad input
+
+
+def test_vmap_over_truth_theta_and_design_and_grad_sensitivity():
+    truth, th = harmonic_truth()
+    ts = jnp.arange(1, 101) * 0.05
+    design = (
+        aj.Harmonic(AMP, OMEGA, 0.7)
+        + aj.RandomConstant(0.5)
+        + aj.RandomWalk(aj.Param("sigma_w"))
+        + aj.WhiteNoise(0.3)
+    )
+    M = N = jnp.eye(2)
+
+    def final_var(sw, K):
+        est = aj.KalmanEstimator(design, {"sigma_w": sw})
+        r = aj.error_covariance(truth, {"K": K}, est, ts, aj.LinearError(M, N))
+        return r.covariance[-1, 1, 1] + r.mean[-1, 1] ** 2
+
+    sws = jnp.array([0.01, 0.05, 0.2])
+    v = jax.vmap(final_var, (0, None))(sws, 0.7)
+    v_loop = jnp.array([final_var(s, 0.7) for s in sws])
+    np.testing.assert_allclose(v, v_loop, rtol=1e-12)
+    assert float(jnp.argmin(v)) == 1  # the true σ_w minimises the true error (optimal KF)
+    # a mis-set heading in the design's χ biases the drift estimate: mean depends on K_true
+    vk = jax.vmap(final_var, (None, 0))(0.05, jnp.array([0.7, 1.2]))
+    assert float(vk[1]) > float(vk[0])
+    g = jax.grad(final_var)(0.1)
+    h = 1e-6
+    fd = (final_var(0.1 + h) - final_var(0.1 - h)) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-6)
+    assert float(g) > 0  # above the true σ_w the true error grows with σ_w
+    np.testing.assert_allclose(jax.grad(final_var)(0.05), 0.0, atol=1e-3 * abs(float(g)))
+
+
+def test_float32():
+    truth, th, design, dth = mismatched_kf_case()
+    ts = jnp.arange(1, 41, dtype=jnp.float32) * 0.5
+    r32 = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
+    r64 = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts.astype(jnp.float64))
+    assert r32.covariance.dtype == jnp.float32
+    np.testing.assert_allclose(r32.covariance, r64.covariance, rtol=1e-4, atol=1e-6)
+
+
+def test_bad_input_names_both_shapes():
+    truth, th, design, dth = mismatched_kf_case()
+    ts = jnp.arange(1, 6) * 0.5
+    two_meas = _lg(np.eye(2), np.eye(2) * 0.1, np.eye(2), np.eye(2) * 0.2, np.eye(2))
+    with pytest.raises(ValueError, match=r"\(2, 2\).*\(1, 2\)"):
+        aj.error_covariance(truth, th, aj.KalmanEstimator(two_meas, {}), ts)
+    with pytest.raises(ValueError, match=r"\(1, 3\).*\(2,\)"):
+        aj.error_covariance(
+            truth,
+            th,
+            aj.KalmanEstimator(design, dth),
+            ts,
+            aj.LinearError(np.ones((1, 3)), np.ones((1, 2))),
+        )
+    with pytest.raises(ValueError, match=r"truth state of shape \(2,\).*estimate of shape \(2,\)"):
+        aj.error_covariance(
+            truth,
+            th,
+            aj.KalmanEstimator(design, dth),
+            ts,
+            lambda x, xh, t: x - jnp.ones((3, 3)) @ xh,
+        )
+    with pytest.raises(ValueError, match="gain must have shape"):
+        aj.FixedGainEstimator(design, dth, np.ones((3, 1)))
