@@ -42,7 +42,28 @@ def _north_finding_parser(sub):
     p.add_argument("--json", default=None, help="write a machine-readable summary here")
     p.add_argument("--float32", action="store_true", help="single precision throughout")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument(
+        "--sensor",
+        default=None,
+        help="JSON written by `adaptive-jax identify --json`: its identified error model is the "
+        "truth's sensor errors (replacing the drift truth and white noise)",
+    )
     return p
+
+
+def _with_sensor(cfg, path):
+    """cfg with the sensor of an identify JSON as the truth's errors; σ_v = its white noise."""
+    import dataclasses as dc
+
+    from .examples import north_finding as nf
+
+    try:
+        with open(path) as fh:
+            ident = json.load(fh)
+        sensor = nf.sensor_from_identify(ident, cfg.dt_s, source=str(path))
+    except (OSError, json.JSONDecodeError, ValueError, KeyError) as err:
+        raise SystemExit(f"error: --sensor {path}: {err}") from err
+    return dc.replace(cfg, sensor=sensor, sigma_v=nf.sensor_white_sd(sensor))
 
 
 def _fmt(v, spec=".2f"):
@@ -64,6 +85,9 @@ def _north_finding_config(args):
         )
     except ValueError as err:
         raise SystemExit(f"error: {err}") from err
+    if getattr(args, "sensor", None):
+        cfg = _with_sensor(cfg, args.sensor)
+        return cfg  # the drift-grid check is about the drift truth the sensor replaces
     for w in cfg.check_grid():
         print(
             f"warning: {w}; the estimate can only be as good as the nearest node", file=sys.stderr
@@ -86,7 +110,8 @@ def north_finding(args) -> int:
     runs = nf.run_study(
         cfg, args.runs, args.seed, batch=min(8, args.runs), progress=Progress(quiet=args.quiet)
     )
-    summary = nf.summarise(cfg, runs)
+    exact = nf.exact_accuracy(cfg)
+    summary = nf.summarise(cfg, runs, exact=exact)
     summary["runs"] = args.runs
     wall = time.perf_counter() - t0
 
@@ -115,6 +140,7 @@ def north_finding(args) -> int:
             f"{_fmt(None if ptrue is None else float(ptrue[i]), '.3f'):>8} "
             f"{_fmt(None if dec is None else float(dec[i]), '.2f'):>8}"
         )
+    _print_every_estimator(cfg, summary, rows)
     print(f"(wall time {wall:.1f} s, compile included)")
 
     if args.plot:
@@ -153,6 +179,48 @@ def north_finding(args) -> int:
             json.dump(out, fh, indent=1)
         print(f"summary written to {args.json}")
     return 0
+
+
+def _print_every_estimator(cfg, summary, rows) -> None:
+    """Every estimator side by side: exact RMSE (error analysis) next to Monte Carlo RMSE,
+    the adaptive-KF baselines' RMSE and calibration (RMSE / RMS computed SD), the bound."""
+    t = summary["time_s"]
+    if cfg.sensor is not None:
+        sen = cfg.sensor
+        th = ", ".join(f"{k} {v:.4g}" for k, v in sen["theta"].items())
+        print(
+            f"sensor truth: {sen['structure']} from {sen['source']} (per sample at "
+            f"{1 / cfg.dt_s:g} Hz: {th}); bias prior SD {cfg.bias_sd:g} deg/s"
+        )
+    print("every estimator, heading RMSE in deg: exact (error analysis) / Monte Carlo")
+    lin = (
+        ("lsq", "LSQ"),
+        ("lsq_trend", "LSQ+trend"),
+        ("kf_x0.1", "KF sw*0.1"),
+        ("kf_x10", "KF sw*10"),
+    )
+    head = f"{'t, s':>7} " + " ".join(f"{lab:>15}" for _, lab in lin) + f" {'bound':>7}"
+    print(head)
+    for i in rows:
+        cells = []
+        for name, _ in lin:
+            ex = summary.get(f"exact_{name}_rmse_deg")
+            mc = summary.get(f"{name}_rmse_deg")
+            cells.append(
+                f"{_fmt(None if ex is None else float(ex[i])):>7}/"
+                f"{_fmt(None if mc is None else float(mc[i])):<7}"
+            )
+        print(f"{t[i]:7.0f} " + " ".join(cells) + f" {summary['bound_deg'][i]:7.2f}")
+    names = [n for n in ("sage_husa", "cov_matching", "vb_akf") if f"{n}_rmse_deg" in summary]
+    if names:
+        print("adaptive-KF baselines (Monte Carlo): RMSE deg (RMSE / RMS computed SD)")
+        print(f"{'t, s':>7} " + " ".join(f"{n:>18}" for n in names))
+        for i in rows:
+            cells = []
+            for n in names:
+                r, sd = float(summary[f"{n}_rmse_deg"][i]), float(summary[f"{n}_rms_sd_deg"][i])
+                cells.append(f"{r:9.2f} ({r / sd if sd > 0 else float('nan'):5.2f})")
+            print(f"{t[i]:7.0f} " + " ".join(f"{c:>18}" for c in cells))
 
 
 def demo(args) -> int:

@@ -48,6 +48,7 @@ def north_finding_figure(path, realisation: dict, summary: dict, title: str = ""
     ax.semilogy(ts, summary["lsq_rmse_deg"], color="C1", label="LSQ [cos, sin, 1] RMSE")
     ax.semilogy(ts, summary["lsq_trend_rmse_deg"], color="C4", label="LSQ with trend RMSE")
     ax.semilogy(ts, summary["bound_deg"], color="k", lw=1, label="Cramér–Rao bound")
+    _other_estimators(ax, ts, summary)
     ax.set(xlabel="t, s", ylabel="deg", title=f"over {summary['runs']} runs")
     ax.set_ylim(bottom=max(0.3 * np.nanmin(summary["bound_deg"]), 1e-3))
     ax.legend(loc="upper right", fontsize=8)
@@ -55,6 +56,31 @@ def north_finding_figure(path, realisation: dict, summary: dict, title: str = ""
         fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# every estimator side by side: exact (error analysis) dotted, Monte Carlo solid
+_EXACT_STYLE = {
+    "lsq": ("C1", "LSQ exact"),
+    "lsq_trend": ("C4", "LSQ with trend exact"),
+    "kf_x0.1": ("C5", "KF σ_w×0.1"),
+    "kf_x10": ("C6", "KF σ_w×10"),
+}
+_ADAPTIVE_KF_STYLE = {"sage_husa": "C7", "cov_matching": "C8", "vb_akf": "C9"}
+
+
+def _other_estimators(ax, ts, summary: dict):
+    """Exact RMSE curves (`exact_<name>_rmse_deg`, dotted; the mistuned KFs' Monte Carlo RMSE
+    solid) and the adaptive-KF baselines' Monte Carlo RMSE, where the summary has them."""
+    for name, (color, label) in _EXACT_STYLE.items():
+        if f"exact_{name}_rmse_deg" in summary:
+            ax.semilogy(
+                ts, summary[f"exact_{name}_rmse_deg"], ":", color=color, lw=1.5, label=label
+            )
+        if name.startswith("kf") and f"{name}_rmse_deg" in summary:
+            ax.semilogy(ts, summary[f"{name}_rmse_deg"], color=color, lw=0.8, label=f"{label} MC")
+    for name, color in _ADAPTIVE_KF_STYLE.items():
+        if f"{name}_rmse_deg" in summary:
+            ax.semilogy(ts, summary[f"{name}_rmse_deg"], color=color, lw=0.8, label=f"{name} RMSE")
 
 
 def _arr(x):

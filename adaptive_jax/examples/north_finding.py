@@ -80,6 +80,10 @@ class NorthFinding:
     n_markov_tau: int = 11
     markov_tau_range: tuple = (0.1, 10.0)
     save_every_s: float = 1.0
+    # an identified sensor's error model as the truth's sensor errors (`sensor_from_identify`):
+    # {"structure", "theta" (per sample at 1/dt_s), "flicker_taus", "source"}; None: the drift
+    # truth above with white noise sigma_v
+    sensor: dict | None = None
 
     def __post_init__(self):
         for name in ("duration_s", "dt_s", "sigma_v", "bias_sd", "markov_tau_s", "save_every_s"):
@@ -138,7 +142,10 @@ class NorthFinding:
         return md.Harmonic(self.amplitude, self.omega, heading) + md.RandomConstant(self.bias_sd)
 
     def truth_model(self) -> md.AbstractModel:
-        """The true model, heading as `Param("K")`; state [d, ξ]."""
+        """The true model, heading as `Param("K")`; state [d, ξ] (with a `sensor`: the bias d
+        and the sensor's error states)."""
+        if self.sensor is not None:
+            return sensor_truth(self, md.Param("K"))
         drift = (
             md.RandomWalk(self.sigma_w)
             if self.drift == "wiener"
@@ -276,7 +283,7 @@ def one_realisation(cfg: NorthFinding, key):
         np.asarray(ts),
         np.asarray(ys),
         np.asarray(signal),
-        np.asarray(xs[:, 0] + xs[:, 1]),
+        np.asarray(xs.sum(-1)),  # every state enters y with weight 1: d + ξ (+ sensor terms)
         float(K),
     )
 
@@ -303,8 +310,9 @@ def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, pr
     return res.per_run
 
 
-def summarise(cfg: NorthFinding, runs: dict, bound_rad=None) -> dict:
-    """Accuracy curves over runs at the saved steps (units in the key names)."""
+def summarise(cfg: NorthFinding, runs: dict, bound_rad=None, exact: dict | None = None) -> dict:
+    """Accuracy curves over runs at the saved steps (units in the key names); with `exact`
+    (`exact_accuracy`) its exact RMSE curves are added as `exact_<name>_rmse_deg`."""
     t = saved_times(cfg)
     idx = np.round(t / cfg.dt_s).astype(int) - 1
     if bound_rad is None:
@@ -332,4 +340,205 @@ def summarise(cfg: NorthFinding, runs: dict, bound_rad=None) -> dict:
             (runs["decision_step"][:, None] >= 0) & (runs["decision_step"][:, None] <= idx)
         )
         out["decided_true_fraction"] = np.mean(decided, axis=0)
+    for name in (*ADAPTIVE_KF, *(f"kf_x{f:g}" for f in EXACT_KF_FACTORS)):
+        if f"{name}_error_deg" in runs:  # present when the runs come from `estimate_run_all`
+            out[f"{name}_rmse_deg"] = rms(runs[f"{name}_error_deg"])
+            out[f"{name}_rms_sd_deg"] = rms(runs[f"{name}_sd_deg"])
+    for key, v in (exact or {}).items():
+        out[f"exact_{key}"] = np.asarray(v)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Every estimator side by side: exact accuracy from the error analysis, adaptive-KF baselines
+
+
+def kf_design_model(cfg: NorthFinding, sigma_w) -> md.LinearGaussian:
+    """A Kalman filter's model of the gyro with the heading in its state: x = [a, b, d, ξ],
+
+        y_i = a cos ωt_i + b sin ωt_i + d + ξ_i + σ_v v_i,   ξ_i = ξ_{i−1} + σ_w w_i,
+
+    a = A cos K, b = −A sin K (random constants with prior N(0, A²)), d ~ N(0, σ_d²); the
+    heading is K̂ = atan2(−b̂, â). This is the filter "tuned to σ_w" of the comparisons.
+    """
+    A, om = cfg.amplitude, cfg.omega
+
+    def H(theta, t):
+        return jnp.stack([jnp.cos(om * t), jnp.sin(om * t), jnp.ones_like(t), jnp.ones_like(t)])[
+            None, :
+        ]
+
+    sw = jnp.asarray(sigma_w)
+    Gamma = jnp.zeros((4, 1)).at[3, 0].set(1.0) * sw
+    return md.LinearGaussian(
+        jnp.eye(4),
+        Gamma,
+        H,
+        jnp.full((1, 1), cfg.sigma_v),
+        jnp.zeros(4),
+        jnp.diag(jnp.asarray([A**2, A**2, cfg.bias_sd**2, 0.0])),
+    )
+
+
+def _lsq_regressors(cfg: NorthFinding, trend: bool):
+    om = cfg.omega
+    t1, tT = cfg.dt_s, cfg.num_steps * cfg.dt_s
+
+    def X(t):
+        cols = [jnp.cos(om * t), jnp.sin(om * t), jnp.ones_like(t)]
+        if trend:  # as `running_lsq`: (t − t_1)/(t_T − t_1)
+            cols.append((t - t1) / (tT - t1))
+        return jnp.stack(cols)
+
+    return X
+
+
+EXACT_KF_FACTORS = (0.1, 10.0)
+
+
+def exact_accuracy(cfg: NorthFinding, n_headings: int = 8) -> dict:
+    """Exact heading RMSE (deg, at the saved steps) of the linear estimators, from the error
+    analysis (`error_covariance`; the heading linearised at the mean, `HeadingError`):
+    `lsq`, `lsq_trend` (running least squares) and `kf_x0.1`, `kf_x10` (the Kalman filter of
+    `kf_design_model` tuned to σ_w × 0.1 and × 10; for a Markov truth, to the Wiener σ_w).
+    Mean squares are averaged over `n_headings` true headings in [0, π) (the accuracy has
+    period π in K). Also `<name>_formal_sd_deg`: the estimator's own SD, RMS over headings
+    (LSQ: σ_v² (XᵀX)⁻¹)."""
+    from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
+
+    ts = cfg.times().astype(cfg_dtype())
+    truth = cfg.truth_model()
+    idx = np.round(saved_times(cfg) / cfg.dt_s).astype(int) - 1
+    Ks = jnp.arange(n_headings) * (math.pi / n_headings)
+    deg = 180.0 / math.pi
+
+    def mse(est, K):
+        r = error_covariance(truth, {"K": K}, est, ts, HeadingError(K))
+        return r.mean[:, 0] ** 2 + r.covariance[:, 0, 0], r.estimator_covariance[:, 0, 0]
+
+    curves = {}
+    for name, trend in (("lsq", False), ("lsq_trend", True)):
+        est = LSQEstimator(_lsq_regressors(cfg, trend), cfg.sigma_v)
+        curves[name] = jax.lax.map(lambda K, est=est: mse(est, K), Ks)
+    # one compiled function for every σ_w factor: the design's σ_w is an array leaf
+    factors = jnp.asarray(EXACT_KF_FACTORS) * cfg.sigma_w
+    kf_mse = jax.vmap(
+        lambda sw: jax.lax.map(lambda K: mse(KalmanEstimator(kf_design_model(cfg, sw), {}), K), Ks)
+    )(factors)
+    for j, f in enumerate(EXACT_KF_FACTORS):
+        curves[f"kf_x{f:g}"] = (kf_mse[0][j], kf_mse[1][j])
+    out = {}
+    for name, (m, own) in curves.items():
+        out[f"{name}_rmse_deg"] = np.sqrt(np.asarray(jnp.mean(m, 0)))[idx] * deg
+        out[f"{name}_formal_sd_deg"] = np.sqrt(np.asarray(jnp.mean(own, 0)))[idx] * deg
+    return out
+
+
+ADAPTIVE_KF = ("sage_husa", "cov_matching", "vb_akf")
+
+
+def adaptive_kf_headings(cfg: NorthFinding, ys, ts) -> dict:
+    """Heading (rad) and its computed SD from the adaptive-KF baselines on `kf_design_model`
+    at the nominal σ_w (the geometric centre of the bank's σ_w grid): Sage–Husa (forgetting
+    0.999, R and σ_w²), covariance matching (Myers–Tapley window of 10 s, R and σ_w²), the
+    VB filter (R; σ_w nominal). SD = sqrt(gᵀ P_ab g), g = ∇K = [b, −a]/(a² + b²)."""
+    from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
+
+    lo, hi = cfg.sigma_w_range
+    model = kf_design_model(cfg, math.sqrt(lo * hi))
+    window = max(2, int(round(10.0 / cfg.dt_s)))
+    runs = {
+        "sage_husa": sage_husa(model, {}, ys, ts, forgetting=0.999),
+        "cov_matching": covariance_matching(model, {}, ys, ts, window=window),
+        "vb_akf": vb_akf(model, {}, ys, ts),
+    }
+    return {name: (*_heading_of(r.means, r.covariances), r.n_fixed) for name, r in runs.items()}
+
+
+def estimate_run_all(cfg: NorthFinding, K, ys) -> dict:
+    """`estimate_run` plus the adaptive-KF baselines' heading errors (deg, wrapped) and
+    computed SDs at the saved steps (`<name>_error_deg`, `<name>_sd_deg`, `<name>_n_fixed`)."""
+    out = estimate_run(cfg, K, ys)
+    ts = cfg.times().astype(ys.dtype)
+    idx = jnp.asarray(np.round(saved_times(cfg) / cfg.dt_s).astype(int) - 1)
+    deg = 180.0 / math.pi
+    for name, (head, sd, nfix) in adaptive_kf_headings(cfg, ys, ts).items():
+        out[f"{name}_error_deg"] = wrap_deg((head[idx] - K) * deg)
+        out[f"{name}_sd_deg"] = sd[idx] * deg
+        out[f"{name}_n_fixed"] = nfix
+    for f in EXACT_KF_FACTORS:  # the mistuned KFs whose exact RMSE `exact_accuracy` gives
+        r = kalman_filter(kf_design_model(cfg, f * cfg.sigma_w), {}, ys, ts)
+        head, sd = _heading_of(r.means, r.covariances)
+        out[f"kf_x{f:g}_error_deg"] = wrap_deg((head[idx] - K) * deg)
+        out[f"kf_x{f:g}_sd_deg"] = sd[idx] * deg
+    return out
+
+
+def _heading_of(means, covs):
+    """K̂ = atan2(−b̂, â) and sqrt(gᵀ P_ab g), g = [b, −a]/(a² + b²), from [a, b, ...] states."""
+    a, b = means[:, 0], means[:, 1]
+    g = jnp.stack([b, -a], -1) / (a * a + b * b)[:, None]
+    return jnp.arctan2(-b, a), jnp.sqrt(jnp.einsum("ti,tij,tj->t", g, covs[:, :2, :2], g))
+
+
+def sensor_from_identify(ident: dict, dt_s: float, source: str = "") -> dict:
+    """The `sensor` of a `NorthFinding` from the JSON `adaptive-jax identify --json` writes:
+    the decided structure (else the most probable one) at its parameters, converted from
+    per-sample values at the identification's rate (after decimation by N) to per-sample
+    values at 1/dt_s: undo the block means (σ_w,raw = σ_w/√N, σ²_wn,raw = N(σ²_wn +
+    σ²_w,raw (N² − 1)/(6N)), the inverse of `identify.decimated_theta`), then white terms
+    scale as √(f/f_raw) and the walk as √(f_raw/f) (constant ARW and RRW); Gauss–Markov σ, τ
+    and flicker B are per-rate invariant. The bias (B) becomes the job's bias prior σ_d.
+
+    Raises ValueError on a JSON without the identify fields."""
+    for key in ("theta", "raw_rate_hz", "decimate", "best"):
+        if key not in ident:
+            raise ValueError(
+                f"sensor JSON has no {key!r}: is it from `adaptive-jax identify --json`?"
+            )
+    structure = ident.get("decided") or ident["best"]
+    th = {k: float(v) for k, v in ident["theta"][structure].items()}
+    n = int(ident["decimate"])
+    r = (1.0 / dt_s) / float(ident["raw_rate_hz"])
+    out = dict(th)
+    s_rw = th.get("sigma_rw", 0.0) / math.sqrt(n)
+    if "sigma_rw" in th:
+        out["sigma_rw"] = s_rw / math.sqrt(r)
+    if "sigma_wn" in th:
+        raw2 = n * (th["sigma_wn"] ** 2 + s_rw**2 * (n * n - 1) / (6 * n))
+        out["sigma_wn"] = math.sqrt(raw2 * r)
+    q = float(ident.get("quantisation_sd") or 0.0) * math.sqrt(n * r)
+    return {
+        "structure": structure,
+        "theta": out,
+        "quantisation_sd": q,
+        "flicker_taus": list(ident.get("flicker_taus") or []),
+        "source": source,
+    }
+
+
+def sensor_white_sd(sensor: dict) -> float:
+    """The sensor's white-noise SD per sample (its WN and quantisation terms together)."""
+    return math.hypot(sensor["theta"].get("sigma_wn", 0.0), sensor.get("quantisation_sd", 0.0))
+
+
+def sensor_truth(cfg: NorthFinding, heading) -> md.AbstractModel:
+    """A cos(ωt + K) + d + the sensor's error terms (state: d, then the sensor's states)."""
+    sen = cfg.sensor
+    th = sen["theta"]
+    comps = sen["structure"].split("+")
+    parts = [cfg._signal(heading)]
+    if "RW" in comps:
+        parts.append(md.RandomWalk(th["sigma_rw"]))
+    if "GM" in comps or "2GM" in comps:
+        parts.append(md.GaussMarkov(th["sigma_gm"], th["tau_gm"]))
+    if "2GM" in comps:
+        parts.append(md.GaussMarkov(th["sigma_gm2"], th["tau_gm2"]))
+    if "FL" in comps:
+        parts.append(md.Flicker(th["b_fl"], sen["flicker_taus"]))
+    white = sensor_white_sd(sen)
+    parts.append(md.WhiteNoise(white if white > 0 else cfg.sigma_v))
+    model = parts[0]
+    for part in parts[1:]:
+        model = model + part
+    return model

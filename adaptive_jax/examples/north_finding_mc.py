@@ -5,10 +5,15 @@ adaptive bank and both LSQ baselines) at a `NorthFinding` config. Quantities:
 
 - adaptive: heading error (wrapped to (−180, 180] deg) and the bank's computed SD;
 - lsq, lsq_trend: least squares on [cos, sin, 1] and [cos, sin, 1, t], errors and formal SDs;
-- sigma_w (Wiener truth only): posterior mean of σ_w − true σ_w and its posterior SD, deg/s.
+- sigma_w (Wiener truth only): posterior mean of σ_w − true σ_w and its posterior SD, deg/s;
+- sage_husa, cov_matching, vb_akf: the adaptive-KF baselines, and kf_x0.1, kf_x10: the
+  Kalman filter tuned to σ_w × 0.1 and × 10 (`estimate_run_all`), heading errors and computed
+  SDs.
 
 The exact Cramér–Rao bound of the heading (`heading_bound`, deg, at the saved steps) is stored
-in study.json as extra["bounds"]["adaptive"] when the study is created.
+in study.json as extra["bounds"]["adaptive"] when the study is created, and the exact RMSE of
+the linear estimators (LSQ, LSQ with trend, KF tuned to σ_w × 0.1 and × 10; `exact_accuracy`)
+as extra["exact_rmse"].
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ def run_fn(cfg: nf.NorthFinding):
 
     def one(key):
         K, _, ys = nf.simulate_run(cfg, key)
-        out = nf.estimate_run(cfg, K, ys)
+        out = nf.estimate_run_all(cfg, K, ys)
         out["heading_true"] = K
         if cfg.drift == "wiener":
             out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
@@ -48,6 +53,9 @@ def metrics(cfg: nf.NorthFinding) -> Metrics:
     }
     if cfg.drift == "wiener":
         q["sigma_w"] = Quantity("sigma_w_error", "sigma_w_sd", "deg/s")
+    # the adaptive-KF baselines and the mistuned KFs (`estimate_run_all`)
+    for name in (*nf.ADAPTIVE_KF, *(f"kf_x{f:g}" for f in nf.EXACT_KF_FACTORS)):
+        q[name] = Quantity(f"{name}_error_deg", f"{name}_sd_deg", "deg")
     return Metrics(
         quantities=q,
         probabilities="probabilities",
@@ -69,6 +77,11 @@ def bound_extra(cfg: nf.NorthFinding) -> dict:
     return {"bounds": {"adaptive": b.tolist()}, "bound_label": "Cramér–Rao bound"}
 
 
+def exact_extra(cfg: nf.NorthFinding) -> dict:
+    """Exact heading RMSE (deg, saved steps) of the linear estimators (`exact_accuracy`)."""
+    return {"exact_rmse": {k: np.asarray(v).tolist() for k, v in nf.exact_accuracy(cfg).items()}}
+
+
 def study(cfg: nf.NorthFinding, runs: int, seed: int = 0, *, bound: bool = True, **kwargs):
     """`monte_carlo` of the north-finding problem; kwargs go to `monte_carlo` (chunk, out,
     resume, progress, devices, keep_runs, on_chunk). Run r uses fold_in(PRNGKey(seed), r)."""
@@ -80,6 +93,6 @@ def study(cfg: nf.NorthFinding, runs: int, seed: int = 0, *, bound: bool = True,
         jax.random.PRNGKey(seed),
         metrics=metrics(cfg),
         settings=settings(cfg, seed),
-        extra=(lambda: bound_extra(cfg)) if bound else None,
+        extra=(lambda: {**bound_extra(cfg), **exact_extra(cfg)}) if bound else None,
         **kwargs,
     )
