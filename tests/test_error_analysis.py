@@ -401,3 +401,59 @@ def test_bad_input_names_both_shapes():
         )
     with pytest.raises(ValueError, match="gain must have shape"):
         aj.FixedGainEstimator(design, dth, np.ones((3, 1)))
+
+
+# --------------------------------------------------------------------------------------------
+# north finding: exact RMSE of the linear estimators against their Monte Carlo RMSE
+
+
+@pytest.mark.parametrize("runs, duration", [(200, 12.0), pytest.param(2000, 20.0, marks=SLOW)])
+def test_north_finding_exact_rmse_matches_monte_carlo(runs, duration):
+    from adaptive_jax.examples import north_finding as nf
+
+    cfg = nf.NorthFinding(duration_s=duration, save_every_s=2.0)
+    exact = nf.exact_accuracy(cfg)
+    ts = cfg.times()
+    idx = np.round(nf.saved_times(cfg) / cfg.dt_s).astype(int) - 1
+
+    def one(key):
+        K, _, ys = nf.simulate_run(cfg, key)
+        out = {
+            "lsq": running_lsq(ys, ts, cfg.omega).heading,
+            "lsq_trend": running_lsq(ys, ts, cfg.omega, trend=True).heading,
+        }
+        for f in nf.EXACT_KF_FACTORS:
+            r = aj.kalman_filter(nf.kf_design_model(cfg, f * cfg.sigma_w), {}, ys, ts)
+            out[f"kf_x{f:g}"] = nf._heading_of(r.means, r.covariances)[0]
+        return {k: jnp.angle(jnp.exp(1j * (v[idx] - K))) for k, v in out.items()}
+
+    keys = jax.random.split(jax.random.PRNGKey(5), runs)
+    errs = jax.jit(jax.vmap(one))(keys)
+    late = nf.saved_times(cfg) >= 10.0  # the linearised heading holds once its SD is small
+    for name, e in errs.items():
+        e2 = np.degrees(np.asarray(e)) ** 2
+        mse, se = e2.mean(0), e2.std(0, ddof=1) / np.sqrt(runs)
+        ex = exact[f"{name}_rmse_deg"] ** 2
+        assert np.all(np.abs(mse - ex)[late] < 3 * se[late]), (name, mse[late], ex[late], se[late])
+
+
+def test_sensor_from_identify_inverts_the_decimation():
+    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.identify import decimated_theta
+
+    raw = {"sigma_wn": 0.4, "sigma_rw": 2e-5, "sigma_gm": 0.01, "tau_gm": 60.0}
+    ident = {
+        "theta": {"WN+B+GM+RW": decimated_theta(raw, 100)},
+        "raw_rate_hz": 100.0,
+        "decimate": 100,
+        "decided": "WN+B+GM+RW",
+        "best": "WN+B+GM+RW",
+    }
+    same_rate = nf.sensor_from_identify(ident, 0.01)
+    for k, v in raw.items():
+        np.testing.assert_allclose(same_rate["theta"][k], v, rtol=1e-12)
+    half = nf.sensor_from_identify(ident, 0.02)  # 50 Hz: constant ARW and RRW
+    np.testing.assert_allclose(half["theta"]["sigma_wn"], 0.4 * np.sqrt(0.5), rtol=1e-12)
+    np.testing.assert_allclose(half["theta"]["sigma_rw"], 2e-5 * np.sqrt(2), rtol=1e-12)
+    with pytest.raises(ValueError, match="has no 'theta'"):
+        nf.sensor_from_identify({"best": "WN+B"}, 0.01)
