@@ -159,9 +159,8 @@ def north_finding(args) -> int:
             "lsq_error_deg": runs["lsq_error_deg"][0],
             "lsq_trend_error_deg": runs["lsq_trend_error_deg"][0],
         }
-        north_finding_figure(
-            args.plot, real, summary, title=f"North finding, true drift: {cfg.drift}"
-        )
+        truth = cfg.drift if cfg.sensor is None else f"sensor {cfg.sensor['structure']}"
+        north_finding_figure(args.plot, real, summary, title=f"North finding, true drift: {truth}")
         print(f"figure written to {args.plot}")
     if args.json:
         out = {

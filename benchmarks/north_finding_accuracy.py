@@ -6,7 +6,10 @@ Checks, at the default settings with random true headings:
 - calibration: RMSE / RMS(computed SD) within [0.85, 1.15] at every second after 10 s;
 - Markov (stationary) drift: LSQ within 20 % of the adaptive RMSE at the end, still calibrated;
 - the true drift structure decided (P > 0.99) in ≥ 95 % of runs by the end, for both truths;
-- no heading error above 180° (circular statistics).
+- no heading error above 180° (circular statistics);
+- every estimator side by side: the exact RMSE (error analysis) of both LSQ variants and of
+  the Kalman filter tuned to σ_w × 0.1 and × 10 against their Monte Carlo RMSE and its 95 %
+  interval, and the adaptive-KF baselines' RMSE and calibration.
 
     python benchmarks/north_finding_accuracy.py --runs 200 --json out.json
 """
@@ -37,7 +40,9 @@ def study(drift: str, runs: int, seed: int):
     t0 = time.perf_counter()
     res = nf.run_study(cfg, runs, seed, batch=8, progress=Progress(f"{drift} runs"))
     wall = time.perf_counter() - t0
-    s = nf.summarise(cfg, res)
+    exact = nf.exact_accuracy(cfg)
+    s = nf.summarise(cfg, res, exact=exact)
+    s["_runs"] = res  # per-run errors for the Monte Carlo intervals of `every_estimator`
     t = s["time_s"]
     i60 = int(np.searchsorted(t, 60.0 - 1e-9))
     end = len(t) - 1
@@ -54,8 +59,49 @@ def study(drift: str, runs: int, seed: int):
         "max_abs_error_deg": float(np.max(np.abs(res["error_deg"]))),
         "wall_s": wall,
     }
-    rows = {k: float(s[k][i]) for k in s for i in (end,)}
-    return checks, {k: np.asarray(v).tolist() for k, v in s.items()}, rows, s, i60, end
+    rows = {k: float(s[k][i]) for k in s if k != "_runs" for i in (end,)}
+    curves = {k: np.asarray(v).tolist() for k, v in s.items() if k != "_runs"}
+    return checks, curves, rows, s, i60, end
+
+
+def every_estimator(s: dict, rows) -> dict:
+    """Exact RMSE (error analysis) against the Monte Carlo RMSE with its 95 % interval
+    (sqrt of MSE ± 1.96 SE(MSE), SE from the per-run squared errors), and the adaptive-KF
+    baselines' RMSE and calibration; printed, and returned for the JSON."""
+    runs = s["_runs"]
+    out = {}
+    print(
+        f"{'t, s':>6} {'estimator':>12} {'exact':>7} {'MC RMSE':>8} {'95 % interval':>16} {'in':>3}"
+    )
+    for i in rows:
+        for name in ("lsq", "lsq_trend", "kf_x0.1", "kf_x10"):
+            e2 = np.asarray(runs[f"{name}_error_deg"], dtype=float)[:, i] ** 2
+            mse, se = e2.mean(), e2.std(ddof=1) / np.sqrt(e2.size)
+            lo, hi = np.sqrt(max(mse - 1.96 * se, 0.0)), np.sqrt(mse + 1.96 * se)
+            ex = float(s[f"exact_{name}_rmse_deg"][i])
+            inside = bool(lo <= ex <= hi)
+            out[f"{name}@{s['time_s'][i]:g}"] = {
+                "exact": ex,
+                "mc": float(np.sqrt(mse)),
+                "interval": [lo, hi],
+                "inside": inside,
+            }
+            print(
+                f"{s['time_s'][i]:6.0f} {name:>12} {ex:7.2f} {np.sqrt(mse):8.2f} "
+                f"[{lo:6.2f}, {hi:6.2f}] {'yes' if inside else 'no':>3}"
+            )
+    print(f"{'t, s':>6} {'adaptive KF':>12} {'RMSE':>7} {'RMSE/SD':>8} {'fixed':>6}")
+    for i in rows:
+        for name in nf.ADAPTIVE_KF:
+            r, sd = s[f"{name}_rmse_deg"][i], s[f"{name}_rms_sd_deg"][i]
+            nfix = float(np.mean(runs[f"{name}_n_fixed"]))
+            out[f"{name}@{s['time_s'][i]:g}"] = {
+                "rmse": float(r),
+                "ratio": float(r / sd),
+                "mean_n_fixed": nfix,
+            }
+            print(f"{s['time_s'][i]:6.0f} {name:>12} {r:7.2f} {r / sd:8.2f} {nfix:6.1f}")
+    return out
 
 
 def main():
@@ -83,6 +129,7 @@ def main():
             )
         for k, v in checks.items():
             print(f"  {k}: {v:.3f}")
+        out[drift]["every_estimator"] = every_estimator(s, (i60, end))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh)

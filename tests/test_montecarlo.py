@@ -261,7 +261,9 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
     assert png.stat().st_size > 0
     rep = json.loads(js.read_text())
     assert rep["runs"] == 3 and rep["hypotheses"] == ["wiener", "markov"]
-    assert set(rep["quantities"]) == {"adaptive", "lsq", "lsq_trend", "sigma_w"}
+    baselines = {"sage_husa", "cov_matching", "vb_akf", "kf_x0.1", "kf_x10"}
+    assert set(rep["quantities"]) == {"adaptive", "lsq", "lsq_trend", "sigma_w"} | baselines
+    assert set(rep["extra"]["exact_rmse"]) >= {"lsq_rmse_deg", "kf_x10_rmse_deg"}
     assert len(rep["time"]) == 2 and len(rep["extra"]["bounds"]["adaptive"]) == 2
     assert rep["settings"]["config"]["sigma_w"] == 3e-3
     assert len(rep["final"]["error_deg"]) == 3
