@@ -10,6 +10,8 @@ relative standard error of √(2/runs) (3.2 % at 2000 runs) where the analysis i
     PYTHONPATH=. python benchmarks/error_analysis.py [--runs 2000] [--chunk 100] [--mc-runs N]
 
 `--mc-runs` times only N Monte Carlo runs and scales to `--runs` (a shared machine).
+`--nf-runs N` instead compares the exact heading RMSE of the linear north-finding estimators
+with N Monte Carlo runs (`north_finding_linear`).
 """
 
 import argparse
@@ -40,8 +42,12 @@ def main():
     ap.add_argument("--chunk", type=int, default=100)
     ap.add_argument("--mc-runs", type=int, default=None)
     ap.add_argument("--steps", type=int, default=30000)
+    ap.add_argument("--nf-runs", type=int, default=0, help="north-finding exact vs MC runs")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
+    if args.nf_runs:
+        north_finding_linear(args.nf_runs)
+        return
     truth = (
         aj.RandomConstant(0.03)
         + aj.RandomWalk(1e-4)
@@ -111,3 +117,57 @@ def main():
 
 if __name__ == "__main__":
     main()
+
+
+def north_finding_linear(runs: int, chunk: int = 50):
+    """Exact heading RMSE of the linear north-finding estimators (both LSQ variants, the KF
+    tuned to σ_w × 0.1 and × 10) against their Monte Carlo RMSE and 95 % interval at 60 s and
+    300 s, both drift truths, default settings; the bank is not run (it is not linear)."""
+    from adaptive_jax.baselines import running_lsq
+    from adaptive_jax.examples import north_finding as nf
+
+    for drift in ("wiener", "markov"):
+        cfg = nf.NorthFinding(drift=drift)
+        t0 = time.perf_counter()
+        exact = nf.exact_accuracy(cfg)
+        t_exact = time.perf_counter() - t0
+        ts = cfg.times()
+        idx = np.round(nf.saved_times(cfg) / cfg.dt_s).astype(int) - 1
+        rows = [int(np.searchsorted(nf.saved_times(cfg), 60.0 - 1e-9)), len(idx) - 1]
+        sel = jnp.asarray(idx[rows])
+
+        def one(key, cfg=cfg, ts=ts, sel=sel):
+            K, _, ys = nf.simulate_run(cfg, key)
+            out = {
+                "lsq": running_lsq(ys, ts, cfg.omega).heading,
+                "lsq_trend": running_lsq(ys, ts, cfg.omega, trend=True).heading,
+            }
+            for f in nf.EXACT_KF_FACTORS:
+                r = aj.kalman_filter(nf.kf_design_model(cfg, f * cfg.sigma_w), {}, ys, ts)
+                out[f"kf_x{f:g}"] = nf._heading_of(r.means, r.covariances)[0]
+            return {
+                k: jnp.degrees(jnp.angle(jnp.exp(1j * (v[sel] - K)))) ** 2 for k, v in out.items()
+            }
+
+        f = jax.jit(jax.vmap(one))
+        t0 = time.perf_counter()
+        parts = [f(jax.random.split(jax.random.PRNGKey(c), chunk)) for c in range(runs // chunk)]
+        e2 = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
+        t_mc = time.perf_counter() - t0
+        n = len(parts) * chunk
+        print(
+            f"\n{drift} truth: exact analysis {t_exact:.1f} s (8 headings x 4 estimators, "
+            f"compile included); Monte Carlo {n} runs {t_mc:.1f} s"
+        )
+        print(
+            f"{'t, s':>6} {'estimator':>10} {'exact':>7} {'MC':>7} {'95 % interval':>17} {'in':>3}"
+        )
+        for j, i in enumerate(rows):
+            for k, v in e2.items():
+                mse, se = v[:, j].mean(), v[:, j].std(ddof=1) / np.sqrt(n)
+                lo, hi = np.sqrt(max(mse - 1.96 * se, 0)), np.sqrt(mse + 1.96 * se)
+                ex = float(exact[f"{k}_rmse_deg"][i])
+                print(
+                    f"{nf.saved_times(cfg)[i]:6.0f} {k:>10} {ex:7.2f} {np.sqrt(mse):7.2f} "
+                    f"[{lo:6.2f}, {hi:6.2f}] {'yes' if lo <= ex <= hi else 'no':>3}"
+                )
