@@ -437,37 +437,30 @@ def error_covariance(
     mu0 = jnp.concatenate([x0.astype(dtype), s0])
     Sig0 = jnp.zeros((n + k, n + k), dtype).at[:n, :n].set(P0.astype(dtype))
 
-    mm, mT = kf.mm, kf.mT
+    zeros_nk = jnp.zeros((n, k), dtype)
 
     def step(state, inp):
-        # The joint covariance in blocks (Pxx, Pxs, Pss): with C = B H and W = Φ Pxs Aᵀ,
-        #   Pxx' = Φ Pxx Φᵀ + ΓΓᵀ,   Pxs' = Pxx' Cᵀ + W,
-        #   Pss' = C Pxs' + Wᵀ Cᵀ + A Pss Aᵀ + B ΨΨᵀ Bᵀ,
-        # the same as F Σ Fᵀ + G Gᵀ for the (n + k) system without its zero blocks.
-        mx, ms, Pxx, Pxs, Pss, carry = state
+        mu, Sig, carry = state
         t, dt = inp
         Phi, Gamma, H, Psi, chi = _design_matrices(truth, truth_theta, t, dt, dtype)
         carry, st = estimator.step(carry, t, dt)
-        A, B = st.A, st.B
-        C = mm(B, H)
-        mx = kf.mv(Phi, mx)
-        ms = kf.mv(A, ms) + kf.mv(B, kf.mv(H, mx) + chi) + st.c
-        Pxx = kf.predict_cov(Pxx, Phi, Gamma)
-        W = mm(mm(Phi, Pxs), mT(A))
-        Pxs = mm(Pxx, mT(C)) + W
-        BPsi = mm(B, Psi)
-        Pss = kf.symmetrize(
-            mm(C, Pxs) + mm(mT(W), mT(C)) + mm(mm(A, Pss), mT(A)) + mm(BPsi, mT(BPsi))
+        BH = kf.mm(st.B, H)
+        F = jnp.concatenate(
+            [jnp.concatenate([Phi, zeros_nk], 1), jnp.concatenate([kf.mm(BH, Phi), st.A], 1)], 0
         )
-        return (mx, ms, Pxx, Pxs, Pss, carry), (mx, ms, Pxx, Pxs, Pss, st.D, st.P, st.valid)
+        G = jnp.concatenate(
+            [
+                jnp.concatenate([Gamma, jnp.zeros((n, Psi.shape[1]), dtype)], 1),
+                jnp.concatenate([kf.mm(BH, Gamma), kf.mm(st.B, Psi)], 1),
+            ],
+            0,
+        )
+        mu = kf.mv(F, mu) + jnp.concatenate([jnp.zeros(n, dtype), kf.mv(st.B, chi) + st.c])
+        Sig = kf.predict_cov(Sig, F, G)
+        return (mu, Sig, carry), (mu, Sig, st.D, st.P, st.valid)
 
-    init = (mu0[:n], mu0[n:], Sig0[:n, :n], Sig0[:n, n:], Sig0[n:, n:], carry0)
-    _, (mx, ms, Pxx, Pxs, Pss, D, P, valid) = jax.lax.scan(
-        step, init, (ts, time_steps(ts)), unroll=unroll
-    )
-    mu = jnp.concatenate([mx, ms], 1)
-    Sig = jnp.concatenate(
-        [jnp.concatenate([Pxx, Pxs], 2), jnp.concatenate([jnp.swapaxes(Pxs, 1, 2), Pss], 2)], 1
+    _, (mu, Sig, D, P, valid) = jax.lax.scan(
+        step, (mu0, Sig0, carry0), (ts, time_steps(ts)), unroll=unroll
     )
 
     def out(m, S, t, D, P, valid):

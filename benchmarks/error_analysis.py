@@ -67,6 +67,12 @@ def main():
         f"error analysis, T = {args.steps}: compile + run {first:.2f} s; run median "
         f"{1e3 * med:.1f} ms, min {1e3 * best:.1f} ms"
     )
+    sws = jnp.geomspace(1e-5, 1e-3, 16)
+    _, medb, _ = timed(jax.jit(jax.vmap(analysis)), sws)
+    print(
+        f"vmapped over 16 design sigma_w: median {1e3 * medb:.1f} ms "
+        f"({1e3 * medb / 16:.1f} ms per analysis)"
+    )
     kf = jax.jit(
         lambda sw: aj.kalman_filter(design, {"sigma_w": sw}, jnp.zeros_like(ts), ts).covariances
     )
@@ -113,10 +119,6 @@ def main():
         f"check: final error variance MC / exact − 1 = {rel:.3f} "
         f"(MC relative SE {np.sqrt(2 / done):.3f})"
     )
-
-
-if __name__ == "__main__":
-    main()
 
 
 def north_finding_linear(runs: int, chunk: int = 50):
@@ -171,3 +173,7 @@ def north_finding_linear(runs: int, chunk: int = 50):
                     f"{nf.saved_times(cfg)[i]:6.0f} {k:>10} {ex:7.2f} {np.sqrt(mse):7.2f} "
                     f"[{lo:6.2f}, {hi:6.2f}] {'yes' if lo <= ex <= hi else 'no':>3}"
                 )
+
+
+if __name__ == "__main__":
+    main()
