@@ -410,7 +410,12 @@ def test_bad_input_names_both_shapes():
 # north finding: exact RMSE of the linear estimators against their Monte Carlo RMSE
 
 
-@pytest.mark.parametrize("runs, duration", [(200, 12.0), pytest.param(2000, 20.0, marks=SLOW)])
+# slow (200 s on the shared CPU): the default run covers the same machinery with the LSQ
+# heading test above (`test_lsq_estimator_matches_monte_carlo`)
+@pytest.mark.parametrize(
+    "runs, duration",
+    [pytest.param(200, 12.0, marks=SLOW), pytest.param(2000, 20.0, marks=SLOW)],
+)
 def test_north_finding_exact_rmse_matches_monte_carlo(runs, duration):
     from adaptive_jax.examples import north_finding as nf
 
