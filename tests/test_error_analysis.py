@@ -357,18 +357,19 @@ def test_vmap_over_truth_theta_and_design_and_grad_sensitivity():
 
     sws = jnp.array([0.01, 0.05, 0.2])
     v = jax.vmap(final_var, (0, None))(sws, 0.7)
-    v_loop = jnp.array([final_var(s, 0.7) for s in sws])
+    v_loop = jnp.array([final_var(s) for s in sws])
     np.testing.assert_allclose(v, v_loop, rtol=1e-12)
     assert float(jnp.argmin(v)) == 1  # the true σ_w minimises the true error (optimal KF)
     # a mis-set heading in the design's χ biases the drift estimate: mean depends on K_true
     vk = jax.vmap(final_var, (None, 0))(0.05, jnp.array([0.7, 1.2]))
     assert float(vk[1]) > float(vk[0])
-    g = jax.grad(final_var)(0.1)
+    grad = jax.jit(jax.grad(final_var))  # one compiled gradient for both points
+    g = grad(0.1)
     h = 1e-6
     fd = (final_var(0.1 + h) - final_var(0.1 - h)) / (2 * h)
     np.testing.assert_allclose(g, fd, rtol=1e-6)
     assert float(g) > 0  # above the true σ_w the true error grows with σ_w
-    np.testing.assert_allclose(jax.grad(final_var)(0.05), 0.0, atol=1e-3 * abs(float(g)))
+    np.testing.assert_allclose(grad(0.05), 0.0, atol=1e-3 * abs(float(g)))
 
 
 def test_float32():
