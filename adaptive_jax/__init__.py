@@ -69,4 +69,12 @@ from .refine import RefineReport as RefineReport
 from .refine import refine as refine
 from .refine import refine_schedule as refine_schedule
 from .refine import run_refined as run_refined
+
+# smoothing: fixed-interval (RTS) over a record, fixed-lag in the streaming API
+from ._smooth import LagState as LagState
+from ._smooth import SmoothResult as SmoothResult
+from ._smooth import lag_init as lag_init
+from ._smooth import lag_smooth as lag_smooth
+from ._smooth import lag_update as lag_update
+from ._smooth import smooth_bank as smooth_bank
 # isort: on

@@ -318,3 +318,92 @@ def white_sigma_quadrature(model, ys, ts, lo, hi, num):
     w = np.exp(logw - logZ)
     mean = float(w @ sig)
     return logZ, mean, math.sqrt(float(w @ (sig - mean) ** 2))
+
+
+# --------------------------------------------------------------------------------------------
+# Smoothing reference: the dense joint Gaussian posterior of the stacked state sequence
+
+
+def dense_smoother(mats, ys):
+    """E[x_i | y_1:T] and Cov(x_i | y_1:T) for every i, from the stacked joint Gaussian.
+
+    Builds Cov(x_1:T) (Tn × Tn) from Cov(x_i, x_j) = Φ_i ⋯ Φ_{j+1} Cov(x_j) (i ≥ j), then
+    conditions on the observed (non-NaN) components of y_1:T = H x + χ + Ψ v with one dense
+    solve against Σ_yy (positive definite whenever the measurement noise is): no state
+    covariance is ever inverted, so singular P0 and Q are fine. Returns means (T, n), covs
+    (T, n, n).
+    """
+    T = len(mats["Phi"])
+    n = mats["x0"].shape[0]
+    m = mats["H"][0].shape[0]
+    mx, Px, my, _ = joint_moments(mats)
+    Sxx = np.zeros((T * n, T * n))
+    for j in range(T):
+        C = Px[j]
+        for i in range(j, T):
+            if i > j:
+                C = mats["Phi"][i] @ C
+            Sxx[i * n : (i + 1) * n, j * n : (j + 1) * n] = C
+            Sxx[j * n : (j + 1) * n, i * n : (i + 1) * n] = C.T
+    Hb = np.zeros((T * m, T * n))
+    Rb = np.zeros((T * m, T * m))
+    for i in range(T):
+        Hb[i * m : (i + 1) * m, i * n : (i + 1) * n] = mats["H"][i]
+        Rb[i * m : (i + 1) * m, i * m : (i + 1) * m] = mats["Psi"][i] @ mats["Psi"][i].T
+    y = np.asarray(ys, dtype=float).reshape(-1)
+    obs = ~np.isnan(y)
+    Sxy = (Sxx @ Hb.T)[:, obs]
+    Syy = (Hb @ Sxx @ Hb.T + Rb)[np.ix_(obs, obs)]
+    gain = np.linalg.solve(Syy, Sxy.T).T
+    mean = mx.reshape(-1) + gain @ (y[obs] - my[obs])
+    cov = Sxx - gain @ Sxy.T
+    covs = np.stack([cov[i * n : (i + 1) * n, i * n : (i + 1) * n] for i in range(T)])
+    return mean.reshape(T, n), 0.5 * (covs + np.swapaxes(covs, 1, 2))
+
+
+def smoothing_mixture_reference(hyps, ys, ts, prior_probs=None):
+    """Brute-force smoothed mixture: one dense posterior per (hypothesis, node), weights from
+    the dense log-likelihood of the whole record (eqs (5)-(6), (8) with i = T).
+
+    hyps as for `bank_reference`. Returns dict: probabilities (K,), per hypothesis node means
+    (M, T, n), node covs (M, T, n, n), x_mean (T, n), x_cov (T, n, n), and (when the state dims
+    agree) the overall mean (T, n) and cov (T, n, n).
+    """
+    K = len(hyps)
+    logZs, out = [], []
+    for h in hyps:
+        nodes = {k: np.asarray(v, dtype=float) for k, v in h["nodes"].items()}
+        M = next(iter(nodes.values())).shape[0]
+        lp = h.get("log_prior")
+        lp = np.full(M, -np.log(M)) if lp is None else np.asarray(lp, dtype=float).reshape(-1)
+        thetas = {**{k: np.full(M, float(v)) for k, v in h.get("fixed", {}).items()}, **nodes}
+        mats = sample_model_batch(h["model"], thetas, ts)
+        post = [dense_smoother(mt, ys) for mt in mats]
+        logw = lp + np.array([dense_loglik(mt, ys) for mt in mats])
+        logZ = logsumexp(logw)
+        w = np.exp(logw - logZ)
+        xs = np.stack([p[0] for p in post])  # (M, T, n)
+        Ps = np.stack([p[1] for p in post])
+        x_mean = np.einsum("m,mti->ti", w, xs)
+        d = xs - x_mean[None]
+        x_cov = np.einsum("m,mtij->tij", w, Ps + d[..., :, None] * d[..., None, :])
+        logZs.append(logZ)
+        out.append(dict(node_means=xs, node_covs=Ps, x_mean=x_mean, x_cov=x_cov))
+    logZ = np.array(logZs)
+    pp = np.full(K, 1.0 / K) if prior_probs is None else np.asarray(prior_probs, dtype=float)
+    with np.errstate(divide="ignore"):
+        logp = np.log(pp) + logZ
+    probs = np.exp(logp - logsumexp(logp))
+    res = dict(probabilities=probs, hyps=out)
+    if len({o["x_mean"].shape[1] for o in out}) == 1:
+        mean = sum(probs[k] * out[k]["x_mean"] for k in range(K))
+        cov = sum(
+            probs[k]
+            * (
+                out[k]["x_cov"]
+                + (out[k]["x_mean"] - mean)[..., :, None] * (out[k]["x_mean"] - mean)[..., None, :]
+            )
+            for k in range(K)
+        )
+        res.update(mean=mean, cov=cov)
+    return res
