@@ -127,13 +127,6 @@ def rts_step(entry, nxt):
     return xs, Ps, Phi, Pp
 
 
-def _end_of_record(entry):
-    """The `nxt` of the last step: Φ = 0 makes the last smoothed moments the filtered ones."""
-    x, P, Phi, Pp = entry
-    eye = kf.eye_like(P.shape[0], P) + jnp.zeros_like(P)
-    return jnp.zeros_like(x), eye, jnp.zeros_like(Phi), eye
-
-
 # --------------------------------------------------------------------------------------------
 # The forward side: what one step stores for the backward pass
 
@@ -351,84 +344,99 @@ def _backward_block(plans, arrs_all, weights, save_nodes, nxt, entries):
 
 
 def _backward_chunk(plans, arrs_all, weights, save_nodes, save_every, nxt, entries):
-    """RTS over one chunk: blocks of `save_every` steps, then a last partial block; outputs at
-    each block's last step, in time order."""
+    """RTS over one chunk (a whole number of blocks of `save_every` steps); outputs at each
+    block's last step, in time order."""
     L = entries[0][0].shape[0]
-    nb, r = divmod(L, save_every)
-    outs = []
-    if r:  # the partial block is last in time: first backwards
-        tail = _tmap(lambda a: a[nb * save_every :], entries)
-        nxt, o = _backward_block(plans, arrs_all, weights, save_nodes, nxt, tail)
-        outs.append(_tmap(lambda a: a[None], o))
-    if nb:
-        head = _tmap(
-            lambda a: a[: nb * save_every].reshape((nb, save_every) + a.shape[1:]), entries
-        )
+    head = _tmap(lambda a: a.reshape((L // save_every, save_every) + a.shape[1:]), entries)
 
-        def block(c, e):
-            return _backward_block(plans, arrs_all, weights, save_nodes, c, e)
+    def block(c, e):
+        return _backward_block(plans, arrs_all, weights, save_nodes, c, e)
 
-        nxt, o = jax.lax.scan(block, nxt, head, reverse=True)
-        outs.insert(0, o)
-    out = _tmap(lambda *a: jnp.concatenate(a), *outs) if len(outs) > 1 else outs[0]
-    return nxt, out
+    return jax.lax.scan(block, nxt, head, reverse=True)
 
 
-def _forward_chunk(plans, arrs_all, carries, inp, likelihood):
+def _held(real, new, old):
+    """The new carry on a real step, the old one on padding (keeps padding finite)."""
+    return _tmap(lambda a, b: jnp.where(real, a, b), new, old)
+
+
+def _dummy(entry):
+    """A padding entry: zero mean, unit covariances, Φ = 0 (the step before gets gain 0)."""
+    x, P, Phi, Pp = entry
+    eye = kf.eye_like(P.shape[0], P) + jnp.zeros_like(P)
+    return jnp.zeros_like(x), eye, jnp.zeros_like(Phi), eye
+
+
+def _forward_chunk(plans, arrs_all, carries, inp):
     def step(cs, yi):
-        y, t, dt = yi
+        y, t, dt, real = yi
         res = tuple(
-            _forward(p, a, c, y, t, dt, likelihood=likelihood)
+            _forward(p, a, c, y, t, dt, likelihood=False)
             for p, a, c in zip(plans, arrs_all, cs, strict=True)
         )
-        return tuple(r[0] for r in res), tuple(r[1] for r in res)
+        new = tuple(_held(real, r[0], c) for r, c in zip(res, cs, strict=True))
+        entries = tuple(_held(real, r[1], _dummy(r[1])) for r in res)
+        return new, entries
 
     return jax.lax.scan(step, carries, inp)
 
 
 def _plain_chunk(plans, arrs_all, carries, inp):
     def step(cs, yi):
-        y, t, dt = yi
-        return tuple(
+        y, t, dt, real = yi
+        new = tuple(
             _step_one(p, a, c, y, t, dt) for p, a, c in zip(plans, arrs_all, cs, strict=True)
-        ), None
+        )
+        return _held(real, new, cs), None
 
     return jax.lax.scan(step, carries, inp)[0]
 
 
 @eqx.filter_jit
 def _smooth_jit(state: BankState, ys, ts, dts, save_every: int, chunk: int, save_nodes: bool):
+    """Checkpointed filter pass, then per chunk (last first) a re-filter and the RTS pass.
+
+    The record is padded to whole chunks with missing measurements at the last real (t, Δt),
+    the carry held and the entries replaced by `_dummy` there, so one compiled chunk body
+    serves every chunk. Returns the weights, the mixtures at the block ends before T and the
+    mixture at step T − 1 (its smoothed moments are its filtered ones: the final carry).
+    """
     plans, arrs_all = state.plans, state.arrays
     T = ys.shape[0]
-    nfull = (T - 1) // chunk  # the last chunk (1..chunk steps) is filtered once, with storage
-    head_len = nfull * chunk
-    carries = state.carries
-    inp = (ys, ts, dts)
-    if nfull:
-        head = _tmap(lambda a: a[:head_len].reshape((nfull, chunk) + a.shape[1:]), inp)
+    nchunks = -(-T // chunk)
+    pad = nchunks * chunk - T
 
-        def pass1(cs, x):
-            return _plain_chunk(plans, arrs_all, cs, x), cs  # checkpoint: carry at chunk start
+    def padded(a, fill):
+        return jnp.concatenate([a, jnp.broadcast_to(fill, (pad,) + a.shape[1:])])
 
-        carries, checkpoints = jax.lax.scan(pass1, carries, head)
-    tail_inp = _tmap(lambda a: a[head_len:], inp)
-    final, tail_entries = _forward_chunk(plans, arrs_all, carries, tail_inp, likelihood=True)
-    weights = tuple(_weights(p, a, c) for p, a, c in zip(plans, arrs_all, final, strict=True))
-    nxt = tuple(_end_of_record(_tmap(lambda a: a[-1], e)) for e in tail_entries)
-    nxt, tail_out = _backward_chunk(
-        plans, arrs_all, weights, save_nodes, save_every, nxt, tail_entries
+    inp = (
+        padded(ys, jnp.nan),
+        padded(ts, ts[-1]),
+        padded(dts, dts[-1]),
+        jnp.arange(nchunks * chunk) < T,
     )
-    outs = tail_out
-    if nfull:
+    inp = _tmap(lambda a: a.reshape((nchunks, chunk) + a.shape[1:]), inp)
 
-        def chunk_back(c, x):
-            cp, yi = x
-            _, entries = _forward_chunk(plans, arrs_all, cp, yi, likelihood=False)
-            return _backward_chunk(plans, arrs_all, weights, save_nodes, save_every, c, entries)
+    def pass1(cs, x):
+        return _plain_chunk(plans, arrs_all, cs, x), cs  # checkpoint: the carry at chunk start
 
-        _, head_out = jax.lax.scan(chunk_back, nxt, (checkpoints, head), reverse=True)
-        head_out = _tmap(lambda a: a.reshape((-1,) + a.shape[2:]), head_out)
-        outs = _tmap(lambda a, b: jnp.concatenate([a, b]), head_out, tail_out)
+    final, checkpoints = jax.lax.scan(pass1, state.carries, inp)
+    weights = tuple(_weights(p, a, c) for p, a, c in zip(plans, arrs_all, final, strict=True))
+
+    def chunk_back(nxt, x):
+        cp, xi = x
+        _, entries = _forward_chunk(plans, arrs_all, cp, xi)
+        return _backward_chunk(plans, arrs_all, weights, save_nodes, save_every, nxt, entries)
+
+    nxt = tuple(_dummy((_columns(p, c), c.P, c.P, c.P)) for p, c in zip(plans, final, strict=True))
+    _, outs = jax.lax.scan(chunk_back, nxt, (checkpoints, inp), reverse=True)
+    outs = _tmap(lambda a: a.reshape((-1,) + a.shape[2:])[: T // save_every], outs)
+    if T % save_every:
+        last = tuple(
+            _mixture(p, a, w, _columns(p, c), c.P, save_nodes)
+            for p, a, w, c in zip(plans, arrs_all, weights, final, strict=True)
+        )
+        outs = _tmap(lambda a, b: jnp.concatenate([a, b[None]]), outs, last)
     return weights, outs
 
 
@@ -463,8 +471,8 @@ def smooth_bank(
     `structure` as in `run_bank` ("general": one independent filter per node, the reference
     path). `save_nodes` also returns every node's smoothed moments. `chunk_size` (a multiple of
     save_every; default the multiple nearest above √T) is the checkpoint spacing: memory is
-    O((T / chunk_size + chunk_size) × covariance nodes) (× mean nodes on the shared path); a
-    chunk_size ≥ T stores the whole record's moments and filters once.
+    O((T / chunk_size + chunk_size) × covariance nodes) (× mean nodes on the shared path); the
+    record is filtered twice (once for the checkpoints and weights, once chunk by chunk).
 
     Works under jit, vmap (over records) and grad (w.r.t. data and grid values). Bad arguments
     raise ValueError naming them.
@@ -569,6 +577,6 @@ def lag_smooth(lstate: LagState, *, save_nodes: bool = False) -> SmoothResult:
     weights = tuple(
         _weights(p, a, c) for p, a, c in zip(bank.plans, bank.arrays, bank.carries, strict=True)
     )
-    nxt = tuple(_end_of_record(_tmap(lambda a: a[-1], e)) for e in entries)
+    nxt = tuple(_dummy(_tmap(lambda a: a[-1], e)) for e in entries)
     _, outs = _backward_chunk(bank.plans, bank.arrays, weights, save_nodes, 1, nxt, entries)
     return _assemble(bank, weights, outs, steps)
