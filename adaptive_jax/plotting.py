@@ -126,3 +126,32 @@ def montecarlo_figure(path, summary: dict, title: str = ""):
         fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def combination_band(mean, cov, weights):
+    """A linear combination c·x of the state and its SD √(cᵀ P c), at every row.
+
+    mean (S, n), cov (S, n, n) (e.g. a `SmoothResult`'s `x_mean[k]`, `x_cov[k]`); weights
+    (n,) the combination c (e.g. [1, 1] for the bias plus drift d + ξ). Returns (value (S,),
+    sd (S,)). Raises ValueError when the shapes disagree.
+    """
+    m = np.asarray(mean, dtype=float)
+    P = np.asarray(cov, dtype=float)
+    c = np.asarray(weights, dtype=float)
+    if m.ndim != 2 or P.shape != m.shape + m.shape[-1:] or c.shape != m.shape[-1:]:
+        raise ValueError(
+            f"mean (S, n), cov (S, n, n), weights (n,) expected, got {m.shape}, {P.shape}, "
+            f"{c.shape}"
+        )
+    return m @ c, np.sqrt(np.maximum(np.einsum("i,sij,j->s", c, P, c), 0.0))
+
+
+def state_band(ax, t, mean, cov, weights, *, truth=None, label="", color="C0"):
+    """Draw c·x̂ with its ±SD band (`combination_band`) on a matplotlib axis, and the true
+    c·x when given (truth: (S,) already combined). Returns (value, sd)."""
+    v, sd = combination_band(mean, cov, weights)
+    ax.fill_between(t, v - sd, v + sd, color=color, alpha=0.25, lw=0)
+    ax.plot(t, v, color=color, lw=1.0, label=f"{label} ± SD" if label else None)
+    if truth is not None:
+        ax.plot(t, np.asarray(truth, dtype=float), color="k", lw=0.7, label="truth")
+    return v, sd

@@ -407,3 +407,60 @@ def smoothing_mixture_reference(hyps, ys, ts, prior_probs=None):
         )
         res.update(mean=mean, cov=cov)
     return res
+
+
+def loop_smoother(mats, ys):
+    """Textbook Rauch–Tung–Striebel smoother in a Python loop (filter as `loop_filter_path`,
+    gain C_i = P_i Φ_{i+1}ᵀ pinv(P_{i+1|i})). Returns (log-likelihood, smoothed means (T, n),
+    smoothed covs (T, n, n))."""
+    ys = np.asarray(ys, dtype=float)
+    T = len(ys)
+    x, P = mats["x0"].copy(), mats["P0"].copy()
+    ll = 0.0
+    xf, Pf, Ppred = [], [], []
+    for i, y in enumerate(ys):
+        Phi, Gamma = mats["Phi"][i], mats["Gamma"][i]
+        H, Psi, chi = mats["H"][i], mats["Psi"][i], mats["chi"][i]
+        x = Phi @ x
+        P = Phi @ P @ Phi.T + Gamma @ Gamma.T
+        Ppred.append(P.copy())
+        obs = ~np.isnan(y)
+        if obs.any():
+            Ho = H[obs]
+            e = y[obs] - Ho @ x - chi[obs]
+            S = Ho @ P @ Ho.T + (Psi @ Psi.T)[np.ix_(obs, obs)]
+            Si = np.linalg.inv(S)
+            K = P @ Ho.T @ Si
+            x = x + K @ e
+            P = P - K @ S @ K.T
+            P = 0.5 * (P + P.T)
+            ll += -0.5 * (e @ Si @ e + np.linalg.slogdet(S)[1] + obs.sum() * np.log(2 * np.pi))
+        xf.append(x.copy())
+        Pf.append(P.copy())
+    xs, Ps = [None] * T, [None] * T
+    xs[-1], Ps[-1] = xf[-1], Pf[-1]
+    for i in range(T - 2, -1, -1):
+        Phi = mats["Phi"][i + 1]
+        C = Pf[i] @ Phi.T @ np.linalg.pinv(Ppred[i + 1])
+        xs[i] = xf[i] + C @ (xs[i + 1] - Phi @ xf[i])
+        Ps[i] = Pf[i] + C @ (Ps[i + 1] - Ppred[i + 1]) @ C.T
+    return ll, np.array(xs), np.array(Ps)
+
+
+def loop_smoothing_mixture(model, nodes, ys, ts, log_prior=None, fixed=None):
+    """Mixture over nodes {name: (M,)} of `loop_smoother` moments with the full-record weights
+    (eqs (5)-(6), (8) at i = T). Returns (mean (T, n), cov (T, n, n))."""
+    nodes = {k: np.asarray(v, dtype=float) for k, v in nodes.items()}
+    M = next(iter(nodes.values())).shape[0]
+    lp = np.full(M, -np.log(M)) if log_prior is None else np.asarray(log_prior, dtype=float)
+    thetas = {**{k: np.full(M, float(v)) for k, v in (fixed or {}).items()}, **nodes}
+    ys = np.asarray(ys, dtype=float)
+    ys = ys[:, None] if ys.ndim == 1 else ys
+    runs = [loop_smoother(mt, ys) for mt in sample_model_batch(model, thetas, ts)]
+    logw = lp + np.array([r[0] for r in runs])
+    w = np.exp(logw - logsumexp(logw))
+    xs = np.stack([r[1] for r in runs])
+    Ps = np.stack([r[2] for r in runs])
+    mean = np.einsum("m,mti->ti", w, xs)
+    d = xs - mean[None]
+    return mean, np.einsum("m,mtij->tij", w, Ps + d[..., :, None] * d[..., None, :])

@@ -148,6 +148,18 @@ def test_nodes_and_mixtures_equal_dense_posterior(structure):
     assert (plan.kind, plan.Mc, plan.Mm) == expect[structure]
 
 
+def test_loop_and_dense_references_agree():
+    """The two independent references (loop RTS with a pseudo-inverse gain, dense joint
+    Gaussian) agree, singular P_{i|i−1} included."""
+    _, specs = mixed_problem()
+    ys, ts = mixed_data()
+    for spec in specs[1:]:
+        mats = ref.sample_model_batch(spec["model"], spec["nodes"], ts)[0]
+        _, m1, P1 = ref.loop_smoother(mats, ys[:, None])
+        m2, P2 = ref.dense_smoother(mats, ys)
+        assert rel_err(m1, m2) < 1e-9 and rel_err(P1, P2) < 1e-9
+
+
 def test_psd_ginv_is_a_generalised_inverse_of_singular_matrices():
     rng = np.random.default_rng(0)
     mats = []
