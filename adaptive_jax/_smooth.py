@@ -255,6 +255,9 @@ class SmoothResult(eqx.Module):
     when `save_nodes`, else None. Overall (when every hypothesis has the same state dim n, else
     None): mean (S, n), cov (S, n, n), the mixture over hypotheses with `probabilities`.
     probabilities (K,) Pr(h_k | all data) and log_evidence (K,) log p(all data | h_k).
+    nonfinite: the number of non-finite entries in the per-hypothesis moments (0 unless the
+    model produced non-finite matrices or the record non-finite times): check it rather than
+    meet NaN downstream.
     """
 
     probabilities: Float[Array, " K"]
@@ -266,6 +269,7 @@ class SmoothResult(eqx.Module):
     node_means: tuple
     node_covs: tuple
     steps: Int[Array, " S"]
+    nonfinite: Int[Array, ""]
     names: tuple = eqx.field(static=True)
 
     def __getitem__(self, name: str) -> dict:
@@ -312,6 +316,7 @@ def _assemble(state: BankState, weights, outs, steps) -> SmoothResult:
         tuple(o[2] for o in outs),
         tuple(o[3] for o in outs),
         steps,
+        sum(jnp.sum(~jnp.isfinite(a)) for a in means + covs).astype(jnp.int32),
         tuple(p.label for p in state.plans),
     )
 

@@ -132,6 +132,7 @@ def test_nodes_and_mixtures_equal_dense_posterior(structure):
     r = smooth_mixed(structure, which)
     R = mixed_reference()
     np.testing.assert_array_equal(r.steps, np.arange(24))
+    assert int(r.nonfinite) == 0
     if structure != "shared":
         assert r.mean is None and r.cov is None  # state dims 2, 3, 2: no overall mixture
         assert rel_err(r.probabilities, R["probabilities"]) < RTOL
@@ -290,12 +291,9 @@ def test_jit_vmap_and_grad():
     eager = smoothed_sum(jnp.asarray(ys))
     r = smooth_tiny()
     assert float(eager) == pytest.approx(float(jnp.sum(r.mean) + jnp.sum(r.cov)), rel=1e-14)
-    jitted = jax.jit(smoothed_sum)(jnp.asarray(ys))
-    assert abs(float(eager) - float(jitted)) < 1e-12 * abs(float(eager))
-    Y = np.stack([ys, ys[::-1]])
-    batched = jax.vmap(smoothed_sum)(jnp.asarray(Y))
-    assert np.allclose(batched, [smoothed_sum(jnp.asarray(y)) for y in Y], rtol=1e-12)
-    g = jax.grad(smoothed_sum)(jnp.asarray(ys))
+    # jit and grad in one compiled function
+    val, g = jax.jit(jax.value_and_grad(smoothed_sum))(jnp.asarray(ys))
+    assert abs(float(val) - float(eager)) < 1e-12 * abs(float(eager))
     h = 1e-6
     for i in (0, 5, 11):
         e = np.zeros_like(ys)
@@ -303,6 +301,9 @@ def test_jit_vmap_and_grad():
         fd = float(smoothed_sum(jnp.asarray(ys + e))) - float(smoothed_sum(jnp.asarray(ys - e)))
         fd = fd / (2 * h)
         assert abs(float(g[i]) - fd) < 1e-6 * max(1.0, abs(fd)), (i, float(g[i]), fd)
+    Y = np.stack([ys, ys[::-1]])
+    batched = jax.vmap(smoothed_sum)(jnp.asarray(Y))
+    assert np.allclose(batched, [smoothed_sum(jnp.asarray(y)) for y in Y], rtol=1e-12)
 
 
 def test_float32_record_smooths_in_float32():
@@ -312,6 +313,15 @@ def test_float32_record_smooths_in_float32():
     assert np.all(np.isfinite(np.asarray(r32.cov)))
     assert rel_err(r32.mean, r64.mean) < 1e-4
     assert rel_err(r32.cov, r64.cov) < 1e-4
+
+
+def test_non_finite_moments_are_counted():
+    hyp, ys, ts = tiny()
+    bad = np.array(ts, dtype=float)
+    bad[6] = np.nan  # a NaN time: NaN Δt, NaN transition matrices
+    r = aj.smooth_bank([hyp], ys, bad, chunk_size=4)
+    assert int(r.nonfinite) > 0
+    assert int(smooth_tiny().nonfinite) == 0
 
 
 def test_bad_smoothing_input_raises_value_error_naming_it():
