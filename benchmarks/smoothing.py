@@ -14,6 +14,8 @@ warm calls = run; memory = peak RSS during a warm call minus RSS before it, VmHW
   smooth-whole  smooth_bank(..., chunk_size=T)                      the whole record's moments
   dynamax       jit(vmap(lgssm_smoother)) over the same nodes, in node batches, mixture of the
                 nodes' smoothed moments with their marginal log-likelihoods as weights
+  dynamax-jitter0  the same with psd_solve's fixed 1e-9 diagonal boost removed (the drift's
+                predicted variances are 1e-10..1e-6 (deg/s)²: the boost changes the gains)
 
 S = 100 (the example's 1 s saves) and S = 1 (every step). dynamax stores every node's whole
 record (T × nodes × (2n + 2n²) floats), so it runs at a shorter T and the comparison is in
@@ -151,7 +153,14 @@ def worker(cfg: dict) -> dict:
         def call():
             r = aj.smooth_bank(hyps, ys, ts, save_every=S, chunk_size=chunk)
             return jax.block_until_ready((r.x_mean, r.x_cov))
-    elif kind == "dynamax":
+    elif kind in ("dynamax", "dynamax-jitter0"):
+        if kind == "dynamax-jitter0":  # psd_solve's fixed 1e-9 diagonal boost removed
+            import functools
+
+            import dynamax.linear_gaussian_ssm.inference as dyn_inf
+            from dynamax.utils.utils import psd_solve
+
+            dyn_inf.psd_solve = functools.partial(psd_solve, diagonal_boost=0.0)
         call = dynamax_call(ncfg, ys, ts, S)
     else:
         raise ValueError(kind)
@@ -161,7 +170,7 @@ def worker(cfg: dict) -> dict:
     r["nodes"] = nodes
     r["node_steps_per_s"] = nodes * T / r["run_s"]
     r["load1"] = max(load1, os.getloadavg()[0])
-    if kind == "dynamax":  # agreement with smooth_bank on the same record
+    if kind.startswith("dynamax"):  # agreement with smooth_bank on the same record
         ours = aj.smooth_bank(hyps, ys, ts, save_every=S)
         theirs = call()
         r["max_rel_diff_mean"] = max(
@@ -207,7 +216,8 @@ def main():
     T_short = 3000
     if not args.quick:
         cfgs += [{"kind": k, "T": T_short, "save_every": 100} for k in ("filter", "smooth")]
-    cfgs.append({"kind": "dynamax", "T": T_short, "save_every": 100, "min_total": 0.0})
+    for k in ("dynamax", "dynamax-jitter0"):
+        cfgs.append({"kind": k, "T": T_short, "save_every": 100, "min_total": 0.0})
     rows = []
     hdr = (
         f"{'config':<14}{'T':>7}{'S':>5}{'compile s':>11}{'run s':>9}{'node-steps/s':>14}"
@@ -226,7 +236,7 @@ def main():
             f"{r['load1']:>6.1f}",
             flush=True,
         )
-        if r["kind"] == "dynamax":
+        if r["kind"].startswith("dynamax"):
             print(
                 f"  dynamax vs smooth_bank: max rel diff mean {r['max_rel_diff_mean']:.1e}, "
                 f"cov {r['max_rel_diff_cov']:.1e}",
@@ -244,7 +254,7 @@ def main():
         f, s = get("filter", T, S), get("smooth", T, S)
         if f and s:
             print(f"  T={T} S={S}: {s['run_s'] / f['run_s']:.2f}x")
-    d, s = get("dynamax", T_short, 100), get("smooth", T_short, 100)
+    d, s = get("dynamax-jitter0", T_short, 100), get("smooth", T_short, 100)
     if d and s:
         print(f"  smooth_bank / dynamax node-steps/s at T={T_short}: "
               f"{s['node_steps_per_s'] / d['node_steps_per_s']:.0f}x")  # fmt: skip
