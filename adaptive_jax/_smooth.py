@@ -109,13 +109,14 @@ def _psd_ginv(A: Float[Array, "n n *batch"]) -> Float[Array, "n n *batch"]:
     return jnp.stack(rows)
 
 
-def rts_step(entry, nxt):
+def _rts_step(entry, nxt):
     """One RTS step back: smoothed moments at step i from the filtered ones at i and the
     smoothed and predicted ones at i + 1 (all batch-last).
 
     entry: (x̂_i (n, *cols), P_i (n, n, *b), Φ_i, P_{i|i−1}); nxt: (x̂_{i+1|T}, P_{i+1|T},
     Φ_{i+1}, P_{i+1|i}). Returns (x̂_{i|T}, P_{i|T}, Φ_i, P_{i|i−1}), the `nxt` of step i − 1.
-    With Φ_{i+1} = 0 (the end of the record) the gain is exactly 0 and x̂_{i|T} = x̂_i.
+    With Φ_{i+1} = 0 (after the last step, or padding: `_dummy`) the gain is exactly 0 and
+    x̂_{i|T} = x̂_i.
     """
     x, P, Phi, Pp = entry
     xs_n, Ps_n, Phi_n, Pp_n = nxt
@@ -334,7 +335,7 @@ def _backward_block(plans, arrs_all, weights, save_nodes, nxt, entries):
     at the block's last step (the one processed first)."""
     last = _tmap(lambda a: a[-1], entries)
     rest = _tmap(lambda a: a[:-1], entries)
-    nxt = tuple(rts_step(e, c) for e, c in zip(last, nxt, strict=True))
+    nxt = tuple(_rts_step(e, c) for e, c in zip(last, nxt, strict=True))
     out = tuple(
         _mixture(p, a, w, c[0], c[1], save_nodes)
         for p, a, w, c in zip(plans, arrs_all, weights, nxt, strict=True)
@@ -342,7 +343,7 @@ def _backward_block(plans, arrs_all, weights, save_nodes, nxt, entries):
     if rest[0][0].shape[0]:
 
         def back(c, e):
-            return tuple(rts_step(ei, ci) for ei, ci in zip(e, c, strict=True)), None
+            return tuple(_rts_step(ei, ci) for ei, ci in zip(e, c, strict=True)), None
 
         nxt, _ = jax.lax.scan(back, nxt, rest, reverse=True)
     return nxt, out
