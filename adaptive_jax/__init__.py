@@ -96,4 +96,12 @@ from .adaptive_kf import AdaptiveKFResult as AdaptiveKFResult
 from .adaptive_kf import covariance_matching as covariance_matching
 from .adaptive_kf import sage_husa as sage_husa
 from .adaptive_kf import vb_akf as vb_akf
+
+# smoothing: fixed-interval (RTS) over a record, fixed-lag in the streaming API
+from ._smooth import LagState as LagState
+from ._smooth import SmoothResult as SmoothResult
+from ._smooth import lag_init as lag_init
+from ._smooth import lag_smooth as lag_smooth
+from ._smooth import lag_update as lag_update
+from ._smooth import smooth_bank as smooth_bank
 # isort: on

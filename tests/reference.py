@@ -318,3 +318,149 @@ def white_sigma_quadrature(model, ys, ts, lo, hi, num):
     w = np.exp(logw - logZ)
     mean = float(w @ sig)
     return logZ, mean, math.sqrt(float(w @ (sig - mean) ** 2))
+
+
+# --------------------------------------------------------------------------------------------
+# Smoothing reference: the dense joint Gaussian posterior of the stacked state sequence
+
+
+def dense_smoother(mats, ys):
+    """E[x_i | y_1:T] and Cov(x_i | y_1:T) for every i, from the stacked joint Gaussian.
+
+    Builds Cov(x_1:T) (Tn × Tn) from Cov(x_i, x_j) = Φ_i ⋯ Φ_{j+1} Cov(x_j) (i ≥ j), then
+    conditions on the observed (non-NaN) components of y_1:T = H x + χ + Ψ v with one dense
+    solve against Σ_yy (positive definite whenever the measurement noise is): no state
+    covariance is ever inverted, so singular P0 and Q are fine. Returns means (T, n), covs
+    (T, n, n).
+    """
+    T = len(mats["Phi"])
+    n = mats["x0"].shape[0]
+    m = mats["H"][0].shape[0]
+    mx, Px, my, _ = joint_moments(mats)
+    Sxx = np.zeros((T * n, T * n))
+    for j in range(T):
+        C = Px[j]
+        for i in range(j, T):
+            if i > j:
+                C = mats["Phi"][i] @ C
+            Sxx[i * n : (i + 1) * n, j * n : (j + 1) * n] = C
+            Sxx[j * n : (j + 1) * n, i * n : (i + 1) * n] = C.T
+    Hb = np.zeros((T * m, T * n))
+    Rb = np.zeros((T * m, T * m))
+    for i in range(T):
+        Hb[i * m : (i + 1) * m, i * n : (i + 1) * n] = mats["H"][i]
+        Rb[i * m : (i + 1) * m, i * m : (i + 1) * m] = mats["Psi"][i] @ mats["Psi"][i].T
+    y = np.asarray(ys, dtype=float).reshape(-1)
+    obs = ~np.isnan(y)
+    Sxy = (Sxx @ Hb.T)[:, obs]
+    Syy = (Hb @ Sxx @ Hb.T + Rb)[np.ix_(obs, obs)]
+    gain = np.linalg.solve(Syy, Sxy.T).T
+    mean = mx.reshape(-1) + gain @ (y[obs] - my[obs])
+    cov = Sxx - gain @ Sxy.T
+    covs = np.stack([cov[i * n : (i + 1) * n, i * n : (i + 1) * n] for i in range(T)])
+    return mean.reshape(T, n), 0.5 * (covs + np.swapaxes(covs, 1, 2))
+
+
+def smoothing_mixture_reference(hyps, ys, ts, prior_probs=None):
+    """Brute-force smoothed mixture: one dense posterior per (hypothesis, node), weights from
+    the dense log-likelihood of the whole record (eqs (5)-(6), (8) with i = T).
+
+    hyps as for `bank_reference`. Returns dict: probabilities (K,), per hypothesis node means
+    (M, T, n), node covs (M, T, n, n), x_mean (T, n), x_cov (T, n, n), and (when the state dims
+    agree) the overall mean (T, n) and cov (T, n, n).
+    """
+    K = len(hyps)
+    logZs, out = [], []
+    for h in hyps:
+        nodes = {k: np.asarray(v, dtype=float) for k, v in h["nodes"].items()}
+        M = next(iter(nodes.values())).shape[0]
+        lp = h.get("log_prior")
+        lp = np.full(M, -np.log(M)) if lp is None else np.asarray(lp, dtype=float).reshape(-1)
+        thetas = {**{k: np.full(M, float(v)) for k, v in h.get("fixed", {}).items()}, **nodes}
+        mats = sample_model_batch(h["model"], thetas, ts)
+        post = [dense_smoother(mt, ys) for mt in mats]
+        logw = lp + np.array([dense_loglik(mt, ys) for mt in mats])
+        logZ = logsumexp(logw)
+        w = np.exp(logw - logZ)
+        xs = np.stack([p[0] for p in post])  # (M, T, n)
+        Ps = np.stack([p[1] for p in post])
+        x_mean = np.einsum("m,mti->ti", w, xs)
+        d = xs - x_mean[None]
+        x_cov = np.einsum("m,mtij->tij", w, Ps + d[..., :, None] * d[..., None, :])
+        logZs.append(logZ)
+        out.append(dict(node_means=xs, node_covs=Ps, x_mean=x_mean, x_cov=x_cov))
+    logZ = np.array(logZs)
+    pp = np.full(K, 1.0 / K) if prior_probs is None else np.asarray(prior_probs, dtype=float)
+    with np.errstate(divide="ignore"):
+        logp = np.log(pp) + logZ
+    probs = np.exp(logp - logsumexp(logp))
+    res = dict(probabilities=probs, hyps=out)
+    if len({o["x_mean"].shape[1] for o in out}) == 1:
+        mean = sum(probs[k] * out[k]["x_mean"] for k in range(K))
+        cov = sum(
+            probs[k]
+            * (
+                out[k]["x_cov"]
+                + (out[k]["x_mean"] - mean)[..., :, None] * (out[k]["x_mean"] - mean)[..., None, :]
+            )
+            for k in range(K)
+        )
+        res.update(mean=mean, cov=cov)
+    return res
+
+
+def loop_smoother(mats, ys):
+    """Textbook Rauch–Tung–Striebel smoother in a Python loop (filter as `loop_filter_path`,
+    gain C_i = P_i Φ_{i+1}ᵀ pinv(P_{i+1|i})). Returns (log-likelihood, smoothed means (T, n),
+    smoothed covs (T, n, n))."""
+    ys = np.asarray(ys, dtype=float)
+    T = len(ys)
+    x, P = mats["x0"].copy(), mats["P0"].copy()
+    ll = 0.0
+    xf, Pf, Ppred = [], [], []
+    for i, y in enumerate(ys):
+        Phi, Gamma = mats["Phi"][i], mats["Gamma"][i]
+        H, Psi, chi = mats["H"][i], mats["Psi"][i], mats["chi"][i]
+        x = Phi @ x
+        P = Phi @ P @ Phi.T + Gamma @ Gamma.T
+        Ppred.append(P.copy())
+        obs = ~np.isnan(y)
+        if obs.any():
+            Ho = H[obs]
+            e = y[obs] - Ho @ x - chi[obs]
+            S = Ho @ P @ Ho.T + (Psi @ Psi.T)[np.ix_(obs, obs)]
+            Si = np.linalg.inv(S)
+            K = P @ Ho.T @ Si
+            x = x + K @ e
+            P = P - K @ S @ K.T
+            P = 0.5 * (P + P.T)
+            ll += -0.5 * (e @ Si @ e + np.linalg.slogdet(S)[1] + obs.sum() * np.log(2 * np.pi))
+        xf.append(x.copy())
+        Pf.append(P.copy())
+    xs, Ps = [None] * T, [None] * T
+    xs[-1], Ps[-1] = xf[-1], Pf[-1]
+    for i in range(T - 2, -1, -1):
+        Phi = mats["Phi"][i + 1]
+        C = Pf[i] @ Phi.T @ np.linalg.pinv(Ppred[i + 1])
+        xs[i] = xf[i] + C @ (xs[i + 1] - Phi @ xf[i])
+        Ps[i] = Pf[i] + C @ (Ps[i + 1] - Ppred[i + 1]) @ C.T
+    return ll, np.array(xs), np.array(Ps)
+
+
+def loop_smoothing_mixture(model, nodes, ys, ts, log_prior=None, fixed=None):
+    """Mixture over nodes {name: (M,)} of `loop_smoother` moments with the full-record weights
+    (eqs (5)-(6), (8) at i = T). Returns (mean (T, n), cov (T, n, n))."""
+    nodes = {k: np.asarray(v, dtype=float) for k, v in nodes.items()}
+    M = next(iter(nodes.values())).shape[0]
+    lp = np.full(M, -np.log(M)) if log_prior is None else np.asarray(log_prior, dtype=float)
+    thetas = {**{k: np.full(M, float(v)) for k, v in (fixed or {}).items()}, **nodes}
+    ys = np.asarray(ys, dtype=float)
+    ys = ys[:, None] if ys.ndim == 1 else ys
+    runs = [loop_smoother(mt, ys) for mt in sample_model_batch(model, thetas, ts)]
+    logw = lp + np.array([r[0] for r in runs])
+    w = np.exp(logw - logsumexp(logw))
+    xs = np.stack([r[1] for r in runs])
+    Ps = np.stack([r[2] for r in runs])
+    mean = np.einsum("m,mti->ti", w, xs)
+    d = xs - mean[None]
+    return mean, np.einsum("m,mtij->tij", w, Ps + d[..., :, None] * d[..., None, :])
