@@ -319,7 +319,10 @@ def test_non_finite_moments_are_counted():
     hyp, ys, ts = tiny()
     bad = np.array(ts, dtype=float)
     bad[6] = np.nan  # a NaN time: NaN Δt, NaN transition matrices
-    r = aj.smooth_bank([hyp], ys, bad, chunk_size=4)
+    with pytest.raises(ValueError, match="ts"):  # concrete: refused before anything runs
+        aj.smooth_bank([hyp], ys, bad, chunk_size=4)
+    # traced (inside jit nothing can be refused by value): the failure is counted
+    r = jax.jit(lambda y, t: aj.smooth_bank([hyp], y, t, chunk_size=4))(ys, jnp.asarray(bad))
     assert int(r.nonfinite) > 0
     assert int(smooth_tiny().nonfinite) == 0
 
