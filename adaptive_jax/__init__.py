@@ -67,7 +67,7 @@ from .identify import candidate_hypotheses as candidate_hypotheses
 from .identify import identify as identify_error_model  # noqa: F401
 from .identify import theoretical_adev as theoretical_adev
 
-# gradient-based grid refinement (DESIGN.md §5)
+# gradient-based grid refinement (docs/refinement.md)
 from .refine import HypothesisRefinement as HypothesisRefinement
 from .refine import RefineReport as RefineReport
 from .refine import refine as refine

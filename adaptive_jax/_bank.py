@@ -3,13 +3,13 @@
 Layout. For each hypothesis the grid is split into covariance axes (parameters that enter
 Φ, Γ, H, Ψ or P0, found from the traced program) and mean axes (parameters that enter only χ
 and x0). Nodes are laid out as an (Mc, Mm) array: one Riccati recursion per covariance node,
-shared by its Mm mean nodes (DESIGN.md §4a). Two kernels act on this layout:
+shared by its Mm mean nodes (docs/fast_paths.md). Two kernels act on this layout:
 
 - "shared": every node carries its own state mean; P, the gain and Λ are per covariance node.
 - "regression": χ(θ, t) = B(t) g(θ) with B free of grid parameters (and x0 free of mean
   parameters); per covariance node the filter runs on the data and on each regressor column, and
   the exact log-likelihood of every mean node follows from running sums (de Jong's augmented
-  filter, DESIGN.md §4b): log L = −½ (c + s00 − 2 gᵀ s0 + gᵀ S g).
+  filter, docs/fast_paths.md): log L = −½ (c + s00 − 2 gᵀ s0 + gᵀ S g).
 
 `structure="general"` forces one covariance node per grid node (no sharing) with the shared
 kernel: that is the per-node reference path every fast path is tested against.

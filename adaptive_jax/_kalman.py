@@ -2,7 +2,7 @@
 
 No model objects here. All kernels act on one filter; the bank broadcasts them. Matrices are laid
 out matrix-axes-first, batch-axes-last (see `mm`), so the bank's thousands of small filters
-step as a few fused elementwise loops (DESIGN.md §4e); the square-root kernels are for single
+step as a few fused elementwise loops (docs/fast_paths.md); the square-root kernels are for single
 filters. A NaN measurement component means
 "missing": it gets no update and no likelihood term.
 """

@@ -84,7 +84,7 @@ def params_of(obj) -> set[str]:
 class LinearChi(eqx.Module):
     """χ(θ, t) = B(θ, t) g(θ): regressors B (m, p), coefficients g (p,).
 
-    Declaring χ in this form lets the bank use the regression fast path (DESIGN.md §4b) when B
+    Declaring χ in this form lets the bank use the regression fast path (docs/fast_paths.md) when B
     does not depend on grid parameters.
     """
 

@@ -1,4 +1,4 @@
-"""Baselines for north finding (DESIGN.md §7): running least squares and accuracy bounds.
+"""Baselines for north finding (docs/north_finding.md): running least squares and accuracy bounds.
 
 The gyro output is modelled as
 

@@ -1,4 +1,4 @@
-"""Gradient-based grid refinement (DESIGN.md §5): put the θ-nodes where the posterior is.
+"""Gradient-based grid refinement (docs/refinement.md): put the θ-nodes where the posterior is.
 
 A fixed grid over a wide prior range collapses onto one node once the posterior of a scale
 parameter narrows below the node spacing: the estimate is biased by up to half a spacing, the

@@ -1,6 +1,6 @@
 """Bank throughput: adaptive_jax's three bank paths against peer Kalman filter libraries.
 
-Workload: the north-finding bank of DESIGN.md §7,
+Workload: the north-finding bank of docs/north_finding.md,
 
     y_i = A cos(ω t_i + K) + d + ξ_i + v_i,   A = 15.041/3600·cos 60° deg/s, ω = 36 deg/s,
     Δt = 0.01 s, σ_v = 0.002, d ~ N(0, 0.03²), ξ Wiener with per-sample SD σ_w (truth 1e-4),
@@ -9,7 +9,7 @@ over a product grid K (nK headings, circular) × σ_w (nS log-spaced nodes in [1
 Every path computes the same per-node log-likelihoods (checked in the "agreement" section).
 
 Paths
-  auto      adaptive_jax.run_bank(structure="auto")     regression fast path (DESIGN §4b)
+  auto      adaptive_jax.run_bank(structure="auto")     regression fast path (docs/fast_paths.md)
   shared    adaptive_jax.run_bank(structure="shared")   one Riccati per σ_w node (§4a)
   general   adaptive_jax.run_bank(structure="general")  one full filter per node
   dynamax   jax.vmap(dynamax lgssm_filter) over nodes, harmonic as emission input D u_t
@@ -366,7 +366,7 @@ def agreement(cfg: dict) -> dict:
         rows[path] = (np.asarray(ll), logZ)
     rows["dynamax"] = (np.asarray(dynamax_runner(nK, nS, T)[1]()), None)
     # the same, with dynamax's fixed 1e-9 jitter on Λ (psd_solve's diagonal_boost) removed:
-    # shows the residual above is that jitter, not a setup mismatch (DESIGN.md §6)
+    # shows the residual above is that jitter, not a setup mismatch (docs/numerics.md)
     import functools
 
     import dynamax.linear_gaussian_ssm.inference as dyn_inf

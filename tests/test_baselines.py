@@ -15,7 +15,7 @@ from adaptive_jax.baselines import (  # noqa: E402
 )
 
 D2R = np.pi / 180
-# paper's settings (DESIGN.md §7), rates in rad/s
+# paper's settings (docs/north_finding.md), rates in rad/s
 DT = 0.01
 OMEGA = 36 * D2R
 AMP = 15.041 / 3600 * np.cos(60 * D2R) * D2R
@@ -149,7 +149,7 @@ def test_bound_paper_settings():
     durations = np.array([60.0, 120.0, 300.0])
     got = np.degrees(np.asarray(bound)[np.round(durations / DT).astype(int) - 1])
     asym = np.degrees(heading_bound_asymptotic(durations, DT, AMP, OMEGA, SIGMA_V, SIGMA_W))
-    # DESIGN.md §7: about 8.1°, 5.7°, 3.6°; exact Fisher gives 8.06°, 5.69°, 3.59°
+    # docs/north_finding.md: about 8.1°, 5.7°, 3.6°; exact Fisher gives 8.06°, 5.69°, 3.59°
     np.testing.assert_allclose(got, [8.1, 5.7, 3.6], rtol=0.1)
     np.testing.assert_allclose(got, [8.0587, 5.6890, 3.5945], rtol=1e-3)
     np.testing.assert_allclose(asym, [8.0323, 5.6797, 3.5922], rtol=1e-3)

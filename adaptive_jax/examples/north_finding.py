@@ -1,4 +1,4 @@
-"""North finding with a rotating gyro — the paper's example (eq. (9), DESIGN.md §7).
+"""North finding with a rotating gyro — the paper's example (eq. (9), docs/north_finding.md).
 
 A single-axis gyro rotates in the horizontal plane at the known rate ω. Its output is
 
@@ -68,7 +68,7 @@ EARTH_RATE_DEG_H = 15.041
 
 @dataclasses.dataclass(frozen=True)
 class NorthFinding:
-    """Settings of the north-finding problem (defaults: the paper's, DESIGN.md §7)."""
+    """Settings of the north-finding problem (defaults: the paper's, docs/north_finding.md)."""
 
     duration_s: float = 300.0
     dt_s: float = 0.01

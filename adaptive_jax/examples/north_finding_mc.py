@@ -1,4 +1,4 @@
-"""North finding as a Monte Carlo study (`adaptive_jax.monte_carlo`, DESIGN.md §8).
+"""North finding as a Monte Carlo study (`adaptive_jax.monte_carlo`, docs/montecarlo.md).
 
 One run = `north_finding.simulate_run` (uniform random true heading) + `estimate_run` (the
 adaptive bank and both LSQ baselines) at a `NorthFinding` config. Quantities:
