@@ -170,7 +170,9 @@ def north_finding(args) -> int:
         f"{'t, s':>7} {'adaptive RMSE':>14} {'adaptive SD':>12} {'LSQ':>8} {'LSQ+trend':>10} "
         f"{'bound':>8} {'sigma_w post.':>14} {'P(true)':>8} {'decided':>8}"
     )
-    print("heading errors in deg (RMSE over runs; SD = RMS of the computed SD)")
+    print(f"heading errors in deg (RMSE over {summary['runs']} runs; SD = RMS of the computed SD)")
+    for key, n in summary.get("excluded_runs", {}).items():
+        print(f"warning: {key}: {n} of {summary['runs']} runs not finite, left out of its RMS")
     print(head)
     for i in rows:
         ptrue = summary.get("true_hypothesis_probability_mean")

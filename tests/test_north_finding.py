@@ -127,3 +127,33 @@ def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="latitude"):
         nf.NorthFinding(latitude_deg=90)
     assert nf.NorthFinding(sigma_w=1.0).check_grid()
+
+
+@pytest.mark.parametrize("omega", [0.0, 36000.0, -18000.0, float("nan"), float("inf")])
+def test_config_refuses_a_rotation_that_hides_the_heading(omega):
+    with pytest.raises(ValueError, match="omega_deg_s"):
+        nf.NorthFinding(omega_deg_s=omega)
+
+
+def test_summary_keeps_count_of_runs_left_out():
+    """A run whose error is not finite is left out of that RMS and counted, never silently."""
+    cfg = nf.NorthFinding(duration_s=3.0)
+    S = len(nf.saved_times(cfg))
+    err = np.full((4, S), 2.0)
+    err[1, -1] = np.nan
+    runs = {k: err.copy() for k in nf_keys()}
+    runs["sigma_w_mean"] = np.full((4, S), cfg.sigma_w)
+    runs["probabilities"] = np.full((4, S, 2), 0.5)
+    runs["decision"] = np.full(4, -1)
+    runs["decision_step"] = np.full(4, -1)
+    out = nf.summarise(cfg, runs, bound_rad=np.ones(cfg.num_steps))
+    assert out["runs"] == 4
+    np.testing.assert_allclose(out["adaptive_rmse_deg"], 2.0)  # over the 3 finite runs
+    assert out["excluded_runs"]["error_deg"] == 1
+
+
+def nf_keys():
+    return (
+        "error_deg", "sd_deg", "lsq_error_deg", "lsq_trend_error_deg", "lsq_sd_deg",
+        "map_error_deg", "map_sd_deg", "true_hyp_error_deg", "true_hyp_sd_deg", "sigma_w_sd",
+    )  # fmt: skip

@@ -118,6 +118,16 @@ class NorthFinding:
             raise ValueError("save_every_s must be at least one sample")
         if not (math.isfinite(self.refine_width) and self.refine_width > 0):
             raise ValueError(f"refine_width must be finite and > 0, got {self.refine_width}")
+        w = self.omega_deg_s
+        # the rotation per sample as the samples see it: a whole turn (0 included) leaves
+        # cos ωt and sin ωt constant, half a turn makes sin ωt vanish (K and −K look alike)
+        step = math.remainder(w * self.dt_s, 360.0) if math.isfinite(w) else math.nan
+        if not math.isfinite(step) or abs(step) < 1e-9 or abs(abs(step) - 180.0) < 1e-9:
+            raise ValueError(
+                f"omega_deg_s must be a finite rotation rate whose turn per sample (ω·dt_s) is "
+                f"not a multiple of 180°, or the heading is unobservable; got {w} deg/s "
+                f"({w * self.dt_s:g}° per sample)"
+            )
 
     # derived quantities -----------------------------------------------------------------
     @property
@@ -401,10 +411,21 @@ def summarise(cfg: NorthFinding, runs: dict, bound_rad=None, exact: dict | None 
     bound = np.degrees(np.asarray(bound_rad))[idx]
 
     def rms(a):
-        return np.sqrt(np.nanmean(np.asarray(a, dtype=float) ** 2, axis=0))
+        # over the runs whose value is finite at each step; how many were left out is
+        # reported in "excluded_runs" below, never silently
+        a = np.asarray(a, dtype=float)
+        ok = np.isfinite(a)
+        n = np.sum(ok, axis=0)
+        s2 = np.sum(np.where(ok, a, 0.0) ** 2, axis=0)
+        return np.sqrt(np.where(n > 0, s2 / np.maximum(n, 1), np.nan))
 
+    def excluded(a):
+        return int(np.max(np.sum(~np.isfinite(np.asarray(a, dtype=float)), axis=0), initial=0))
+
+    runs_total = int(np.asarray(runs["error_deg"]).shape[0])
     out = {
         "time_s": t,
+        "runs": runs_total,
         "adaptive_rmse_deg": rms(runs["error_deg"]),
         "adaptive_rms_sd_deg": rms(runs["sd_deg"]),
         "lsq_rmse_deg": rms(runs["lsq_error_deg"]),
@@ -437,6 +458,14 @@ def summarise(cfg: NorthFinding, runs: dict, bound_rad=None, exact: dict | None 
             out[f"{name}_rms_sd_deg"] = rms(runs[f"{name}_sd_deg"])
     for key, v in (exact or {}).items():
         out[f"exact_{key}"] = np.asarray(v)
+    # per run output, the most runs left out at any saved step for a non-finite value
+    out["excluded_runs"] = {
+        k: n
+        for k, v in runs.items()
+        if k.endswith(("_deg", "_mean", "_sd")) and np.ndim(v) == 2
+        for n in [excluded(v)]
+        if n
+    }
     return out
 
 
