@@ -89,6 +89,7 @@ from .error_analysis import KalmanEstimator as KalmanEstimator
 from .error_analysis import LinearError as LinearError
 from .error_analysis import LinearEstimator as LinearEstimator
 from .error_analysis import LSQEstimator as LSQEstimator
+from .error_analysis import angle_moments as angle_moments
 from .error_analysis import error_covariance as error_covariance
 
 # adaptive Kalman filter baselines (noise statistics estimated on line)

@@ -56,6 +56,7 @@ __all__ = [
     "LSQEstimator",
     "LinearError",
     "LinearEstimator",
+    "angle_moments",
     "error_covariance",
 ]
 
@@ -301,13 +302,19 @@ class LinearError(eqx.Module):
 class HeadingError(eqx.Module):
     """K̂ − K for K̂ = atan2(−b̂, â) (the LSQ heading): â = x̂[a_index], b̂ = x̂[b_index].
 
-    Written as atan2(−b̂ cos K − â sin K, â cos K − b̂ sin K), the wrapped difference, so it is
-    smooth at the truth; linearised at the mean by `error_covariance`.
+    Written as atan2(−b̂ cos K − â sin K, â cos K − b̂ sin K), the wrapped difference in
+    (−π, π]. With `exact=True` (default) `error_covariance` reports its exact moments: u =
+    R(K)[â; −b̂] is exactly Gaussian (a linear estimator of a linear Gaussian model), so the
+    error is the angle of a 2-D Gaussian and `angle_moments` gives E e and E e² by quadrature
+    (mean = E e, covariance = E e² − (E e)², so `rmse` = sqrt(E e²)). With `exact=False` it is
+    linearised at the mean like any other nonlinear function. The estimator's own covariance
+    is always the linearised one (what the estimator itself would report).
     """
 
     heading: Any
     a_index: int = eqx.field(static=True, default=0)
     b_index: int = eqx.field(static=True, default=1)
+    exact: bool = eqx.field(static=True, default=True)
 
     def __call__(self, x, xhat, t):
         a, b = xhat[self.a_index], xhat[self.b_index]
@@ -470,6 +477,18 @@ def error_covariance(
         Jx, Jh = jax.jacfwd(function, argnums=(0, 1))(mx, xhat, t)
         J = jnp.concatenate([Jx, Jh @ D], 1)
         cov = kf.symmetrize(J @ S @ J.T)
+        if isinstance(function, HeadingError) and function.exact:
+            # u = [â c − b̂ s, −b̂ c − â s] = L x̂: exactly Gaussian, e = atan2(u₂, u₁)
+            K = jnp.asarray(function.heading, dtype)
+            c, s_ = jnp.cos(K), jnp.sin(K)
+            L = jnp.zeros((2, xhat.shape[0]), dtype)
+            L = L.at[0, function.a_index].set(c).at[0, function.b_index].add(-s_)
+            L = L.at[1, function.a_index].set(-s_).at[1, function.b_index].add(-c)
+            LD = L @ D
+            Su = kf.symmetrize(LD @ S[n:, n:] @ LD.T)
+            e1, e2, _ = angle_moments(LD @ ms, Su)
+            e = jnp.reshape(e1, (1,))
+            cov = jnp.reshape(e2 - e1**2, (1, 1))
         own = None if P is None else kf.symmetrize(Jh @ P @ Jh.T)
         ok = valid & jnp.all(jnp.isfinite(cov)) & jnp.all(jnp.isfinite(e))
         nan = jnp.asarray(jnp.nan, dtype)
@@ -478,3 +497,83 @@ def error_covariance(
 
     mean, cov, own, valid = jax.vmap(out)(mu, Sig, ts, D, P, valid)
     return ErrorAnalysis(mean, cov, own, valid)
+
+
+# --------------------------------------------------------------------------------------------
+# Exact moments of the angle of a 2-D Gaussian (the projected normal)
+
+_GL_NODES = 96  # Gauss–Legendre nodes per side of the mode (on the sinh-stretched variable)
+
+
+def _gauss_legendre(n):
+    import numpy as np
+
+    t, w = np.polynomial.legendre.leggauss(n)
+    return (t + 1.0) / 2.0, w / 2.0  # on [0, 1]
+
+
+def angle_moments(
+    mean: Float[Array, " 2"], cov: Float[Array, "2 2"]
+) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
+    """Exact E φ, E φ² and the circular mean arg E e^{iφ} of φ = atan2(u₂, u₁) ∈ (−π, π] for
+    u ~ N(m, C) (2-D, C positive definite).
+
+    φ has the projected-normal density (d = (cos φ, sin φ), A = dᵀC⁻¹d, B = dᵀC⁻¹m,
+    β = B/√A, the radial part integrated in closed form)
+
+        p(φ) = [e^{−mᵀC⁻¹m/2} + √(2π) β Φ(β) e^{−(mᵀC⁻¹m − β²)/2}] / (2π A √det C),
+
+    with mᵀC⁻¹m − β² = (d × m)² / (A det C) (no cancellation). The moments are integrals
+    over (−π, π] split at the mode direction φ₀ = atan2(m₂, m₁); each side is stretched by
+    φ = φ₀ ± s sinh(τ) (s the linearised angle SD, so the peak is resolved for any SD) and
+    integrated by Gauss–Legendre in τ (the integrand is smooth inside each side; the kink of
+    the wrapped φ² at ±π is an end point). Accurate to ~1e-9 relative for angle SDs from
+    0.01° to far beyond 100° (uniform angle). Jittable, vmappable, differentiable.
+    """
+    m = jnp.asarray(mean)
+    C = jnp.asarray(cov)
+    dtype = jnp.result_type(m.dtype, C.dtype, float)
+    m, C = m.astype(dtype), C.astype(dtype)
+    det = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+    Q = jnp.stack([jnp.stack([C[1, 1], -C[0, 1]]), jnp.stack([-C[1, 0], C[0, 0]])]) / det
+    phi0 = jnp.arctan2(m[1], m[0])
+    r2 = m @ m
+    g = jnp.stack([-m[1], m[0]]) / r2
+    s_lin = jnp.sqrt(g @ C @ g)
+    s = jnp.clip(s_lin, 1e-300 if dtype == jnp.float64 else 1e-30, 2.0 * jnp.pi)
+    t_gl, w_gl = _gauss_legendre(_GL_NODES)
+    t_gl, w_gl = jnp.asarray(t_gl, dtype), jnp.asarray(w_gl, dtype)
+    mqm = m @ Q @ m
+    pi = jnp.asarray(jnp.pi, dtype)
+
+    def density(phi):
+        d = jnp.stack([jnp.cos(phi), jnp.sin(phi)])
+        A = jnp.einsum("i...,ij,j...->...", d, Q, d)
+        B = jnp.einsum("i...,ij,j->...", d, Q, m)
+        beta = B / jnp.sqrt(A)
+        cross = d[0] * m[1] - d[1] * m[0]
+        perp = cross**2 / (A * det)
+        tail = jnp.sqrt(2 * pi) * beta * jnp.exp(jax.scipy.special.log_ndtr(beta) - perp / 2)
+        return (jnp.exp(-mqm / 2) + tail) / (2 * pi * A * jnp.sqrt(det))
+
+    def side(length, sign):
+        # φ = φ₀ + sign s sinh(τ), τ ∈ [0, asinh(length / s)]
+        tmax = jnp.arcsinh(length / s)
+        tau = t_gl * tmax
+        dphi = s * jnp.sinh(tau)
+        phi = phi0 + sign * dphi
+        w = w_gl * tmax * s * jnp.cosh(tau) * density(phi)
+        return jnp.stack(
+            [
+                jnp.sum(w),
+                jnp.sum(w * phi),
+                jnp.sum(w * phi**2),
+                jnp.sum(w * jnp.cos(phi)),
+                jnp.sum(w * jnp.sin(phi)),
+            ]
+        )
+
+    tot = side(pi - phi0, 1.0) + side(phi0 + pi, -1.0)
+    # tot[0] is the quadrature's total probability (1 up to its error): normalise by it
+    e1, e2 = tot[1] / tot[0], tot[2] / tot[0]
+    return e1, e2, jnp.arctan2(tot[4], tot[3])

@@ -258,6 +258,18 @@ def _mc_check(errors, res, saved, runs):
     assert np.all(np.abs(var_mc - var) < 3 * se_var), (var_mc, var, se_var)
 
 
+def _mc_check_angle(errors, res, saved, runs):
+    """E e and E e² of a wrapped angle error within 3 standard errors of the sample mean and
+    mean square (SEs from the samples: the wrapped error is not Gaussian)."""
+    err = np.asarray(errors)[:, saved, 0]
+    mean = np.asarray(res.mean)[saved, 0]
+    msq = np.asarray(res.rmse)[saved, 0] ** 2
+    se_mean = err.std(0, ddof=1) / np.sqrt(runs)
+    se_msq = (err**2).std(0, ddof=1) / np.sqrt(runs)
+    assert np.all(np.abs(err.mean(0) - mean) < 3 * se_mean), (err.mean(0), mean, se_mean)
+    assert np.all(np.abs((err**2).mean(0) - msq) < 3 * se_msq), ((err**2).mean(0), msq, se_msq)
+
+
 def _kf_mc(case, runs, T, seed):
     truth, th, design, dth = case()
     ts = jnp.arange(1, T + 1) * 0.5
@@ -332,7 +344,7 @@ def test_lsq_estimator_matches_monte_carlo(trend, runs):
     # chance of one 3-SE excursion)
     saved = np.arange(39, T, 20) if runs >= 2000 else np.array([59, 119, 199])
     _mc_check(e, res, saved, runs)
-    _mc_check(h, res_h, saved[saved >= 79], runs)  # linearised heading: once its SD is small
+    _mc_check_angle(h, res_h, saved, runs)  # exact heading moments: at every step
 
 
 # --------------------------------------------------------------------------------------------
@@ -466,3 +478,102 @@ def test_sensor_from_identify_inverts_the_decimation():
     np.testing.assert_allclose(half["theta"]["sigma_rw"], 2e-5 * np.sqrt(2), rtol=1e-12)
     with pytest.raises(ValueError, match="has no 'theta'"):
         nf.sensor_from_identify({"best": "WN+B"}, 0.01)
+
+
+# --------------------------------------------------------------------------------------------
+# exact moments of the angle of a 2-D Gaussian (the heading error)
+
+
+def _angle_grid_reference(m, C, n=1500, width=10.0):
+    """E φ and E φ² of φ = atan2(u₂, u₁), u ~ N(m, C), by a brute-force 2-D midpoint grid in
+    polar coordinates (r, φ) (density × r), over r, φ within `width` SDs of the mean, in
+    numpy (the cut φ = ±π is a cell edge)."""
+    sd = math.sqrt(np.linalg.eigvalsh(C).max())
+    rad = math.hypot(*m)
+    phi0 = math.atan2(m[1], m[0])
+    w = math.pi if width * sd > rad / 2 else math.asin(width * sd / rad)
+    r = np.linspace(max(0.0, rad - width * sd), rad + width * sd, n + 1)
+    lo, hi = (-math.pi, math.pi) if w == math.pi else (phi0 - w, phi0 + w)
+    p = np.linspace(max(-math.pi, lo), min(math.pi, hi), n + 1)
+    rc, pc = (r[1:] + r[:-1]) / 2, (p[1:] + p[:-1]) / 2
+    R, P = np.meshgrid(rc, pc, indexing="ij")
+    d = np.stack([R * np.cos(P) - m[0], R * np.sin(P) - m[1]], -1)
+    q = np.einsum("...i,ij,...j->...", d, np.linalg.inv(C), d)
+    wt = R * np.exp(-q / 2)
+    wt /= wt.sum()
+    return (wt * P).sum(), (wt * P**2).sum()
+
+
+ANGLE_CASES = [  # (angle SD in degrees, bias of the mean direction in rad)
+    (0.1, 0.0),
+    (0.1, 0.4),
+    (18.0, 0.2),
+    (100.0, 0.0),
+    (100.0, 1.0),
+]
+
+
+@pytest.mark.parametrize("sd_deg, bias", ANGLE_CASES)
+def test_angle_moments_match_grid_and_monte_carlo(sd_deg, bias):
+    sd = math.radians(sd_deg)
+    m = np.array([math.cos(bias), math.sin(bias)])
+    C = np.array([[1.0, 0.4], [0.4, 0.7]]) * sd**2  # correlated, unequal variances
+    e1, e2, circ = aj.angle_moments(jnp.asarray(m), jnp.asarray(C))
+    r1, r2 = _angle_grid_reference(m, C)
+    # the midpoint grid is accurate to ~1e-6 relative (its cell is SD/75)
+    scale = min(sd, math.pi) ** 2
+    assert abs(float(e2) - r2) < 1e-5 * scale, (float(e2), r2)
+    assert abs(float(e1) - r1) < 1e-5 * min(sd, math.pi), (float(e1), r1)
+    # Monte Carlo draws: within 4 SEs (from the samples)
+    rng = np.random.default_rng(11)
+    u = rng.multivariate_normal(m, C, size=400_000)
+    phi = np.arctan2(u[:, 1], u[:, 0])
+    n = phi.size
+    assert abs(float(e1) - phi.mean()) < 4 * phi.std() / math.sqrt(n)
+    assert abs(float(e2) - (phi**2).mean()) < 4 * (phi**2).std() / math.sqrt(n)
+    circ_mc = np.angle(np.exp(1j * phi).mean())
+    se_circ = np.abs(np.exp(1j * phi) - np.exp(1j * phi).mean()).std() / math.sqrt(n)
+    assert abs(float(circ) - circ_mc) < 4 * se_circ / max(np.abs(np.exp(1j * phi).mean()), 0.1)
+    if sd_deg < 1:  # the linearised variance gᵀCg, g = [−m₂, m₁]/|m|², is right to O(SD⁴)
+        g = np.array([-m[1], m[0]]) / (m @ m)
+        np.testing.assert_allclose(float(e2) - float(e1) ** 2, g @ C @ g, rtol=1e-3)
+
+
+def test_angle_moments_float32_and_gradient():
+    am = jax.jit(aj.angle_moments)
+    m = jnp.array([0.9, 0.3])
+    C = jnp.array([[0.04, 0.01], [0.01, 0.09]])
+    e1, e2, _ = am(m, C)
+    f1, f2, _ = am(m.astype(jnp.float32), C.astype(jnp.float32))
+    assert f2.dtype == jnp.float32
+    np.testing.assert_allclose([f1, f2], [e1, e2], rtol=2e-5)
+    tiny = am(jnp.array([1.0, 0.0], jnp.float32), jnp.eye(2, dtype=jnp.float32) * 3e-10)
+    np.testing.assert_allclose(float(tiny[1]), 3e-10, rtol=1e-3)  # SD 1e-3°: no cancellation
+    # gradient against central finite differences
+    g = jax.grad(lambda s: am(m, C * s)[1])(1.0)
+    h = 1e-5
+    fd = (am(m, C * (1 + h))[1] - am(m, C * (1 - h))[1]) / (2 * h)
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-6)
+
+
+def test_heading_error_exact_and_linearised():
+    """The exact heading moments equal `angle_moments` of the (â, b̂) Gaussian that the linear
+    error analysis gives; the linearised value stays available (exact=False) and agrees at
+    small SD."""
+    heading = 0.7
+    truth, th = harmonic_truth(heading)
+    ts = jnp.arange(1, 201) * 0.05
+    est = aj.LSQEstimator(lsq_regressors(False, float(ts[-1] - ts[0])), 0.3)
+    lin_ab = aj.LinearError(jnp.zeros((2, 2)), -jnp.eye(3)[:2])  # e = [â, b̂]
+    ab = aj.error_covariance(truth, th, est, ts, lin_ab)
+    ex = aj.error_covariance(truth, th, est, ts, aj.HeadingError(heading))
+    li = aj.error_covariance(truth, th, est, ts, aj.HeadingError(heading, exact=False))
+    c, s = math.cos(heading), math.sin(heading)
+    R = jnp.array([[c, s], [-s, c]]) @ jnp.diag(jnp.array([1.0, -1.0]))  # u = R [â, b̂]
+    for i in (5, 60, 199):
+        e1, e2, _ = aj.angle_moments(R @ ab.mean[i], R @ ab.covariance[i] @ R.T)
+        np.testing.assert_allclose(float(ex.mean[i, 0]), float(e1), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(float(ex.rmse[i, 0]) ** 2, float(e2), rtol=1e-9)
+    assert float(li.sd[5, 0]) > 1.0 and float(ex.rmse[5, 0]) < math.pi  # linearised: nonsense
+    np.testing.assert_allclose(ex.rmse[-1], li.rmse[-1], rtol=1e-2)  # SD ~3°: agree
+    np.testing.assert_allclose(ex.estimator_covariance, li.estimator_covariance)
