@@ -15,13 +15,15 @@ the joint z_i = [x_i; s_i] is linear Gaussian:
 
 with z_0 ~ N([x0; s_0], blockdiag(P0, 0)). Its mean and covariance are propagated exactly (one
 covariance recursion of dimension n + k, no Monte Carlo). An error function e = f(x, x̂, t)
-— linear, e = M x − N x̂ (`LinearError`), or nonlinear and linearised at the mean, such as the
-heading error atan2(−b̂, â) − K (`HeadingError`) — then has the true mean
+— linear, e = M x − N x̂ (`LinearError`), or nonlinear and linearised at the mean — then has
+the true mean
 
     E e_i = f(E x_i, D_i E s_i),     cov e_i = J_i cov(z_i) J_iᵀ,   J_i = [∂f/∂x, ∂f/∂x̂ D_i],
 
 exact for a linear f (a wrong χ in the estimator gives a non-zero mean: its bias), next to the
-covariance the estimator computes for itself, (∂f/∂x̂) P_i (∂f/∂x̂)ᵀ.
+covariance the estimator computes for itself, (∂f/∂x̂) P_i (∂f/∂x̂)ᵀ. The heading error
+atan2(−b̂, â) − K (`HeadingError`, wrapped) is the angle of the exactly Gaussian (â, b̂): its
+mean and mean square are exact too (`angle_moments`, the projected normal by quadrature).
 
 Estimators: `KalmanEstimator` (a Kalman filter designed on another model or θ:
 A_i = (I − K_i Hᶠ) Φᶠ, B_i = K_i, c_i = −K_i χᶠ from its own Riccati recursion),
@@ -406,11 +408,14 @@ def error_covariance(
     and returns, at every step i, E e_i, cov e_i and the estimator's own covariance of e_i for
     e = f(x, x̂, t) (`function`; default `LinearError(I, I)`, e = x − x̂, which needs an
     estimate of the truth's state dimension). A nonlinear f is linearised at the mean
-    (E x_i, D_i E s_i); a linear one is exact.
+    (E x_i, D_i E s_i); a linear one is exact, and so is `HeadingError` (exact=True: the
+    angle moments of the Gaussian (â, b̂), `angle_moments`; mean = E e, covariance =
+    E e² − (E e)²).
 
-    Computation: one `lax.scan` steps the estimator's own recursion (a Kalman design's
-    Riccati) and the joint mean and covariance together; the error function and its Jacobians
-    are then evaluated for all steps at once (vmap).
+    Computation: the truth's matrices are evaluated for all steps at once (vmap); one
+    `lax.scan` steps the estimator's own recursion (a Kalman design's Riccati) and the joint
+    mean and covariance together; the error function and its Jacobians are then evaluated for
+    all steps at once (vmap).
 
     Args:
         truth: the truth model (eqs (2)-(3)).

@@ -426,13 +426,19 @@ def test_bad_input_names_both_shapes():
 # slow (200 s on the shared CPU): the default run covers the same machinery with the LSQ
 # heading test above (`test_lsq_estimator_matches_monte_carlo`)
 @pytest.mark.parametrize(
-    "runs, duration",
-    [pytest.param(200, 12.0, marks=SLOW), pytest.param(2000, 20.0, marks=SLOW)],
+    "runs, duration, drift",
+    [
+        pytest.param(200, 12.0, "wiener", marks=SLOW),
+        pytest.param(2000, 20.0, "wiener", marks=SLOW),
+        # the Gauss–Markov truth to 60 s: heading SDs near 20°, where the linearised heading
+        # was 10 % low; the exact heading moments hold there too
+        pytest.param(400, 60.0, "markov", marks=SLOW),
+    ],
 )
-def test_north_finding_exact_rmse_matches_monte_carlo(runs, duration):
+def test_north_finding_exact_rmse_matches_monte_carlo(runs, duration, drift):
     from adaptive_jax.examples import north_finding as nf
 
-    cfg = nf.NorthFinding(duration_s=duration, save_every_s=2.0)
+    cfg = nf.NorthFinding(duration_s=duration, save_every_s=2.0, drift=drift)
     exact = nf.exact_accuracy(cfg)
     ts = cfg.times()
     idx = np.round(nf.saved_times(cfg) / cfg.dt_s).astype(int) - 1
@@ -450,12 +456,11 @@ def test_north_finding_exact_rmse_matches_monte_carlo(runs, duration):
 
     keys = jax.random.split(jax.random.PRNGKey(5), runs)
     errs = jax.jit(jax.vmap(one))(keys)
-    late = nf.saved_times(cfg) >= 10.0  # the linearised heading holds once its SD is small
-    for name, e in errs.items():
+    for name, e in errs.items():  # the exact heading moments: at every saved time
         e2 = np.degrees(np.asarray(e)) ** 2
         mse, se = e2.mean(0), e2.std(0, ddof=1) / np.sqrt(runs)
         ex = exact[f"{name}_rmse_deg"] ** 2
-        assert np.all(np.abs(mse - ex)[late] < 3 * se[late]), (name, mse[late], ex[late], se[late])
+        assert np.all(np.abs(mse - ex) < 3 * se), (name, mse, ex, se)
 
 
 def test_sensor_from_identify_inverts_the_decimation():

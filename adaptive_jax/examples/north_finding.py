@@ -518,7 +518,7 @@ EXACT_KF_FACTORS = (0.1, 10.0)
 
 def exact_accuracy(cfg: NorthFinding, n_headings: int = 8) -> dict:
     """Exact heading RMSE (deg, at the saved steps) of the linear estimators, from the error
-    analysis (`error_covariance`; the heading linearised at the mean, `HeadingError`):
+    analysis (`error_covariance`; the wrapped heading error's exact mean square, `HeadingError`):
     `lsq`, `lsq_trend` (running least squares) and `kf_x0.1`, `kf_x10` (the Kalman filter of
     `kf_design_model` tuned to σ_w × 0.1 and × 10; for a Markov truth, to the Wiener σ_w).
     Mean squares are averaged over `n_headings` true headings in [0, π) (the accuracy has
