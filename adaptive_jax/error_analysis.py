@@ -125,13 +125,12 @@ class KalmanEstimator(AbstractLinearEstimator):
     def step(self, P, t, dt):
         Phi, Gamma, H, Psi, chi = _design_matrices(self.model, self.theta, t, dt, P.dtype)
         Pp = kf.predict_cov(P, Phi, Gamma)
-        R = kf.mm(Psi, Psi.T)
+        R = Psi @ Psi.T
         _, K, _ = kf.gain(Pp, H, R)
         Pn = kf.joseph_cov(Pp, K, H, R)
         n = P.shape[0]
-        # kf.mm/mv unroll small products into elementwise ops XLA fuses (a dot each is slow)
-        A = kf.mm(jnp.eye(n, dtype=P.dtype) - kf.mm(K, H), Phi)
-        step = EstimatorStep(A, K, -kf.mv(K, chi), jnp.eye(n, dtype=P.dtype), Pn, jnp.array(True))
+        A = (jnp.eye(n, dtype=P.dtype) - K @ H) @ Phi
+        step = EstimatorStep(A, K, -K @ chi, jnp.eye(n, dtype=P.dtype), Pn, jnp.array(True))
         return Pn, step
 
 
@@ -412,10 +411,9 @@ def error_covariance(
     angle moments of the Gaussian (â, b̂), `angle_moments`; mean = E e, covariance =
     E e² − (E e)²).
 
-    Computation: the truth's matrices are evaluated for all steps at once (vmap); one
-    `lax.scan` steps the estimator's own recursion (a Kalman design's Riccati) and the joint
-    mean and covariance together; the error function and its Jacobians are then evaluated for
-    all steps at once (vmap).
+    Computation: one `lax.scan` steps the estimator's own recursion (a Kalman design's
+    Riccati) and the joint mean and covariance together; the error function and its Jacobians
+    are then evaluated for all steps at once (vmap).
 
     Args:
         truth: the truth model (eqs (2)-(3)).
@@ -452,25 +450,28 @@ def error_covariance(
 
     zeros_nk = jnp.zeros((n, k), dtype)
 
-    # the truth's matrices for all steps at once (vectorised), not inside the scan
-    dts = time_steps(ts)
-    mats = jax.vmap(lambda t, dt: _design_matrices(truth, truth_theta, t, dt, dtype))(ts, dts)
-
     def step(state, inp):
         mu, Sig, carry = state
-        t, dt, (Phi, Gamma, H, Psi, chi) = inp
+        t, dt = inp
+        Phi, Gamma, H, Psi, chi = _design_matrices(truth, truth_theta, t, dt, dtype)
         carry, st = estimator.step(carry, t, dt)
-        BH = st.B @ H
-        F = jnp.block([[Phi, zeros_nk], [BH @ Phi, st.A]])
-        G = jnp.block([[Gamma, jnp.zeros((n, Psi.shape[1]), dtype)], [BH @ Gamma, st.B @ Psi]])
-        mu = F @ mu + jnp.concatenate([jnp.zeros(n, dtype), st.B @ chi + st.c])
-        # a few dots of the joint (n + k)-matrices: on XLA:CPU they beat the elementwise
-        # unrolled products (hundreds of scalar ops in the loop body)
-        Sig = kf.symmetrize(F @ Sig @ F.T + G @ G.T)
+        BH = kf.mm(st.B, H)
+        F = jnp.concatenate(
+            [jnp.concatenate([Phi, zeros_nk], 1), jnp.concatenate([kf.mm(BH, Phi), st.A], 1)], 0
+        )
+        G = jnp.concatenate(
+            [
+                jnp.concatenate([Gamma, jnp.zeros((n, Psi.shape[1]), dtype)], 1),
+                jnp.concatenate([kf.mm(BH, Gamma), kf.mm(st.B, Psi)], 1),
+            ],
+            0,
+        )
+        mu = kf.mv(F, mu) + jnp.concatenate([jnp.zeros(n, dtype), kf.mv(st.B, chi) + st.c])
+        Sig = kf.predict_cov(Sig, F, G)
         return (mu, Sig, carry), (mu, Sig, st.D, st.P, st.valid)
 
     _, (mu, Sig, D, P, valid) = jax.lax.scan(
-        step, (mu0, Sig0, carry0), (ts, dts, mats), unroll=unroll
+        step, (mu0, Sig0, carry0), (ts, time_steps(ts)), unroll=unroll
     )
 
     def out(m, S, t, D, P, valid):
