@@ -117,6 +117,16 @@ _RESULT_NAMES = (
 # Report
 
 
+def _by_name(entries, key):
+    """Per-hypothesis entry by position or by hypothesis name (KeyError naming the choices)."""
+    if isinstance(key, str):
+        for e in entries:
+            if e.name == key:
+                return e
+        raise KeyError(f"no hypothesis {key!r}; have {[e.name for e in entries]}")
+    return entries[key]
+
+
 @dataclasses.dataclass(frozen=True)
 class HypothesisRefinement:
     """What `refine` did with one hypothesis (angles in radians, u = unconstrained coordinates).
@@ -178,12 +188,7 @@ class RefineReport:
     outcome: Any = None  # the traceable refinement's `Refinement` (result codes, arrays)
 
     def __getitem__(self, key) -> HypothesisRefinement:
-        if isinstance(key, str):
-            for e in self.entries:
-                if e.name == key:
-                    return e
-            raise KeyError(f"no hypothesis {key!r}; have {[e.name for e in self.entries]}")
-        return self.entries[key]
+        return _by_name(self.entries, key)
 
     def __len__(self):
         return len(self.entries)
@@ -913,12 +918,7 @@ class Refinement(eqx.Module):
     hypotheses: tuple
 
     def __getitem__(self, key) -> RefinedHypothesis:
-        if isinstance(key, str):
-            for e in self.hypotheses:
-                if e.name == key:
-                    return e
-            raise KeyError(f"no hypothesis {key!r}; have {[e.name for e in self.hypotheses]}")
-        return self.hypotheses[key]
+        return _by_name(self.hypotheses, key)
 
     def __len__(self):
         return len(self.hypotheses)
