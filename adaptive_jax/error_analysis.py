@@ -124,13 +124,20 @@ class KalmanEstimator(AbstractLinearEstimator):
 
     def step(self, P, t, dt):
         Phi, Gamma, H, Psi, chi = _design_matrices(self.model, self.theta, t, dt, P.dtype)
-        Pp = kf.predict_cov(P, Phi, Gamma)
-        R = Psi @ Psi.T
-        _, K, _ = kf.gain(Pp, H, R)
-        Pn = kf.joseph_cov(Pp, K, H, R)
         n = P.shape[0]
-        A = (jnp.eye(n, dtype=P.dtype) - K @ H) @ Phi
-        step = EstimatorStep(A, K, -K @ chi, jnp.eye(n, dtype=P.dtype), Pn, jnp.array(True))
+        Pp = kf.symmetrize(_bmm(_bmm(Phi, P), Phi.T) + _bmm(Gamma, Gamma.T))
+        R = _bmm(Psi, Psi.T)
+        PHt = _bmm(Pp, H.T)
+        S = kf.symmetrize(_bmm(H, PHt) + R)
+        if S.shape[0] == 1:
+            K = PHt / S[0, 0]
+        else:
+            K = jnp.linalg.solve(S, PHt.T).T
+        IKH = jnp.eye(n, dtype=P.dtype) - _bmm(K, H)
+        Pn = kf.symmetrize(_bmm(_bmm(IKH, Pp), IKH.T) + _bmm(_bmm(K, R), K.T))
+        A = _bmm(IKH, Phi)
+        c = -_bmm(K, chi[:, None])[:, 0]
+        step = EstimatorStep(A, K, c, jnp.eye(n, dtype=P.dtype), Pn, jnp.array(True))
         return Pn, step
 
 
@@ -392,6 +399,38 @@ def _check_shapes(truth, truth_theta, estimator, function, dtype):
 
 
 @eqx.filter_jit
+def _bmm(a, b):
+    """a @ b for small matrices as one broadcast multiply-and-sum (one XLA:CPU fusion; an
+    unrolled product is many, and a dot is a library call per step)."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def _affine_prefix(mu0, Sig0, F, Q, u):
+    """(μ_i, Σ_i), i = 1..T, of μ_i = F_i μ_{i−1} + u_i, Σ_i = F_i Σ_{i−1} F_iᵀ + Q_i.
+
+    The initial moments enter as element 0 with F = 0, so each prefix composition's (Q, u)
+    is the moment itself.
+    """
+
+    # Products of many small matrices as broadcast multiply-and-sum: XLA:CPU fuses these into
+    # vectorised loops, where a batched dot of 5 × 5 matrices runs one small GEMM per element.
+    def mm(a, b):
+        return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+    def compose(e1, e2):
+        F1, Q1, u1 = e1
+        F2, Q2, u2 = e2
+        Q = mm(mm(F2, Q1), jnp.swapaxes(F2, -1, -2)) + Q2
+        Q = 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
+        return mm(F2, F1), Q, jnp.sum(F2 * u1[..., None, :], axis=-1) + u2
+
+    F = jnp.concatenate([jnp.zeros_like(F[:1]), F])
+    Q = jnp.concatenate([Sig0[None], Q])
+    u = jnp.concatenate([mu0[None], u])
+    _, Sig, mu = jax.lax.associative_scan(compose, (F, Q, u))
+    return mu[1:], Sig[1:]
+
+
 def error_covariance(
     truth: AbstractModel,
     truth_theta: Theta,
@@ -399,6 +438,7 @@ def error_covariance(
     ts: Float[Array, " T"],
     function: Callable | None = None,
     *,
+    method: str = "scan",
     unroll: int = 1,
 ) -> ErrorAnalysis:
     """True error mean and covariance of a linear estimator run on the truth at θ_true.
@@ -411,9 +451,16 @@ def error_covariance(
     angle moments of the Gaussian (â, b̂), `angle_moments`; mean = E e, covariance =
     E e² − (E e)²).
 
-    Computation: one `lax.scan` steps the estimator's own recursion (a Kalman design's
-    Riccati) and the joint mean and covariance together; the error function and its Jacobians
-    are then evaluated for all steps at once (vmap).
+    Computation: the truth's matrices are evaluated for all steps at once; one `lax.scan` then
+    steps the estimator's own recursion (a Kalman design's Riccati, the normal-equation sums;
+    it never sees the data) and the joint mean and covariance together, with every small
+    matrix product a single fused multiply-and-sum (the per-step cost on a CPU is the number
+    of fused kernels, not flops). `method="parallel"` scans only the estimator's recursion and
+    gets the joint moments — an affine recursion z ↦ F_i z + u_i, Σ ↦ F_i Σ F_iᵀ + Q_i once
+    the estimator's matrices are known — as prefix compositions by a parallel (associative)
+    scan, (F₂, Q₂, u₂) ∘ (F₁, Q₁, u₁) = (F₂F₁, F₂Q₁F₂ᵀ + Q₂, F₂u₁ + u₂): logarithmic depth for
+    accelerators, about 4× slower than the sequential scan on a CPU, memory O(T (n + k)²).
+    The error function and its Jacobians are then evaluated for all steps at once (vmap).
 
     Args:
         truth: the truth model (eqs (2)-(3)).
@@ -421,6 +468,8 @@ def error_covariance(
         estimator: an `AbstractLinearEstimator`.
         ts: measurement times (T,).
         function: e = f(x (n,), x̂ (k̂,), t) -> (p,).
+        method: "scan" (default) or "parallel", how the joint recursion is evaluated (both
+            exact; they differ only in rounding, speed and memory).
         unroll: scan unroll factor (speed only).
 
     Returns:
@@ -432,6 +481,8 @@ def error_covariance(
     truth's, or the error function does not fit the truth state and the estimate (naming both
     shapes).
     """
+    if method not in ("scan", "parallel"):
+        raise ValueError(f'method must be "scan" or "parallel", got {method!r}')
     ts = jnp.asarray(ts)
     if ts.ndim != 1 or ts.shape[0] < 1:
         raise ValueError(f"ts must have shape (T,) with T >= 1, got {ts.shape}")
@@ -448,31 +499,62 @@ def error_covariance(
     mu0 = jnp.concatenate([x0.astype(dtype), s0])
     Sig0 = jnp.zeros((n + k, n + k), dtype).at[:n, :n].set(P0.astype(dtype))
 
-    zeros_nk = jnp.zeros((n, k), dtype)
+    dts = time_steps(ts)
+    T = ts.shape[0]
+    # The truth's matrices for all steps at once (they depend on t and Δt only).
+    Phi, Gamma, H, Psi, chi = jax.vmap(
+        lambda t, dt: _design_matrices(truth, truth_theta, t, dt, dtype)
+    )(ts, dts)
 
-    def step(state, inp):
-        mu, Sig, carry = state
-        t, dt = inp
-        Phi, Gamma, H, Psi, chi = _design_matrices(truth, truth_theta, t, dt, dtype)
-        carry, st = estimator.step(carry, t, dt)
-        BH = kf.mm(st.B, H)
+    def joint_terms(st, Phi, Gamma, H, Psi, chi):
+        """F, Q = G Gᵀ and u of z_i = F z_{i−1} + G [w; v] + u for one step."""
+        BH = _bmm(st.B, H)
         F = jnp.concatenate(
-            [jnp.concatenate([Phi, zeros_nk], 1), jnp.concatenate([kf.mm(BH, Phi), st.A], 1)], 0
+            [
+                jnp.concatenate([Phi, jnp.zeros((n, k), dtype)], 1),
+                jnp.concatenate([_bmm(BH, Phi), st.A], 1),
+            ],
+            0,
         )
         G = jnp.concatenate(
             [
                 jnp.concatenate([Gamma, jnp.zeros((n, Psi.shape[1]), dtype)], 1),
-                jnp.concatenate([kf.mm(BH, Gamma), kf.mm(st.B, Psi)], 1),
+                jnp.concatenate([_bmm(BH, Gamma), _bmm(st.B, Psi)], 1),
             ],
             0,
         )
-        mu = kf.mv(F, mu) + jnp.concatenate([jnp.zeros(n, dtype), kf.mv(st.B, chi) + st.c])
-        Sig = kf.predict_cov(Sig, F, G)
-        return (mu, Sig, carry), (mu, Sig, st.D, st.P, st.valid)
+        u = jnp.concatenate([jnp.zeros(n, dtype), _bmm(st.B, chi[:, None])[:, 0] + st.c])
+        return F, _bmm(G, G.T), u
 
-    _, (mu, Sig, D, P, valid) = jax.lax.scan(
-        step, (mu0, Sig0, carry0), (ts, time_steps(ts)), unroll=unroll
-    )
+    if method == "parallel":
+        # The estimator's own recursion (a design Riccati, normal-equation sums) is the only
+        # sequential part; it does not see the data.
+        def estimator_step(carry, inp):
+            t, dt = inp
+            return estimator.step(carry, t, dt)
+
+        _, st = jax.lax.scan(estimator_step, carry0, (ts, dts), unroll=unroll)
+        F, Q, u = jax.vmap(joint_terms)(st, Phi, Gamma, H, Psi, chi)
+        mu, Sig = _affine_prefix(mu0, Sig0, F, Q, u)
+        D, P, valid = st.D, st.P, st.valid
+    else:
+
+        def step(state, inp):
+            mu, Sig, carry = state
+            t, dt, mats = inp
+            carry, st = estimator.step(carry, t, dt)
+            F, Q, u = joint_terms(st, *mats)
+            mu = _bmm(F, mu[:, None])[:, 0] + u
+            Sig = kf.symmetrize(_bmm(_bmm(F, Sig), F.T) + Q)
+            return (mu, Sig, carry), (mu, Sig, st.D, st.P, st.valid)
+
+        _, (mu, Sig, D, P, valid) = jax.lax.scan(
+            step,
+            (mu0, Sig0, carry0),
+            (ts, dts, (Phi, Gamma, H, Psi, chi)),
+            length=T,
+            unroll=unroll,
+        )
 
     def out(m, S, t, D, P, valid):
         mx, ms = m[:n], m[n:]

@@ -141,11 +141,14 @@ def rel_err(a, b):
     return np.max(np.abs(np.asarray(a) - b)) / scale
 
 
+@pytest.mark.parametrize("method", ["scan", "parallel"])
 @pytest.mark.parametrize("case", [mismatched_kf_case, gm_truth_rw_design_case])
-def test_kalman_estimator_equals_dense_joint_gaussian(case):
+def test_kalman_estimator_equals_dense_joint_gaussian(case, method):
+    """Both evaluations of the joint recursion (sequential scan, associative prefix
+    compositions) against the dense joint Gaussian of the stacked sequence."""
     truth, th, design, dth = case()
     ts = jnp.arange(1, 9) * 0.5
-    res = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
+    res = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts, method=method)
     mats = sample_model(truth, th, ts)
     est = numpy_kf_matrices(sample_model(design, dth, ts))
     n = mats["x0"].shape[0]
@@ -159,13 +162,14 @@ def test_kalman_estimator_equals_dense_joint_gaussian(case):
     assert bool(jnp.all(res.valid))
 
 
+@pytest.mark.parametrize("method", ["scan", "parallel"])
 @pytest.mark.parametrize("trend", [False, True])
-def test_lsq_estimator_equals_dense_joint_gaussian(trend):
+def test_lsq_estimator_equals_dense_joint_gaussian(trend, method):
     truth, th = harmonic_truth()
     ts = jnp.arange(1, 13) * 0.25
     X = lsq_regressors(trend, 3.0)
     est = aj.LSQEstimator(X, 0.3)
-    res = aj.error_covariance(truth, th, est, ts, lsq_coefficient_error(0.7))
+    res = aj.error_covariance(truth, th, est, ts, lsq_coefficient_error(0.7), method=method)
     mats = sample_model(truth, th, ts)
     p = 4 if trend else 3
     Xs = [np.asarray(X(jnp.asarray(t)))[None, :] for t in np.asarray(ts)]
