@@ -58,28 +58,42 @@ def main():
     ts = jnp.arange(1, args.steps + 1) * 0.01
     fn = aj.LinearError(jnp.ones((1, 3)), jnp.ones((1, 2)))
 
-    def analysis(sw):
+    # ts is an argument of every timed function: the library traces it, and a ts closed over
+    # as a constant would let XLA fold the truth's matrices at compile time
+    @jax.jit
+    def analysis_ts(sw, ts):
         est = aj.KalmanEstimator(design, {"sigma_w": sw})
         return aj.error_covariance(truth, {}, est, ts, fn).covariance
 
-    first, med, best = timed(analysis, 1e-4)
+    def analysis(sw):
+        return analysis_ts(sw, ts)
+
+    first, med, best = timed(analysis_ts, 1e-4, ts, repeat=9)
     print(
         f"error analysis, T = {args.steps}: compile + run {first:.2f} s; run median "
         f"{1e3 * med:.1f} ms, min {1e3 * best:.1f} ms"
     )
     sws = jnp.geomspace(1e-5, 1e-3, 16)
-    _, medb, _ = timed(jax.jit(jax.vmap(analysis)), sws)
+    _, medb, _ = timed(jax.jit(jax.vmap(analysis_ts, (0, None))), sws, ts)
     print(
         f"vmapped over 16 design sigma_w: median {1e3 * medb:.1f} ms "
         f"({1e3 * medb / 16:.1f} ms per analysis)"
     )
     kf = jax.jit(
-        lambda sw: aj.kalman_filter(design, {"sigma_w": sw}, jnp.zeros_like(ts), ts).covariances
+        lambda sw, ts: aj.kalman_filter(design, {"sigma_w": sw}, jnp.zeros_like(ts), ts).covariances
     )
-    f1, m1, b1 = timed(kf, 1e-4)
+    f1, m1, b1 = timed(kf, 1e-4, ts, repeat=9)
     print(
         f"one kalman_filter of the 2-state design (same T), for scale: median "
-        f"{1e3 * m1:.1f} ms, min {1e3 * b1:.1f} ms (ratio {med / m1:.2f})"
+        f"{1e3 * m1:.1f} ms, min {1e3 * b1:.1f} ms (ratio of minima {best / b1:.2f})"
+    )
+    # the two again, alternated, so that a change in the machine's load shows in both
+    alt = []
+    for _ in range(5):
+        alt.append((timed(analysis_ts, 1e-4, ts, repeat=3)[2], timed(kf, 1e-4, ts, repeat=3)[2]))
+    print(
+        "alternated minima, analysis / one KF (ms): "
+        + ", ".join(f"{1e3 * a:.1f}/{1e3 * b:.1f}" for a, b in alt)
     )
 
     def mc_chunk(keys):
