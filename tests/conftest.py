@@ -1,5 +1,38 @@
-"""Test configuration: float64 everywhere (tests that need float32 use explicit float32 arrays)."""
+"""Test configuration: float64 everywhere (tests that need float32 use explicit float32 arrays),
+and the order in which the two xdist workers receive the test files."""
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+# CPU seconds of each file in the default run (one process per file, shared 2-core CPU; most of
+# it is XLA compilation). pyproject runs the suite as `-n 2 --dist loadfile
+# --no-loadscope-reorder`: whole files, handed in collection order to whichever worker is free.
+# Collecting the longest files first (the longest-processing-time rule) lets the two workers
+# finish together; by default xdist orders files by their number of tests, which put a long
+# file with few tests last and left one worker idle for minutes. A file not listed goes last;
+# a stale number only costs balance, never coverage.
+FILE_CPU_S = {
+    "test_notebooks.py": 150,
+    "test_identify.py": 90,
+    "test_refine.py": 60,
+    "test_north_finding.py": 45,
+    "test_bank.py": 45,
+    "test_error_analysis.py": 40,
+    "test_trust_bank.py": 35,
+    "test_smooth.py": 30,
+    "test_montecarlo.py": 30,
+    "test_adaptive_kf.py": 25,
+    "test_baselines.py": 25,
+    "test_bank_shared.py": 25,
+    "test_kalman.py": 20,
+    "test_study_folder.py": 20,
+    "test_models.py": 12,
+    "test_distributed.py": 12,
+    "test_grid.py": 3,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    # a stable sort: the tests of one file keep their order
+    items.sort(key=lambda item: -FILE_CPU_S.get(item.path.name, 0))

@@ -146,7 +146,9 @@ def test_missing_measurements_are_skipped():
 
 
 def test_float32_and_bad_options():
-    ts = jnp.arange(1, 301) * 1.0
+    """float32 against float64 over 200 steps: the length (and options) of
+    `test_missing_measurements_are_skipped`, so the float64 runs reuse its compiled filters."""
+    ts = jnp.arange(1, 201) * 1.0
     _, ys = aj.simulate(truth(), {}, jax.random.PRNGKey(4), ts)
     ys, ts = ys.astype(jnp.float32), ts.astype(jnp.float32)
     for f in (aj.sage_husa, aj.covariance_matching, aj.vb_akf):
