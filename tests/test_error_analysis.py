@@ -6,6 +6,7 @@ uses `simulate` (the truth's law) and the estimators as run on data (`kalman_fil
 `running_lsq`), not the error-analysis recursion.
 """
 
+import functools
 import math
 
 import jax
@@ -58,6 +59,7 @@ def harmonic_truth(heading=0.7):
     return model, {"K": jnp.asarray(heading)}
 
 
+@functools.cache  # one function object per (trend, t_end): the estimators compile once
 def lsq_regressors(trend, t_end):
     def X(t):
         cols = [jnp.cos(OMEGA * t), jnp.sin(OMEGA * t), jnp.ones_like(t)]
@@ -68,6 +70,7 @@ def lsq_regressors(trend, t_end):
     return X
 
 
+@functools.cache
 def lsq_coefficient_error(heading):
     """β̂ − [a, b, d] (affine in (x, x̂): exact), a = A cos K, b = −A sin K."""
 
@@ -361,24 +364,28 @@ def test_vmap_over_truth_theta_and_design_and_grad_sensitivity():
         + aj.WhiteNoise(0.3)
     )
     M = N = jnp.eye(2)
+    K_true = jnp.asarray(0.7)  # an array, not a (static) Python float: one compile for all
 
-    def final_var(sw, K=0.7):
+    def final_var(sw, K=K_true):
         est = aj.KalmanEstimator(design, {"sigma_w": sw})
         r = aj.error_covariance(truth, {"K": K}, est, ts, aj.LinearError(M, N))
         return r.covariance[-1, 1, 1] + r.mean[-1, 1] ** 2
 
-    sws = jnp.array([0.01, 0.05, 0.2])
-    v = jax.vmap(final_var, (0, None))(sws, 0.7)
-    v_loop = jnp.array([final_var(s) for s in sws])
+    # one vmapped batch over the design's σ_w and the truth's K together (one compile), and
+    # the same points one by one
+    sws = jnp.array([0.01, 0.05, 0.2, 0.05])
+    Ks = jnp.array([0.7, 0.7, 0.7, 1.2])
+    v = jax.vmap(final_var)(sws, Ks)
+    v_loop = jnp.array([final_var(s, k) for s, k in zip(sws, Ks, strict=True)])
     np.testing.assert_allclose(v, v_loop, rtol=1e-12)
-    assert float(jnp.argmin(v)) == 1  # the true σ_w minimises the true error (optimal KF)
+    assert float(jnp.argmin(v[:3])) == 1  # the true σ_w minimises the true error (optimal KF)
     # a mis-set heading in the design's χ biases the drift estimate: mean depends on K_true
-    vk = jax.vmap(final_var, (None, 0))(0.05, jnp.array([0.7, 1.2]))
-    assert float(vk[1]) > float(vk[0])
+    assert float(v[3]) > float(v[1])
     grad = jax.jit(jax.grad(final_var))  # one compiled gradient for both points
     g = grad(0.1)
     h = 1e-6
-    fd = (final_var(0.1 + h) - final_var(0.1 - h)) / (2 * h)
+    # numpy scalars (a Python float would be weakly typed: another compile of the loop's call)
+    fd = (final_var(np.float64(0.1 + h)) - final_var(np.float64(0.1 - h))) / (2 * h)
     np.testing.assert_allclose(g, fd, rtol=1e-6)
     assert float(g) > 0  # above the true σ_w the true error grows with σ_w
     np.testing.assert_allclose(grad(0.05), 0.0, atol=1e-3 * abs(float(g)))
@@ -518,12 +525,17 @@ ANGLE_CASES = [  # (angle SD in degrees, bias of the mean direction in rad)
 ]
 
 
+# one compiled angle_moments for every test below (op by op, its first call compiles each
+# operation apart, which costs more than compiling it whole)
+angle_moments = jax.jit(aj.angle_moments)
+
+
 @pytest.mark.parametrize("sd_deg, bias", ANGLE_CASES)
 def test_angle_moments_match_grid_and_monte_carlo(sd_deg, bias):
     sd = math.radians(sd_deg)
     m = np.array([math.cos(bias), math.sin(bias)])
     C = np.array([[1.0, 0.4], [0.4, 0.7]]) * sd**2  # correlated, unequal variances
-    e1, e2, circ = aj.angle_moments(jnp.asarray(m), jnp.asarray(C))
+    e1, e2, circ = angle_moments(jnp.asarray(m), jnp.asarray(C))
     r1, r2 = _angle_grid_reference(m, C)
     # the midpoint grid is accurate to ~1e-6 relative (its cell is SD/75)
     scale = min(sd, math.pi) ** 2
@@ -545,7 +557,7 @@ def test_angle_moments_match_grid_and_monte_carlo(sd_deg, bias):
 
 
 def test_angle_moments_float32_and_gradient():
-    am = jax.jit(aj.angle_moments)
+    am = angle_moments
     m = jnp.array([0.9, 0.3])
     C = jnp.array([[0.04, 0.01], [0.01, 0.09]])
     e1, e2, _ = am(m, C)
@@ -576,7 +588,7 @@ def test_heading_error_exact_and_linearised():
     c, s = math.cos(heading), math.sin(heading)
     R = jnp.array([[c, s], [-s, c]]) @ jnp.diag(jnp.array([1.0, -1.0]))  # u = R [â, b̂]
     for i in (5, 60, 199):
-        e1, e2, _ = aj.angle_moments(R @ ab.mean[i], R @ ab.covariance[i] @ R.T)
+        e1, e2, _ = angle_moments(R @ ab.mean[i], R @ ab.covariance[i] @ R.T)
         np.testing.assert_allclose(float(ex.mean[i, 0]), float(e1), rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(float(ex.rmse[i, 0]) ** 2, float(e2), rtol=1e-9)
     assert float(li.sd[5, 0]) > 1.0 and float(ex.rmse[5, 0]) < math.pi  # linearised: nonsense
