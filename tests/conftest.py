@@ -5,30 +5,30 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-# CPU seconds of each file in the default run (one process per file, shared 2-core CPU; most of
-# it is XLA compilation). pyproject runs the suite as `-n 2 --dist loadfile
+# Approximate CPU seconds of each file in the default run (one process per file on a 2-core
+# CPU; most of it is XLA compilation). pyproject runs the suite as `-n 2 --dist loadfile
 # --no-loadscope-reorder`: whole files, handed in collection order to whichever worker is free.
 # Collecting the longest files first (the longest-processing-time rule) lets the two workers
 # finish together; by default xdist orders files by their number of tests, which put a long
 # file with few tests last and left one worker idle for minutes. A file not listed goes last;
 # a stale number only costs balance, never coverage.
 FILE_CPU_S = {
+    "test_north_finding.py": 170,
     "test_notebooks.py": 150,
+    "test_error_analysis.py": 105,
+    "test_montecarlo.py": 90,
     "test_identify.py": 90,
     "test_refine.py": 60,
-    "test_north_finding.py": 45,
+    "test_trust_bank.py": 50,
     "test_bank.py": 45,
-    "test_error_analysis.py": 40,
-    "test_trust_bank.py": 35,
-    "test_smooth.py": 30,
-    "test_montecarlo.py": 30,
-    "test_adaptive_kf.py": 25,
+    "test_smooth.py": 40,
+    "test_study_folder.py": 35,
+    "test_adaptive_kf.py": 28,
     "test_baselines.py": 25,
     "test_bank_shared.py": 25,
     "test_kalman.py": 20,
-    "test_study_folder.py": 20,
+    "test_distributed.py": 15,
     "test_models.py": 12,
-    "test_distributed.py": 12,
     "test_grid.py": 3,
 }
 
