@@ -189,11 +189,14 @@ def _dense_fisher(ts, A, omega, K, sv, sw, sd, n):
 
 @pytest.mark.parametrize("sd", [0.0, 2.0, 1e3])
 def test_bound_equals_dense_fisher(sd):
+    """The bound at step n uses samples 1..n only: it is computed over 3000 steps (the length,
+    and so the compiled bound, of the tests above) and compared on the first T = 200."""
     T = 200
-    ts = np.arange(1, T + 1) * 1.0
+    ts = np.arange(1, 3001) * 1.0
     A, omega, K, sv, sw = 1.5, 2 * np.pi / 50, 0.3, 1.0, 0.3
     bias = np.inf if sd == 1e3 else sd
-    bound = np.asarray(heading_bound(ts, A, omega, sv, sw, bias, heading=K))
+    bound = np.asarray(heading_bound(ts, A, omega, sv, sw, bias, heading=K))[:T]
+    ts = ts[:T]
     for n in (7, 57, 123, 200):
         J, Sigma = _dense_fisher(ts, A, omega, K, sv, sw, sd, n)
         np.testing.assert_allclose(bound[n - 1], 1 / np.sqrt(J), rtol=1e-5 if sd == 1e3 else 1e-9)
