@@ -31,6 +31,8 @@ from jaxtyping import Array, Float, Int
 from . import _kalman as kf
 from ._filter import as_records, check_record_values, check_times, time_steps
 from ._grid import Hypothesis, dependent_params
+from ._numerics import logsumexp as _safe_lse
+from ._numerics import normalise_log_weights
 
 # --------------------------------------------------------------------------------------------
 # Static plan of one hypothesis
@@ -450,14 +452,9 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     # values (first moments) and of their centred deviations (second moments, two-pass for
     # float32): a handful of passes over the nodes instead of one reduction per entry.
     logw, ok = _node_logw(plan, arrs, carry)
-    top = jax.lax.stop_gradient(jnp.max(logw))
-    top = jnp.where(jnp.isfinite(top), top, 0.0)
-    w = jnp.exp(logw - top)
-    Z = jnp.sum(w)
-    logZ = jnp.where(Z > 0, jnp.log(jnp.where(Z > 0, Z, 1.0)) + top, -jnp.inf)
     # (Mc, Mm), sums to 1; NaN everywhere when no node is usable (every filter failed), so
     # that θ and x read NaN, not a confident 0 ± 0
-    mu = jnp.where(Z > 0, w / jnp.where(Z > 0, Z, 1.0), jnp.nan)
+    mu, logZ = normalise_log_weights(logw)
     xs, Ps = _node_means(plan, arrs, carry)
     # failed nodes carry weight 0 but may hold NaN states: keep 0 × NaN out of the sums
     xs = jnp.where(ok, xs, 0.0)
@@ -534,16 +531,6 @@ def _to_grid_order(plan: _Plan, a):
     order = plan.cov_axes + plan.mean_axes
     full = a.reshape(tuple(plan.axis_sizes[i] for i in order))
     return jnp.transpose(full, np.argsort(order)).reshape(-1)
-
-
-def _safe_lse(a, axis=None):
-    """log Σ exp a, −inf (not NaN, and with finite gradients) when every term is −inf."""
-    top = jnp.max(a, axis=axis, keepdims=True)
-    top = jax.lax.stop_gradient(jnp.where(jnp.isfinite(top), top, 0.0))
-    s = jnp.sum(jnp.exp(a - top), axis=axis, keepdims=True)
-    safe = jnp.where(s > 0, s, 1.0)
-    out = jnp.where(s > 0, jnp.log(safe) + top, -jnp.inf)
-    return jnp.squeeze(out, axis) if axis is not None else out.reshape(())
 
 
 # --------------------------------------------------------------------------------------------

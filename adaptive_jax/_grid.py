@@ -65,13 +65,36 @@ class Nodes(eqx.Module):
         self.values = vals
 
 
-def _log_cell_volume(nodes: np.ndarray, period: float | None) -> np.ndarray:
-    """Log of each node's cell width along one axis.
+def cell_edges(xs: np.ndarray) -> np.ndarray:
+    """The N + 1 edges of the cells of N sorted, distinct nodes on a non-circular axis.
 
-    Circular axes: the period split by nearest-neighbour midpoints. Positive geometric axes:
-    cells between geometric midpoints (so a log-uniform prior gives equal weights). Otherwise
-    arithmetic midpoints; end cells mirror their inner half.
-    """
+    Positive geometric nodes: geometric midpoints (so a log-uniform prior gives equal cell
+    weights). Otherwise arithmetic midpoints. The end cells mirror their inner half; a single
+    node gets the cell [x − 1/2, x + 1/2] (log-width 0)."""
+    xs = np.asarray(xs, dtype=float)
+    if xs.size == 1:
+        return np.array([xs[0] - 0.5, xs[0] + 0.5])
+    ratios = xs[1:] / xs[:-1] if np.all(xs > 0) else None
+    if ratios is not None and np.allclose(ratios, ratios[0], rtol=1e-9):
+        u = np.log(xs)
+        du = np.diff(u)
+        mid = (u[1:] + u[:-1]) / 2
+        return np.exp(np.concatenate([[u[0] - du[0] / 2], mid, [u[-1] + du[-1] / 2]]))
+    d = np.diff(xs)
+    return np.concatenate([[xs[0] - d[0] / 2], (xs[1:] + xs[:-1]) / 2, [xs[-1] + d[-1] / 2]])
+
+
+def outer_cell_edges(xs: np.ndarray) -> tuple[float, float]:
+    """The outer edges (lowest, highest) of the cells of sorted nodes (see `cell_edges`)."""
+    edges = cell_edges(xs)
+    return float(edges[0]), float(edges[-1])
+
+
+def log_cell_volume(nodes: np.ndarray, period: float | None) -> np.ndarray:
+    """Log of each node's cell width along one axis (in the nodes' own order).
+
+    Circular axes: the period split by nearest-neighbour midpoints. Otherwise the cells of
+    `cell_edges`. Raises ValueError when two nodes coincide."""
     x = np.asarray(nodes, dtype=float)
     if x.size == 1:
         return np.zeros(1)
@@ -80,21 +103,9 @@ def _log_cell_volume(nodes: np.ndarray, period: float | None) -> np.ndarray:
         xs = np.mod(x, period)[order]
         gaps = np.diff(np.concatenate([xs, xs[:1] + period]))
         width = 0.5 * (gaps + np.roll(gaps, 1))
-        out = np.empty_like(width)
-        out[order] = width
-        return np.log(out)
-    order = np.argsort(x)
-    xs = x[order]
-    ratios = xs[1:] / xs[:-1] if np.all(xs > 0) else None
-    if ratios is not None and np.allclose(ratios, ratios[0], rtol=1e-9):
-        u = np.log(xs)
-        du = np.diff(u)
-        edges = np.concatenate([[u[0] - du[0] / 2], (u[1:] + u[:-1]) / 2, [u[-1] + du[-1] / 2]])
-        width = np.exp(edges[1:]) - np.exp(edges[:-1])
     else:
-        d = np.diff(xs)
-        edges = np.concatenate([[xs[0] - d[0] / 2], (xs[1:] + xs[:-1]) / 2, [xs[-1] + d[-1] / 2]])
-        width = np.diff(edges)
+        order = np.argsort(x)
+        width = np.diff(cell_edges(x[order]))
     if np.any(width <= 0):
         raise ValueError("grid nodes along an axis must be distinct")
     out = np.empty_like(width)
@@ -274,7 +285,7 @@ class Hypothesis(eqx.Module):
             if not isinstance(logpdf, jax.core.Tracer):
                 self._check_logpdf(np.asarray(logpdf))
             vols = [
-                _log_cell_volume(np.asarray(v), p)
+                log_cell_volume(np.asarray(v), p)
                 for v, p in zip(self.axis_values, self.periods, strict=True)
             ]
             if self.product:

@@ -44,7 +44,6 @@ from ._bank import (
     _cov_matrices,
     _node_loglik,
     _record_dtype,
-    _safe_lse,
     _saved_indices,
     _step_one,
     _to_grid_order,
@@ -53,6 +52,7 @@ from ._bank import (
 )
 from ._filter import as_records, time_steps
 from ._grid import Hypothesis
+from ._numerics import logsumexp, normalise_log_weights
 
 # --------------------------------------------------------------------------------------------
 # Array kernels
@@ -176,8 +176,7 @@ class _Weights(eqx.Module):
 
 def _weights(plan, arrs, carry) -> _Weights:
     logw = arrs.log_prior + _node_loglik(plan, arrs, carry)
-    logZ = _safe_lse(logw)
-    mu = jnp.where(jnp.isfinite(logZ), jnp.exp(logw - jnp.where(jnp.isfinite(logZ), logZ, 0)), 0)
+    mu, logZ = normalise_log_weights(logw, fill=0.0)
     mu_c = jnp.sum(mu, 1)
     safe = jnp.where(mu_c > 0, mu_c, 1.0)
     G = arrs.G  # (p, Mc, Mm)
@@ -291,7 +290,7 @@ class SmoothResult(eqx.Module):
 def _hypothesis_probs(state: BankState, weights):
     logZ = jnp.stack([w.log_evidence for w in weights])
     logp = state.log_prior_h + logZ
-    return jnp.exp(logp - _safe_lse(logp)), logZ
+    return jnp.exp(logp - logsumexp(logp)), logZ
 
 
 def _assemble(state: BankState, weights, outs, steps) -> SmoothResult:

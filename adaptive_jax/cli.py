@@ -7,16 +7,42 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._devices import init_distributed, use_all_cpu_cores
+from ._filter import kalman_filter, simulate
 from ._jsonio import write_json
+from ._models import Harmonic, Param, RandomConstant, RandomWalk, WhiteNoise
+from ._progress import Progress
+from .examples import north_finding as nf
+from .examples import north_finding_mc as nfm
+from .identify import add_identify_parser
+from .montecarlo import load_study
+from .plotting import montecarlo_figure, north_finding_figure
 
 
 def _enable_precision(float32: bool) -> None:
-    import jax
-
+    # importing JAX starts nothing: the precision is still free to choose here
     jax.config.update("jax_enable_x64", not float32)
+
+
+def _problem_flags(p, *, hypotheses_help: str | None = None) -> None:
+    """The north-finding problem's flags, shared by `north-finding` and `montecarlo
+    north-finding` (one definition, so the two commands cannot drift apart)."""
+    p.add_argument("--duration", type=float, default=300.0, help="record length, s (300)")
+    p.add_argument("--omega-deg", type=float, default=36.0, help="rotation rate, deg/s (36)")
+    p.add_argument("--latitude", type=float, default=60.0, help="latitude, deg (60)")
+    p.add_argument("--sigma-w", type=float, default=1e-4, help="Wiener drift SD per sample, deg/s")
+    p.add_argument("--drift", choices=("wiener", "markov"), default="wiener", help="true drift")
+    p.add_argument("--hypotheses", choices=("both", "wiener"), default="both", help=hypotheses_help)
+    p.add_argument("--float32", action="store_true", help="single precision throughout")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
 def _north_finding_parser(sub):
@@ -27,23 +53,15 @@ def _north_finding_parser(sub):
         "Monte Carlo runs of the adaptive bank (drift structure and sigma_w unknown) against "
         "least squares and the Cramer-Rao bound. Prints a table, writes a figure.",
     )
-    p.add_argument("--duration", type=float, default=300.0, help="record length, s (300)")
-    p.add_argument("--omega-deg", type=float, default=36.0, help="rotation rate, deg/s (36)")
-    p.add_argument("--latitude", type=float, default=60.0, help="latitude, deg (60)")
-    p.add_argument("--sigma-w", type=float, default=1e-4, help="Wiener drift SD per sample, deg/s")
-    p.add_argument("--drift", choices=("wiener", "markov"), default="wiener", help="true drift")
-    p.add_argument(
-        "--hypotheses",
-        choices=("both", "wiener"),
-        default="both",
-        help="drift hypotheses of the bank: both structures, or Wiener alone (paper's figure)",
+    _problem_flags(
+        p,
+        hypotheses_help="drift hypotheses of the bank: both structures, or Wiener alone "
+        "(paper's figure)",
     )
     p.add_argument("--runs", type=int, default=8, help="Monte Carlo runs (8)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plot", default="north_finding.png", help="figure path ('' for none)")
     p.add_argument("--json", default=None, help="write a machine-readable summary here")
-    p.add_argument("--float32", action="store_true", help="single precision throughout")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument(
         "--refine",
         action="store_true",
@@ -56,22 +74,19 @@ def _north_finding_parser(sub):
         help="JSON written by `adaptive-jax identify --json`: its identified error model is the "
         "truth's sensor errors (replacing the drift truth and white noise)",
     )
+    p.set_defaults(handler=north_finding)
     return p
 
 
 def _with_sensor(cfg, path):
     """cfg with the sensor of an identify JSON as the truth's errors; σ_v = its white noise."""
-    import dataclasses as dc
-
-    from .examples import north_finding as nf
-
     try:
         with open(path) as fh:
             ident = json.load(fh)
         sensor = nf.sensor_from_identify(ident, cfg.dt_s, source=str(path))
     except (OSError, json.JSONDecodeError, ValueError, KeyError) as err:
         raise SystemExit(f"error: --sensor {path}: {err}") from err
-    return dc.replace(cfg, sensor=sensor, sigma_v=nf.sensor_white_sd(sensor))
+    return dataclasses.replace(cfg, sensor=sensor, sigma_v=nf.sensor_white_sd(sensor))
 
 
 def _fmt(v, spec=".2f"):
@@ -111,8 +126,6 @@ def _check_rotation(omega_deg_s: float, duration_s: float, dt_s: float = 0.01) -
 
 def _north_finding_config(args):
     """The NorthFinding settings named on the command line (warns when the truth is off-grid)."""
-    from .examples import north_finding as nf
-
     turn = _check_rotation(args.omega_deg, args.duration, nf.NorthFinding.dt_s)
     if turn:
         print(f"warning: {turn}", file=sys.stderr)
@@ -140,12 +153,6 @@ def _north_finding_config(args):
 
 def north_finding(args) -> int:
     _enable_precision(args.float32)
-    import jax
-    import numpy as np
-
-    from ._progress import Progress
-    from .examples import north_finding as nf
-
     if args.runs < 1:
         raise SystemExit("error: --runs must be >= 1")
     cfg = _north_finding_config(args)
@@ -216,8 +223,6 @@ def north_finding(args) -> int:
     print(f"(wall time {wall:.1f} s, compile included)")
 
     if args.plot:
-        from .plotting import north_finding_figure
-
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 0)
         ts, ys, signal, bias_plus_drift, _ = nf.one_realisation(cfg, key)  # = run 0
         real = {
@@ -296,23 +301,17 @@ def _print_every_estimator(cfg, summary, rows) -> None:
 def demo(args) -> int:
     """Simulate the gyro model for 60 s and run one Kalman filter at the true parameters."""
     _enable_precision(False)
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    import adaptive_jax as aj
-
     model = (
-        aj.Harmonic(0.00209, math.radians(36.0), aj.Param("K"))
-        + aj.RandomConstant(0.03)
-        + aj.RandomWalk(1e-4)
-        + aj.WhiteNoise(0.002)
+        Harmonic(0.00209, math.radians(36.0), Param("K"))
+        + RandomConstant(0.03)
+        + RandomWalk(1e-4)
+        + WhiteNoise(0.002)
     )
     ts = jnp.arange(1, 6001) * 0.01
     theta = {"K": 1.0}
     keys = jax.random.split(jax.random.PRNGKey(args.seed), 64)
-    xs, ys = jax.vmap(lambda k: aj.simulate(model, theta, k, ts))(keys)
-    res = jax.vmap(lambda y: aj.kalman_filter(model, theta, y, ts))(ys)
+    xs, ys = jax.vmap(lambda k: simulate(model, theta, k, ts))(keys)
+    res = jax.vmap(lambda y: kalman_filter(model, theta, y, ts))(ys)
     # d + xi is what the gyro sees (d and xi apart are only weakly observable)
     err = np.asarray(res.means.sum(-1) - xs.sum(-1))
     var = np.asarray(res.covariances.sum((-1, -2)))
@@ -343,14 +342,8 @@ def _montecarlo_parser(sub):
     )
     q.add_argument("--runs", type=int, required=True, help="number of Monte Carlo runs")
     q.add_argument("--out", required=True, help="study folder (created; must be new or empty)")
-    q.add_argument("--duration", type=float, default=300.0, help="record length, s (300)")
-    q.add_argument("--omega-deg", type=float, default=36.0, help="rotation rate, deg/s (36)")
-    q.add_argument("--latitude", type=float, default=60.0, help="latitude, deg (60)")
-    q.add_argument("--sigma-w", type=float, default=1e-4, help="Wiener drift SD per sample, deg/s")
-    q.add_argument("--drift", choices=("wiener", "markov"), default="wiener", help="true drift")
-    q.add_argument("--hypotheses", choices=("both", "wiener"), default="both")
+    _problem_flags(q)
     q.add_argument("--seed", type=int, default=0, help="run r uses fold_in(PRNGKey(seed), r)")
-    q.add_argument("--float32", action="store_true", help="single precision throughout")
     q.add_argument("--chunk", type=int, default=32, help="runs per chunk / compiled batch (32)")
     q.add_argument(
         "--refine",
@@ -358,7 +351,6 @@ def _montecarlo_parser(sub):
         help="refine each run's sigma_w and Gauss-Markov (sigma, tau) grids on its record",
     )
     q.add_argument("--resume", action="store_true", help="continue the study in --out")
-    q.add_argument("--quiet", action="store_true", help="no progress line")
     q.add_argument(
         "--distributed",
         action="store_true",
@@ -379,6 +371,7 @@ def _montecarlo_parser(sub):
     q.add_argument(
         "--process-id", type=int, default=None, metavar="I", help="0..N-1, with --coordinator"
     )
+    q.set_defaults(handler=montecarlo)
     r = sub.add_parser(
         "report",
         help="reduce a Monte Carlo study folder to accuracy curves (figure, JSON)",
@@ -389,13 +382,10 @@ def _montecarlo_parser(sub):
     r.add_argument("dir", help="study folder")
     r.add_argument("--plot", default=None, help="figure path (PNG, PDF, ...)")
     r.add_argument("--json", default=None, help="summary JSON path")
+    r.set_defaults(handler=report)
 
 
 def montecarlo(args) -> int:
-    import os
-
-    from ._devices import init_distributed
-
     given = [args.coordinator, args.num_processes, args.process_id]
     auto = args.distributed or os.environ.get("ADAPTIVE_JAX_DISTRIBUTED", "") not in ("", "0")
     nproc, proc = 1, 0
@@ -405,9 +395,6 @@ def montecarlo(args) -> int:
         except (ValueError, TypeError, RuntimeError) as err:
             raise SystemExit(f"error: {err}") from err
     _enable_precision(args.float32)
-    from ._progress import Progress
-    from .examples import north_finding_mc as nfm
-
     if args.runs < 1:
         raise SystemExit(f"error: --runs must be >= 1, got {args.runs}")
     if args.chunk < 1:
@@ -445,10 +432,6 @@ def montecarlo(args) -> int:
 
 
 def report(args) -> int:
-    import numpy as np
-
-    from .montecarlo import load_study
-
     try:
         res = load_study(args.dir)
     except ValueError as err:
@@ -506,8 +489,6 @@ def report(args) -> int:
     if res.decision_time:
         print("decisions:", json.dumps(summary["decision_time"]))
     if args.plot:
-        from .plotting import montecarlo_figure
-
         montecarlo_figure(args.plot, summary)
         print(f"figure written to {args.plot}")
     if args.json:
@@ -517,8 +498,8 @@ def report(args) -> int:
 
 
 def main(argv=None) -> int:
-    from ._devices import use_all_cpu_cores
-
+    """`adaptive-jax COMMAND ...`: every command registers its parser and its handler here
+    (identify's parser and handler live with the identification)."""
     use_all_cpu_cores()  # before JAX starts: studies shard their runs over the cores
     parser = argparse.ArgumentParser(
         prog="adaptive-jax",
@@ -528,23 +509,14 @@ def main(argv=None) -> int:
     _north_finding_parser(sub)
     d = sub.add_parser("demo", help="simulate the gyro model and run one Kalman filter")
     d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(handler=demo)
     _montecarlo_parser(sub)
-    from .identify import add_identify_parser
-
     add_identify_parser(sub)
     args = parser.parse_args(argv)
-    if args.command == "identify":
-        return args.handler(args)
-    if args.command == "north-finding":
-        return north_finding(args)
-    if args.command == "demo":
-        return demo(args)
-    if args.command == "montecarlo":
-        return montecarlo(args)
-    if args.command == "report":
-        return report(args)
-    parser.print_help()
-    return 0
+    if getattr(args, "handler", None) is None:
+        parser.print_help()
+        return 0
+    return args.handler(args)
 
 
 if __name__ == "__main__":

@@ -79,7 +79,10 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from ._bank import BankResult, _make_plans, _record_dtype, run_bank
-from ._grid import Hypothesis, Nodes, _log_cell_volume
+from ._grid import Hypothesis, Nodes
+from ._grid import log_cell_volume as _log_cell_volume
+from ._grid import outer_cell_edges as _cell_edges
+from ._numerics import logsumexp
 
 __all__ = [
     "HypothesisRefinement",
@@ -376,17 +379,6 @@ def _grid_density(h: Hypothesis, cov_axes, mean_axes) -> _GridDensity:
     return eqx.tree_at(lambda g: g.table, dens, dens.table - total)
 
 
-def _cell_edges(xs):
-    """Outer cell edges of sorted nodes, as `_grid._log_cell_volume` lays the cells."""
-    if xs.size == 1:
-        return xs[0] - 0.5, xs[0] + 0.5
-    ratios = xs[1:] / xs[:-1] if np.all(xs > 0) else None
-    if ratios is not None and np.allclose(ratios, ratios[0], rtol=1e-9):
-        r = math.sqrt(ratios[0])
-        return xs[0] / r, xs[-1] * r
-    return xs[0] - (xs[1] - xs[0]) / 2, xs[-1] + (xs[-1] - xs[-2]) / 2
-
-
 class _QuadraturePrior(eqx.Module):
     """Prior callable for a refined hypothesis: log pdf(θ) + log quadrature weight of the node
     (in θ space) − the log cell volume `Hypothesis` multiplies in (looked up by nearest node)."""
@@ -443,9 +435,7 @@ class _Problem(eqx.Module):
         nodes = h1.nodes()
         lp = jax.vmap(lambda th: jnp.asarray(self.log_pdf({**self.fixed, **th})))(nodes)
         total = lp + self.mean_logvol + ll
-        top = jax.lax.stop_gradient(jnp.max(total))
-        top = jnp.where(jnp.isfinite(top), top, 0.0)
-        lse = jnp.log(jnp.sum(jnp.exp(total - top))) + top
+        lse = logsumexp(total)
         return (lse + _log_jac(self.kinds, u)).astype(u.dtype)
 
 
