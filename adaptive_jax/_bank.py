@@ -33,6 +33,7 @@ from ._filter import as_records, check_record_values, check_times, time_steps
 from ._grid import Hypothesis, dependent_params
 from ._numerics import logsumexp as _safe_lse
 from ._numerics import normalise_log_weights
+from ._result import hypothesis_index
 
 # --------------------------------------------------------------------------------------------
 # Static plan of one hypothesis
@@ -746,11 +747,9 @@ class BankResult(eqx.Module):
     # `run_bank(..., refine=...)`: the `RefineReport`s (one per refinement), else None
     refinement: Any = None
 
-    def __getitem__(self, name: str) -> dict:
-        """All per-hypothesis fields of hypothesis `name` as a dict."""
-        if name not in self.names:
-            raise KeyError(f"no hypothesis {name!r}; have {self.names}")
-        k = self.names.index(name)
+    def __getitem__(self, key: str | int) -> dict:
+        """All per-hypothesis fields of hypothesis `key` (its name or index) as a dict."""
+        k = hypothesis_index(self.names, key)
         return {
             "probability": self.probabilities[..., k],
             "log_evidence": self.log_evidence[..., k],

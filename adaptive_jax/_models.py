@@ -17,6 +17,7 @@ never switch x64 on.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -199,14 +200,39 @@ def _as_matrix_or_callable(value, name: str, ndim: int):
     return arr
 
 
+def _takes_dt(f, name: str) -> bool:
+    """Whether a transition callable takes the step length: `(theta, t, dt)` (True) or
+    `(theta, t)` (False). Decided once, from the signature, at construction."""
+    if not callable(f):
+        return False
+    try:
+        params = list(inspect.signature(f).parameters.values())
+    except (TypeError, ValueError):  # a builtin without a signature: the two-argument form
+        return False
+    if any(p.kind is p.VAR_POSITIONAL for p in params):
+        return True
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    required = [p for p in positional if p.default is p.empty]
+    if len(required) > 3 or len(positional) < 2:
+        raise ValueError(
+            f"{name} must be a callable (theta, t) or (theta, t, dt), got one with parameters "
+            f"{[p.name for p in params]}"
+        )
+    return len(positional) >= 3
+
+
 class LinearGaussian(AbstractModel):
     """The generic shaping filter of eqs (2)-(3), built from arrays or callables.
 
-    Phi, Gamma, H, Psi and chi are each an array or a callable `(theta, t) -> array`; x0 and P0
-    an array or a callable `theta -> array`. chi may also be a `LinearChi` (regression form) or
-    None (zero). Shapes: Phi (n, n), Gamma (n, q), H (m, n), Psi (m, r), chi (m,), x0 (n,),
-    P0 (n, n). Fixed arrays are checked at construction (shapes agree, finite, P0 symmetric
-    positive semi-definite); callables are checked when first evaluated.
+    Phi and Gamma are each an array or a callable `(theta, t, dt) -> array` of the step that
+    ends at t and has length Δt = t_i − t_{i−1} (as the built-in components get it), or
+    `(theta, t) -> array` where Δt does not matter; H, Psi and chi an array or a callable
+    `(theta, t) -> array`; x0 and P0 an array or a callable `theta -> array`. chi may also
+    be a `LinearChi` (regression form) or None (zero). Shapes: Phi (n, n), Gamma (n, q),
+    H (m, n), Psi (m, r), chi (m,), x0 (n,), P0 (n, n). Fixed arrays are checked at
+    construction (shapes agree, finite, P0 symmetric positive semi-definite); callables are
+    checked when first evaluated (a transition callable that takes neither two nor three
+    positional arguments at construction).
     """
 
     Phi: Any
@@ -216,10 +242,13 @@ class LinearGaussian(AbstractModel):
     x0: Any
     P0: Any
     chi_: Any = None
+    # whether Phi / Gamma are called with dt (their signature, read once)
+    transition_dt: tuple[bool, bool] = eqx.field(static=True, default=(False, False))
 
     def __init__(self, Phi, Gamma, H, Psi, x0, P0, chi=None):
         self.Phi = _as_matrix_or_callable(Phi, "Phi", 2)
         self.Gamma = _as_matrix_or_callable(Gamma, "Gamma", 2)
+        self.transition_dt = (_takes_dt(self.Phi, "Phi"), _takes_dt(self.Gamma, "Gamma"))
         self.H = _as_matrix_or_callable(H, "H", 2)
         self.Psi = _as_matrix_or_callable(Psi, "Psi", 2)
         self.x0 = _as_matrix_or_callable(x0, "x0", 1)
@@ -258,9 +287,12 @@ class LinearGaussian(AbstractModel):
         return value(*args) if callable(value) else value
 
     def transition(self, theta, t, dt):
-        return jnp.asarray(self._eval(self.Phi, theta, t)), jnp.asarray(
-            self._eval(self.Gamma, theta, t)
+        phi_dt, gamma_dt = self.transition_dt
+        Phi = self._eval(self.Phi, theta, t, dt) if phi_dt else self._eval(self.Phi, theta, t)
+        Gamma = (
+            self._eval(self.Gamma, theta, t, dt) if gamma_dt else self._eval(self.Gamma, theta, t)
         )
+        return jnp.asarray(Phi), jnp.asarray(Gamma)
 
     def observation(self, theta, t):
         return jnp.asarray(self._eval(self.H, theta, t)), jnp.asarray(

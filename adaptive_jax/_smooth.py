@@ -53,6 +53,7 @@ from ._bank import (
 from ._filter import as_records, time_steps
 from ._grid import Hypothesis
 from ._numerics import logsumexp, normalise_log_weights
+from ._result import Result, hypothesis_index
 
 # --------------------------------------------------------------------------------------------
 # Array kernels
@@ -257,7 +258,8 @@ class SmoothResult(eqx.Module):
     probabilities (K,) Pr(h_k | all data) and log_evidence (K,) log p(all data | h_k).
     nonfinite: the number of non-finite entries in the per-hypothesis moments (0 unless the
     model produced non-finite matrices or the record non-finite times): check it rather than
-    meet NaN downstream.
+    meet NaN downstream; `result` is `Result.nonfinite` when it is > 0, else
+    `Result.successful`.
     """
 
     probabilities: Float[Array, " K"]
@@ -270,13 +272,12 @@ class SmoothResult(eqx.Module):
     node_covs: tuple
     steps: Int[Array, " S"]
     nonfinite: Int[Array, ""]
+    result: Result
     names: tuple = eqx.field(static=True)
 
-    def __getitem__(self, name: str) -> dict:
-        """All per-hypothesis fields of hypothesis `name` as a dict."""
-        if name not in self.names:
-            raise KeyError(f"no hypothesis {name!r}; have {self.names}")
-        k = self.names.index(name)
+    def __getitem__(self, key: str | int) -> dict:
+        """All per-hypothesis fields of hypothesis `key` (its name or index) as a dict."""
+        k = hypothesis_index(self.names, key)
         return {
             "probability": self.probabilities[k],
             "log_evidence": self.log_evidence[k],
@@ -306,6 +307,7 @@ def _assemble(state: BankState, weights, outs, steps) -> SmoothResult:
             for k in range(len(means))
         )
         cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+    nonfinite = sum(jnp.sum(~jnp.isfinite(a)) for a in means + covs).astype(jnp.int32)
     return SmoothResult(
         probs,
         logZ,
@@ -316,7 +318,8 @@ def _assemble(state: BankState, weights, outs, steps) -> SmoothResult:
         tuple(o[2] for o in outs),
         tuple(o[3] for o in outs),
         steps,
-        sum(jnp.sum(~jnp.isfinite(a)) for a in means + covs).astype(jnp.int32),
+        nonfinite,
+        Result.where(nonfinite > 0, Result.nonfinite, Result.successful),
         tuple(p.label for p in state.plans),
     )
 

@@ -41,6 +41,7 @@ from jaxtyping import Array, Float, Int
 from . import _kalman as kf
 from ._filter import as_records, time_steps
 from ._models import AbstractModel, Theta
+from ._result import Result, first_failure
 
 __all__ = ["AdaptiveKFResult", "covariance_matching", "sage_husa", "vb_akf"]
 
@@ -54,6 +55,15 @@ class AdaptiveKFResult(eqx.Module):
     q: Float[Array, "T q"] | None  # process-noise variance scales q̂ (None: not estimated)
     R_sd: Float[Array, "T m"] | None  # posterior SD of diag R (VB only)
     n_fixed: Int[Array, ""]  # estimates replaced to keep them positive (module docstring)
+    # `Result.nonfinite` if any x̂_i or P_i is not finite, else `Result.corrected` if
+    # n_fixed > 0, else `Result.successful`
+    result: Result
+
+
+def _finish(xs, Ps, Rs, qs, R_sd, n_fixed) -> AdaptiveKFResult:
+    bad = ~(jnp.all(jnp.isfinite(xs)) & jnp.all(jnp.isfinite(Ps)))
+    code = first_failure((bad, Result.nonfinite), (n_fixed > 0, Result.corrected))
+    return AdaptiveKFResult(xs, Ps, Rs, qs, R_sd, n_fixed, code)
 
 
 def _setup(model, theta, ys, ts):
@@ -97,6 +107,19 @@ def _kalman_step(x, P, y, Phi, Gamma, H, R, chi, qscale):
     e = y - H @ xp - chi
     S, K, _ = kf.gain(Pp, H, R)
     return xp, Pp, e, S, K
+
+
+def _positive_q(q_est, q_old, ready=True):
+    """q̂ held on q ≥ 0 (each negative entry set to 0 and counted); q_old while not ready."""
+    fixed = jnp.sum(ready & (q_est < 0)).astype(jnp.int32)
+    return jnp.where(ready, jnp.maximum(q_est, 0), q_old), fixed
+
+
+def _skip_missing(y, new, old):
+    """The carry after a step: `new`, or `old` (prediction only, statistics unchanged) when
+    the measurement has a NaN component."""
+    obs = jnp.all(~jnp.isnan(y))
+    return jax.tree.map(lambda a, o: jnp.where(obs, a, o), new, old)
 
 
 def _check_options(name, value, ok, want):
@@ -144,20 +167,18 @@ def sage_husa(
         fixed = (~pd).astype(jnp.int32)
         if estimate_q:
             Qx = K @ ee @ K.T + Pn - Phi @ P @ Phi.T
-            q_new = (1 - d) * q + d * _project_q(Qx, Gamma)
-            fixed = fixed + jnp.sum(q_new < 0).astype(jnp.int32)
-            q_new = jnp.maximum(q_new, 0)
+            q_new, fixed_q = _positive_q((1 - d) * q + d * _project_q(Qx, Gamma), q)
+            fixed = fixed + fixed_q
         else:
             q_new = q
-        obs = jnp.all(~jnp.isnan(y))
-        new = (xn, Pn, R_new, q_new, i + 1, nfix + fixed)
-        old = (xp, Pp, R, q, i, nfix)
-        carry = jax.tree.map(lambda a, o: jnp.where(obs, a, o), new, old)
+        carry = _skip_missing(
+            y, (xn, Pn, R_new, q_new, i + 1, nfix + fixed), (xp, Pp, R, q, i, nfix)
+        )
         return carry, carry[:4]
 
     init = (x0, P0, R, q, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     (*_, nfix), (xs, Ps, Rs, qs) = jax.lax.scan(step, init, (ys, ts, time_steps(ts)))
-    return AdaptiveKFResult(xs, Ps, Rs, qs if estimate_q else None, None, nfix)
+    return _finish(xs, Ps, Rs, qs if estimate_q else None, None, nfix)
 
 
 @eqx.filter_jit
@@ -214,15 +235,12 @@ def covariance_matching(
         R_new = jnp.where(ok, R_new, R)
         fixed = (ready & ~ok).astype(jnp.int32)
         if estimate_q:
-            q_new = _project_q(windowed(bq, bdp, count), Gamma)
-            fixed = fixed + jnp.sum(ready & (q_new < 0)).astype(jnp.int32)
-            q_new = jnp.where(ready, jnp.maximum(q_new, 0), q)
+            q_new, fixed_q = _positive_q(_project_q(windowed(bq, bdp, count), Gamma), q, ready)
+            fixed = fixed + fixed_q
         else:
             q_new = q
-        obs = jnp.all(~jnp.isnan(y))
         new = (xn, Pn, R_new, q_new, (be, bhph, bq, bdp), i + 1, nfix + fixed)
-        old = (xp, Pp, R, q, bufs, i, nfix)
-        carry = jax.tree.map(lambda a, o: jnp.where(obs, a, o), new, old)
+        carry = _skip_missing(y, new, (xp, Pp, R, q, bufs, i, nfix))
         return carry, carry[:4]
 
     bufs = (
@@ -233,7 +251,7 @@ def covariance_matching(
     )
     init = (x0, P0, R, q, bufs, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     (*_, nfix), (xs, Ps, Rs, qs) = jax.lax.scan(step, init, (ys, ts, time_steps(ts)))
-    return AdaptiveKFResult(xs, Ps, Rs, qs if estimate_q else None, None, nfix)
+    return _finish(xs, Ps, Rs, qs if estimate_q else None, None, nfix)
 
 
 @eqx.filter_jit
@@ -288,10 +306,7 @@ def vb_akf(
             return xn, Pn, bm + 0.5 * r**2 + 0.5 * jnp.diagonal(H @ Pn @ H.T)
 
         xn, Pn, b_new = jax.lax.fori_loop(0, iterations, iterate, (xp, Pp, bm))
-        obs = jnp.all(~jnp.isnan(y))
-        new = (xn, Pn, a_new, b_new)
-        old = (xp, Pp, am, bm)
-        carry = jax.tree.map(lambda a, o: jnp.where(obs, a, o), new, old)
+        carry = _skip_missing(y, (xn, Pn, a_new, b_new), (xp, Pp, am, bm))
         return carry, carry
 
     init = (x0, P0, alpha, beta)
@@ -301,4 +316,4 @@ def vb_akf(
         alphas > 2, betas / ((alphas - 1) * jnp.sqrt(jnp.where(alphas > 2, alphas - 2, 1))), jnp.inf
     )
     Rs = jax.vmap(jnp.diag)(Rdiag)
-    return AdaptiveKFResult(xs, Ps, Rs, None, sd, jnp.zeros((), jnp.int32))
+    return _finish(xs, Ps, Rs, None, sd, jnp.zeros((), jnp.int32))

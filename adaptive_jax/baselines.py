@@ -20,12 +20,12 @@ rates in any consistent unit (ω in radians per time unit of `ts`). None of them
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
+
+from ._result import Result, first_failure
 
 __all__ = [
     "LSQResult",
@@ -48,14 +48,20 @@ def _wrap_atan2(angle):
 # Running least squares
 
 
-class LSQResult(NamedTuple):
-    """Output of `running_lsq`; entry i uses the measurements 1..i (NaN where undetermined)."""
+class LSQResult(eqx.Module):
+    """Output of `running_lsq`; entry i uses the measurements 1..i (NaN where undetermined).
+
+    `result`: `Result.nonfinite` if an observed measurement is ±inf, else
+    `Result.undetermined` if the entry with the most measurements is NaN (too few of them, or
+    a rank-deficient design), else `Result.successful`. Earlier entries are NaN while the fit
+    is undetermined whatever the code says (the first p steps at least)."""
 
     heading: Float[Array, " T"]  # K̂ = atan2(−b, a), wrapped to (−π, π]
     heading_sd: Float[Array, " T"]  # formal SD of K̂: sqrt(s² gᵀ (XᵀX)⁻¹ g)
     amplitude: Float[Array, " T"]  # Â = hypot(a, b)
     coefficients: Float[Array, "T p"]  # [a, b, d] or [a, b, d, c] (d at t = 0, c per time unit)
     residual_sd: Float[Array, " T"]  # s = sqrt(RSS / (N − p))
+    result: Result
 
 
 def _sums_at(terms, obs, at):
@@ -271,7 +277,11 @@ def _running_lsq(ys, ts, omega, observed, at, trend, rcond, complete):
     if trend:  # β_t' multiplies (t − t0)/span: c = β_t'/span, d(t=0) = β_1 − c t0
         c = coef[:, 3] / span
         coef = jnp.stack([coef[:, 0], coef[:, 1], coef[:, 2] - c * t0, c], axis=-1)
-    return LSQResult(heading, sd, amp, coef, res)
+    code = first_failure(
+        (jnp.any(obs & ~jnp.isfinite(ys)), Result.nonfinite),
+        (jnp.isnan(heading[jnp.argmax(counts)]), Result.undetermined),
+    )
+    return LSQResult(heading, sd, amp, coef, res, code)
 
 
 # --------------------------------------------------------------------------------------------

@@ -48,6 +48,7 @@ from jaxtyping import Array, Bool, Float
 from . import _kalman as kf
 from ._filter import time_steps
 from ._models import AbstractModel, Theta
+from ._result import Result, first_failure
 
 __all__ = [
     "AbstractLinearEstimator",
@@ -336,6 +337,9 @@ class ErrorAnalysis(eqx.Module):
     covariance: Float[Array, "T p p"]  # cov e_i: the true error covariance
     estimator_covariance: Float[Array, "T p p"] | None  # what the estimator computes for e_i
     valid: Bool[Array, " T"]  # the estimate is determined and the recursion finite
+    # `Result.nonfinite` if the recursion went non-finite at a step where the estimate is
+    # determined, else `Result.undetermined` if the last step is undetermined, else successful
+    result: Result
 
     @property
     def rmse(self) -> Float[Array, "T p"]:
@@ -499,8 +503,9 @@ def error_covariance(
         own = None if own is None else jnp.where(ok, own, nan)
         return jnp.where(ok, e, nan), jnp.where(ok, cov, nan), own, ok
 
-    mean, cov, own, valid = jax.vmap(out)(mu, Sig, ts, D, P, valid)
-    return ErrorAnalysis(mean, cov, own, valid)
+    mean, cov, own, ok = jax.vmap(out)(mu, Sig, ts, D, P, valid)
+    code = first_failure((jnp.any(valid & ~ok), Result.nonfinite), (~ok[-1], Result.undetermined))
+    return ErrorAnalysis(mean, cov, own, ok, code)
 
 
 # --------------------------------------------------------------------------------------------

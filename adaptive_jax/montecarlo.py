@@ -89,10 +89,12 @@ import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import equinox as eqx
 import jax
 import numpy as np
 
 from ._progress import Progress
+from ._result import hypothesis_index
 
 FORMAT = "adaptive_jax.montecarlo/2"
 STUDY_FILE = "study.json"
@@ -160,8 +162,7 @@ class Metrics:
         return cls(**d)
 
 
-@dataclasses.dataclass
-class MonteCarloResult:
+class MonteCarloResult(eqx.Module):
     """Reduced study; every statistic says over how many runs it is taken.
 
     Per quantity (dict `quantities[name]`, arrays over saved steps (S,)): `count` (runs with a
@@ -175,7 +176,8 @@ class MonteCarloResult:
     (S, K) and `decision_counts` (runs deciding at each saved step) are over all runs;
     `decision_time`: runs, undecided, invalid, and per hypothesis the count and quantiles of
     the decision times. `final`: per-run final values (R, ...); `per_run`: all per-run
-    outputs (only with keep_runs=True)."""
+    outputs (only with keep_runs=True). `result[name]` (or an int index): the per-hypothesis
+    statistics of hypothesis `name` as a dict."""
 
     runs: int
     metrics: Metrics
@@ -193,6 +195,27 @@ class MonteCarloResult:
     out: str | None = None
     per_run: dict | None = None
     probability_count: np.ndarray | None = None
+
+    def __getitem__(self, key: str | int) -> dict:
+        """Per-hypothesis statistics of hypothesis `key` (name or index): probability_mean,
+        argmax_fraction, decided_fraction (S,) and decision_time (a dict), None where the
+        study did not record them."""
+        names = tuple(self.metrics.hypotheses)
+        if not names and self.probability_mean is not None:
+            names = tuple(f"h{k}" for k in range(self.probability_mean.shape[-1]))
+        k = hypothesis_index(names, key)
+
+        def col(a):
+            return None if a is None else a[..., k]
+
+        return {
+            "probability_mean": col(self.probability_mean),
+            "argmax_fraction": col(self.argmax_fraction),
+            "decided_fraction": col(self.decided_fraction),
+            "decision_time": None
+            if self.decision_time is None
+            else self.decision_time.get(names[k]),
+        }
 
     def summary(self) -> dict:
         """A JSON-able dict of everything but per_run (NaN → None)."""

@@ -145,6 +145,23 @@ def test_missing_measurements_are_skipped():
         np.testing.assert_array_equal(res.R[50:60], jnp.broadcast_to(res.R[49], (10, 1, 1)))
 
 
+def test_result_codes_report_corrections_and_nonfinite_values():
+    """`result` is successful on clean data, `corrected` exactly when n_fixed > 0, and
+    `nonfinite` when an infinite measurement poisons the state (not a silent NaN)."""
+    ts = jnp.arange(1, 201) * 1.0
+    _, ys = aj.simulate(truth(), {}, jax.random.PRNGKey(5), ts)
+    codes = {}
+    for f in (aj.sage_husa, aj.covariance_matching, aj.vb_akf):
+        res = f(design(), {}, ys, ts)
+        want = aj.Result.corrected if int(res.n_fixed) > 0 else aj.Result.successful
+        assert res.result == want, (f.__name__, res.n_fixed)
+        codes[f.__name__] = res.result
+        bad = f(design(), {}, ys.at[100].set(jnp.inf), ts)
+        assert not np.all(np.isfinite(bad.means))
+        assert bad.result == aj.Result.nonfinite, f.__name__
+    assert codes["vb_akf"] == aj.Result.successful  # VB never needs a correction
+
+
 def test_float32_and_bad_options():
     ts = jnp.arange(1, 301) * 1.0
     _, ys = aj.simulate(truth(), {}, jax.random.PRNGKey(4), ts)

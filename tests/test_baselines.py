@@ -8,6 +8,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+import adaptive_jax as aj  # noqa: E402
 from adaptive_jax.baselines import (  # noqa: E402
     heading_bound,
     heading_bound_asymptotic,
@@ -86,6 +87,12 @@ def test_running_lsq_nan_gaps():
         np.testing.assert_allclose(res.coefficients[i], beta, rtol=1e-8, atol=1e-14)
     # a missing sample changes nothing
     np.testing.assert_array_equal(res.heading[300:700], res.heading[299])
+    assert res.result == aj.Result.successful
+    # an infinite measurement is not missing: it is reported, not blanked silently
+    ys[1500] = np.inf
+    assert running_lsq(ys, ts, OMEGA, trend=True).result == aj.Result.nonfinite
+    # three measurements cannot determine four coefficients
+    assert running_lsq(ys[:3], ts[:3], OMEGA, trend=True).result == aj.Result.undetermined
 
 
 def test_running_lsq_heading_wraps():
@@ -116,8 +123,11 @@ def test_running_lsq_vmap_equals_loop():
     batched = f(ys)
     for r in range(len(recs)):
         one = running_lsq(ys[r], ts, OMEGA, trend=True)
-        for got, want in zip(batched, one, strict=True):
+        for name in ("heading", "heading_sd", "amplitude", "coefficients", "residual_sd"):
+            got, want = getattr(batched, name), getattr(one, name)
             np.testing.assert_allclose(got[r], want, rtol=1e-8, atol=1e-14)
+        assert bool((batched.result == aj.Result.successful)[r])
+        assert one.result == aj.Result.successful
 
 
 # --------------------------------------------------------------------------------------------

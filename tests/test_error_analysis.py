@@ -156,7 +156,7 @@ def test_kalman_estimator_equals_dense_joint_gaussian(case):
         assert np.all(np.asarray(res.mean) == 0)
     assert rel_err(res.covariance, cov) < 1e-9
     assert rel_err(res.estimator_covariance, np.array(est["P"])) < 1e-9
-    assert bool(jnp.all(res.valid))
+    assert bool(jnp.all(res.valid)) and res.result == aj.Result.successful
 
 
 @pytest.mark.parametrize("trend", [False, True])
@@ -184,6 +184,10 @@ def test_lsq_estimator_equals_dense_joint_gaussian(trend):
     ok = np.arange(len(ts)) >= p  # well-determined steps (the first p are singular or near)
     assert not bool(res.valid[p - 2])
     assert bool(jnp.all(res.valid[ok]))
+    assert res.result == aj.Result.successful  # determined at the end
+    # a record too short to determine the coefficients is reported as such, not as a number
+    short = aj.error_covariance(truth, th, est, ts[: p - 1], lsq_coefficient_error(0.7))
+    assert short.result == aj.Result.undetermined and not bool(jnp.any(short.valid))
     # LSQ is unbiased: both means are rounding noise, compared on the error's scale
     scale = np.sqrt(np.max(np.diagonal(cov[ok], axis1=1, axis2=2)))
     assert np.max(np.abs(np.asarray(res.mean[ok]) - mean[ok])) < 1e-9 * scale

@@ -256,6 +256,30 @@ def test_linear_gaussian_bad_callable_shapes_raise_when_evaluated():
         model.check({})
 
 
+def test_linear_gaussian_transition_callables_get_dt():
+    """Φ(θ, t, Δt), Γ(θ, t, Δt) written by hand equal the built-in GaussMarkov on an irregular
+    time grid (its exact discretisation needs Δt); the two-argument form still works."""
+    ts = jnp.asarray([0.3, 0.5, 1.4, 1.45, 3.0, 3.2])
+    ys = jnp.sin(ts)[:, None]
+    theta = {"tau": 0.7}
+    builtin = aj.GaussMarkov(0.4, aj.Param("tau")) + aj.WhiteNoise(0.1)
+    by_hand = aj.LinearGaussian(
+        Phi=lambda th, t, dt: jnp.exp(-dt / th["tau"]).reshape(1, 1),
+        Gamma=lambda th, t, dt: (0.4 * jnp.sqrt(-jnp.expm1(-2 * dt / th["tau"]))).reshape(1, 1),
+        H=np.ones((1, 1)),
+        Psi=np.full((1, 1), 0.1),
+        x0=np.zeros(1),
+        P0=np.full((1, 1), 0.16),
+    )
+    assert by_hand.transition_dt == (True, True)
+    a = aj.kalman_filter(builtin, theta, ys, ts)
+    b = aj.kalman_filter(by_hand, theta, ys, ts)
+    np.testing.assert_allclose(b.log_likelihood, a.log_likelihood, rtol=1e-12)
+    np.testing.assert_allclose(b.means, a.means, rtol=1e-12)
+    with pytest.raises(ValueError, match="Phi must be a callable"):
+        _lg(Phi=lambda th, t, dt, extra: jnp.eye(2))
+
+
 @pytest.mark.parametrize(
     "make,name",
     [

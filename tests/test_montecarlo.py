@@ -133,6 +133,13 @@ def test_statistics_equal_numpy_reference(ref23):
     dt = ref23.decision_time
     assert dt["h0"]["count"] == t.size and dt["undecided"] == int((dec < 0).sum())
     assert dt["h0"]["quantiles"]["0.5"] == np.median(t)
+    # by hypothesis name or index: the same columns
+    by_name, by_index = ref23["h1"], ref23[1]
+    np.testing.assert_array_equal(by_name["probability_mean"], p.mean(0)[:, 1])
+    np.testing.assert_array_equal(by_index["argmax_fraction"], ref23.argmax_fraction[:, 1])
+    assert ref23["h0"]["decision_time"] == dt["h0"]
+    with pytest.raises(KeyError, match="no hypothesis 'h7'"):
+        ref23["h7"]
     np.testing.assert_array_equal(ref23.final["err"], e[:, -1])
     np.testing.assert_array_equal(ref23.final["x"], r["x"])
     np.testing.assert_allclose(ref23.times, 0.5 * np.arange(1, S + 1))

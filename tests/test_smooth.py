@@ -211,6 +211,7 @@ def test_overall_mixture_and_fixed_lag_equal_fixed_interval():
     assert rel_err(r.mean, R["mean"]) < RTOL
     assert rel_err(r.cov, R["cov"]) < RTOL
     assert rel_err(r["gm"]["x_cov"], R["hyps"][1]["x_cov"]) < RTOL
+    assert r[1]["x_cov"] is r["gm"]["x_cov"] and r.result == aj.Result.successful
 
     st = aj.lag_init(aj.bank_init(hyps), lag=T - 1)  # window = the whole 20-step record
     for i, (y, t) in enumerate(zip(ys, ts, strict=True)):
@@ -323,7 +324,7 @@ def test_non_finite_moments_are_counted():
         aj.smooth_bank([hyp], ys, bad, chunk_size=4)
     # traced (inside jit nothing can be refused by value): the failure is counted
     r = jax.jit(lambda y, t: aj.smooth_bank([hyp], y, t, chunk_size=4))(ys, jnp.asarray(bad))
-    assert int(r.nonfinite) > 0
+    assert int(r.nonfinite) > 0 and r.result == aj.Result.nonfinite
     assert int(smooth_tiny().nonfinite) == 0
 
 
