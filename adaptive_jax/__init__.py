@@ -1,9 +1,47 @@
 """adaptive_jax: Bayesian adaptive estimation with a batched, differentiable JAX Kalman bank.
 
-The whole public API, layer by layer (data flows from the top of this list to the bottom).
+A bank of Kalman filters, one per node of a grid over the unknown parameters θ of each
+hypothesised model, weighted by their likelihoods (Stepanov & Motorin, eqs (4)-(8)): the
+posterior of θ, of the model structure and of the state, exact on the grid, under `jit`,
+`vmap` and `grad`. The design and the maths are in the repository's docs/ (docs/README.md).
+
+The public API, layer by layer (each layer uses only the ones above it):
+
+models (shaping filters, eqs (2)-(3))
+    AbstractModel, LinearGaussian, RandomConstant, RandomWalk, GaussMarkov, Flicker,
+    WhiteNoise, Harmonic, Polynomial, Sum (also `a + b`), Param, LinearChi
+one filter
+    kalman_filter -> FilterResult, simulate
+hypotheses and grids (eq. (4))
+    Hypothesis, Nodes, CircularNodes, linear_axis, log_axis, circular_axis, dependent_params
+the bank (eqs (5)-(8))
+    run_bank -> BankResult (`res["name"]`: one hypothesis), continue_bank, bank_init,
+    bank_update, bank_summary -> BankSummary / HypothesisSummary, BankState,
+    shared_estimates -> SharedEstimates
+refinement (the module is `adaptive_jax.refinement`; `refine` here is the function)
+    refine -> RefineReport / HypothesisRefinement, refine_schedule, run_refined,
+    refine_in_jit -> Refinement / RefinedHypothesis, RefineResult (its codes)
+beside the bank
+    smooth_bank -> SmoothResult, lag_init, lag_update, lag_smooth, LagState;
+    error_covariance -> ErrorAnalysis, with KalmanEstimator, FixedGainEstimator, LSQEstimator,
+    LinearEstimator, AbstractLinearEstimator, LinearError, HeadingError, angle_moments;
+    sage_husa, covariance_matching, vb_akf -> AdaptiveKFResult
+studies
+    monte_carlo -> MonteCarloResult, Metrics, Quantity, load_study, load_runs,
+    StudyFolderInUse, init_distributed
+sensor error identification
+    identify_error_model -> Identification, allan_deviation, theoretical_adev,
+    candidate_hypotheses, CANDIDATES
+results
+    Result: the code every result that can fail carries (`res.result == Result.successful`)
+
+Least squares and the Cramér–Rao bounds of the north-finding example are in
+`adaptive_jax.baselines`; the example itself (and its Monte Carlo study) in
+`adaptive_jax.examples`; figures in `adaptive_jax.plotting`; the command line is
+`adaptive-jax` (`python -m adaptive_jax --help`).
 """
 
-__version__ = "0.1.0"
+from ._version import __version__ as __version__
 
 # grouped by layer, in data-flow order
 # isort: off
@@ -80,6 +118,12 @@ from .refine import refine_in_jit as refine_in_jit
 # isort: on
 
 # isort: off
+# the result code shared by every result that can fail
+from ._result import Result as Result
+
+# the refine layer's public module (the function `refine` above hides `adaptive_jax.refine`)
+from . import refinement as refinement
+
 # exact error analysis of linear estimators against a truth model (covariance analysis)
 from .error_analysis import AbstractLinearEstimator as AbstractLinearEstimator
 from .error_analysis import ErrorAnalysis as ErrorAnalysis

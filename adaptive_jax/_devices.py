@@ -21,6 +21,9 @@ from __future__ import annotations
 import atexit
 import os
 
+import jax
+from jax._src import distributed as jax_distributed
+
 _FLAG = "--xla_force_host_platform_device_count"
 
 
@@ -75,8 +78,6 @@ def init_distributed(
     arguments are missing and no cluster environment provides them, ValueError when
     jax.distributed runs already with other arguments, RuntimeError when JAX has started.
     """
-    import jax
-
     if coordinator is not None:
         _check_coordinator(coordinator)
     for name, v in (("num_processes", num_processes), ("process_id", process_id)):
@@ -92,9 +93,7 @@ def init_distributed(
             f"got {process_id}"
         )
     if jax.distributed.is_initialized():
-        from jax._src import distributed as _dist
-
-        st = _dist.global_state
+        st = jax_distributed.global_state
         asked = {"coordinator": coordinator, "num_processes": num_processes}
         asked["process_id"] = process_id
         running = {"coordinator": st.coordinator_address, "num_processes": st.num_processes}

@@ -43,6 +43,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _kalman as kf
@@ -515,8 +516,6 @@ _GL_NODES = 96  # Gauss–Legendre nodes per side of the mode (on the sinh-stret
 
 
 def _gauss_legendre(n):
-    import numpy as np
-
     t, w = np.polynomial.legendre.leggauss(n)
     return (t + 1.0) / 2.0, w / 2.0  # on [0, 1]
 

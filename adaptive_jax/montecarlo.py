@@ -92,9 +92,12 @@ from typing import Any
 import equinox as eqx
 import jax
 import numpy as np
+from jax._src import distributed as jax_distributed
 
+from ._devices import init_distributed
 from ._progress import Progress
 from ._result import hypothesis_index
+from ._version import __version__
 
 FORMAT = "adaptive_jax.montecarlo/2"
 STUDY_FILE = "study.json"
@@ -532,8 +535,6 @@ def _run_fn_identity(run_fn) -> dict:
 
 
 def _library_versions() -> dict:
-    from . import __version__
-
     return {"adaptive_jax": __version__, "jax": jax.__version__, "numpy": np.__version__}
 
 
@@ -833,9 +834,8 @@ class _Sync:
     _count = 0
 
     def __init__(self, nproc: int, proc: int):
-        from jax._src import distributed
-
-        self.client = distributed.global_state.client
+        # the key-value store of jax.distributed's running client (no public handle)
+        self.client = jax_distributed.global_state.client
         if self.client is None:
             raise RuntimeError("jax.process_count() > 1 but jax.distributed is not running")
         # the n-th study of this job in every process (not its hash: a process with other
@@ -973,8 +973,6 @@ def monte_carlo(
     if isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     if distributed or any(v is not None for v in (coordinator, num_processes, process_id)):
-        from ._devices import init_distributed
-
         init_distributed(coordinator, num_processes, process_id)
     runs, chunk = int(runs), min(int(chunk), int(runs))
     metrics = metrics if metrics is not None else Metrics()
