@@ -109,6 +109,13 @@ def _kalman_step(x, P, y, Phi, Gamma, H, R, chi, qscale):
     return xp, Pp, e, S, K
 
 
+def _scan_noise_estimates(step, init, ys, ts, estimate_q: bool) -> AdaptiveKFResult:
+    """Run a Sage–Husa / covariance-matching step over the record; the carry is
+    (x, P, R, q, ..., n_fixed) and the step outputs (x, P, R, q)."""
+    (*_, nfix), (xs, Ps, Rs, qs) = jax.lax.scan(step, init, (ys, ts, time_steps(ts)))
+    return _finish(xs, Ps, Rs, qs if estimate_q else None, None, nfix)
+
+
 def _positive_q(q_est, q_old, ready=True):
     """q̂ held on q ≥ 0 (each negative entry set to 0 and counted); q_old while not ready."""
     fixed = jnp.sum(ready & (q_est < 0)).astype(jnp.int32)
@@ -177,8 +184,7 @@ def sage_husa(
         return carry, carry[:4]
 
     init = (x0, P0, R, q, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-    (*_, nfix), (xs, Ps, Rs, qs) = jax.lax.scan(step, init, (ys, ts, time_steps(ts)))
-    return _finish(xs, Ps, Rs, qs if estimate_q else None, None, nfix)
+    return _scan_noise_estimates(step, init, ys, ts, estimate_q)
 
 
 @eqx.filter_jit
@@ -250,8 +256,7 @@ def covariance_matching(
         jnp.zeros((N, n, n), dtype),
     )
     init = (x0, P0, R, q, bufs, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-    (*_, nfix), (xs, Ps, Rs, qs) = jax.lax.scan(step, init, (ys, ts, time_steps(ts)))
-    return _finish(xs, Ps, Rs, qs if estimate_q else None, None, nfix)
+    return _scan_noise_estimates(step, init, ys, ts, estimate_q)
 
 
 @eqx.filter_jit

@@ -13,24 +13,12 @@ from .refine import RefinedHypothesis as RefinedHypothesis
 from .refine import Refinement as Refinement
 from .refine import RefineReport as RefineReport
 from .refine import RefineResult as RefineResult
+
+# the same public names as the implementation module, which keeps the list
+from .refine import __all__ as __all__
 from .refine import refine as refine
 from .refine import refine_in_jit as refine_in_jit
 from .refine import refine_schedule as refine_schedule
 from .refine import result_codes as result_codes
 from .refine import result_name as result_name
 from .refine import run_refined as run_refined
-
-__all__ = [
-    "HypothesisRefinement",
-    "LatticeNewton",
-    "RefineReport",
-    "RefineResult",
-    "RefinedHypothesis",
-    "Refinement",
-    "refine",
-    "refine_in_jit",
-    "refine_schedule",
-    "result_codes",
-    "result_name",
-    "run_refined",
-]
