@@ -13,6 +13,10 @@ measurement, as in `RandomWalk`), v white noise of SD σ_v.
 * `heading_bound`: the Cramér–Rao bound on K from measurements 1..i, for every i, from the exact
   Fisher information (Kalman innovations of the derivative signal).
 * `heading_bound_asymptotic`: the long-record closed form of that bound.
+* `signal_parameter_bound`: the same bound for any model and any parameter that enters only
+  the known signal χ (and the initial mean), from the model's own Kalman innovations (the
+  north-finding example's bound for every truth it simulates; `heading_bound` is its closed
+  form for the Wiener drift, and the two are tested equal).
 
 All functions are pure JAX (jit, vmap, float32/float64) and unit-agnostic: angles in radians,
 rates in any consistent unit (ω in radians per time unit of `ts`). None of them enables x64.
@@ -25,6 +29,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._filter import kalman_filter
+from ._grid import dependent_params
+from ._models import AbstractModel, Theta
 from ._result import Result, first_failure
 
 __all__ = [
@@ -32,6 +39,7 @@ __all__ = [
     "heading_bound",
     "heading_bound_asymptotic",
     "running_lsq",
+    "signal_parameter_bound",
 ]
 
 
@@ -408,3 +416,58 @@ def heading_bound_asymptotic(duration, dt, amplitude, omega, sigma_v, sigma_w=0.
     den = 4 * jnp.sin(omega * dt / 2) ** 2
     drift = jnp.where(sw == 0, 0, sw**2 / jnp.where(den > 0, den, 1))
     return jnp.sqrt(2 * (sv**2 + drift) / (n * A**2))
+
+
+def signal_parameter_bound(
+    model: AbstractModel,
+    theta: Theta,
+    name: str,
+    ts: Float[Array, " T"],
+    values: Float[Array, " k"],
+) -> Float[Array, " T"]:
+    """Cramér–Rao bound (SD) on θ[name] from the measurements 1..i, every i, averaged over
+    `values` of it in the variance: sqrt(mean_v 1/J_i(v)), shape (T,).
+
+    For a parameter that enters only χ (and the mean of x0), y ~ N(μ(θ), Σ) with Σ
+    independent of it, and the Kalman innovations e_j of the model whiten the data exactly:
+
+        J_i = Σ_{j ≤ i} (∂e_j/∂θ)ᵀ Λ_j⁻¹ (∂e_j/∂θ),
+
+    with Λ_j the innovation covariance (the same for every value) and ∂e/∂θ independent of the
+    data (forward-mode derivative of the filter run on zeros). A parameter that enters Φ, Γ,
+    H, Ψ or P0 is refused (its Fisher information has a covariance term this omits). Entries
+    where J = 0 are inf. `theta` holds the model's other parameters.
+    """
+    ts = jnp.asarray(ts)
+    if ts.ndim != 1:
+        raise ValueError(f"ts must have shape (T,), got {ts.shape}")
+    values = jnp.atleast_1d(jnp.asarray(values, ts.dtype))
+    if values.ndim != 1:
+        raise ValueError(f"values must be a scalar or 1-D, got shape {values.shape}")
+    theta = {k: jnp.asarray(v, ts.dtype) for k, v in dict(theta).items()}
+    m = model.check({**theta, name: values[0]})["m"]
+    zeros = jnp.zeros((ts.shape[0], m), ts.dtype)
+
+    t = ts[0]
+    covariance_side = dependent_params(
+        lambda th: (model.transition(th, t, t), model.observation(th, t), model.initial(th)[1]),
+        {**theta, name: values[0]},
+    )
+    if name in covariance_side:
+        raise ValueError(
+            f"name {name!r} enters the model's Φ, Γ, H, Ψ or P0; the bound here is for a "
+            "parameter of the known signal χ (and the initial mean) only"
+        )
+
+    def filt(v):
+        return kalman_filter(model, {**theta, name: v}, zeros, ts)
+
+    lam_inv = jnp.linalg.inv(filt(values[0]).innovation_covariances)  # the same for every v
+
+    def info(v):
+        de = jax.jacfwd(lambda k: filt(k).innovations)(v)  # (T, m)
+        return jnp.cumsum(jnp.einsum("ti,tij,tj->t", de, lam_inv, de))
+
+    J = jax.vmap(info)(values)
+    inv = jnp.where(J > 0, 1 / jnp.where(J > 0, J, 1), jnp.inf)
+    return jnp.sqrt(jnp.mean(inv, axis=0))

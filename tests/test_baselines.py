@@ -220,3 +220,26 @@ def test_bound_equals_dense_fisher(sd):
             h = 1e-3
             hess = (loglik(K + h) - 2 * loglik(K) + loglik(K - h)) / h**2
             np.testing.assert_allclose(-hess, J, rtol=1e-5)
+
+
+def test_signal_parameter_bound_equals_dense_fisher_under_a_markov_drift():
+    """The general bound (Kalman innovations of ∂μ/∂K) against J = μ'ᵀ Σ⁻¹ μ' with the dense
+    covariance of bias + stationary Gauss–Markov drift + white noise, and its refusal of a
+    parameter that enters the covariance."""
+    T, A, omega, K, sv, sd, sm, tau = 120, 1.5, 2 * np.pi / 50, 0.3, 1.0, 2.0, 0.8, 7.0
+    ts = np.arange(1, T + 1) * 1.0
+    model = (
+        aj.Harmonic(A, omega, aj.Param("K"))
+        + aj.RandomConstant(sd)
+        + aj.GaussMarkov(sm, aj.Param("tau"))
+        + aj.WhiteNoise(sv)
+    )
+    bound = np.asarray(aj.baselines.signal_parameter_bound(model, {"tau": tau}, "K", ts, K))
+    lag = np.abs(np.subtract.outer(ts, ts))
+    Sigma = sd**2 + sm**2 * np.exp(-lag / tau) + sv**2 * np.eye(T)
+    dmu = -A * np.sin(omega * ts + K)
+    for n in (5, 60, T):
+        J = dmu[:n] @ np.linalg.solve(Sigma[:n, :n], dmu[:n])
+        np.testing.assert_allclose(bound[n - 1], 1 / np.sqrt(J), rtol=1e-9)
+    with pytest.raises(ValueError, match="'tau' enters"):
+        aj.baselines.signal_parameter_bound(model, {"K": K}, "tau", ts, tau)

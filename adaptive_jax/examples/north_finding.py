@@ -61,7 +61,7 @@ __all__ = [
     "summarise",
 ]
 from .._grid import Hypothesis, circular_axis, log_axis
-from ..baselines import running_lsq
+from ..baselines import running_lsq, signal_parameter_bound
 
 EARTH_RATE_DEG_H = 15.041
 
@@ -227,26 +227,12 @@ def wrap_deg(a):
 def heading_bound(cfg: NorthFinding, n_headings: int = 8):
     """Exact Cramér–Rao bound (SD, radians) on K from measurements 1..i, for the true model.
 
-    y ~ N(μ(K), Σ) with Σ independent of K, so J_i = Σ_{j≤i} (∂e_j/∂K)ᵀ Λ_j⁻¹ (∂e_j/∂K) with e
-    the Kalman innovations of the true model (∂e/∂K does not depend on the data). Averaged over
+    `baselines.signal_parameter_bound` of the truth (K enters χ only, so Σ does not depend on
+    it and the Fisher information comes from the Kalman innovations of ∂μ/∂K), averaged over
     `n_headings` headings in [0, π) in the variance, like `baselines.heading_bound`.
     """
-    model = cfg.truth_model()
-    ts = cfg.times()
-    zeros = jnp.zeros_like(ts)
-
-    # Λ does not depend on K (it enters χ only): one filter gives it for every heading
-    lam = kalman_filter(model, {"K": jnp.zeros(())}, zeros, ts).innovation_covariances[:, 0, 0]
-
-    def info(K):
-        def innov(k):
-            return kalman_filter(model, {"K": k}, zeros, ts).innovations[:, 0]
-
-        return jnp.cumsum(jax.jacfwd(innov)(K) ** 2 / lam)
-
     Ks = jnp.arange(n_headings) * (math.pi / n_headings)
-    J = jax.vmap(info)(Ks)
-    return jnp.sqrt(jnp.mean(1.0 / J, axis=0))
+    return signal_parameter_bound(cfg.truth_model(), {}, "K", cfg.times(), Ks)
 
 
 def simulate_run(cfg: NorthFinding, key):
