@@ -69,9 +69,6 @@ ALLOWED = {
     # the example and its study import each other (the study is the example's engine)
     ("inside_function", "examples.north_finding", "examples.north_finding_mc"),
     ("cycle", "examples.north_finding", "examples.north_finding_mc"),
-    ("inside_function", "examples.north_finding", "refine"),
-    ("inside_function", "examples.north_finding", "error_analysis"),
-    ("inside_function", "examples.north_finding", "adaptive_kf"),
     ("inside_function", "examples.north_finding_mc", "jax"),
     ("private", "examples.north_finding_mc", "examples.north_finding._code_counts"),
     # matplotlib is optional (an extra): the figure module imports it when a figure is drawn

@@ -61,7 +61,10 @@ __all__ = [
     "summarise",
 ]
 from .._grid import Hypothesis, circular_axis, log_axis
+from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
 from ..baselines import running_lsq, signal_parameter_bound
+from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
+from ..refine import result_codes
 
 EARTH_RATE_DEG_H = 15.041
 
@@ -375,8 +378,6 @@ def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, pr
 def _code_counts(runs: dict, names) -> dict:
     """{hypothesis: {RefineResult name: number of runs}} from the per-run codes
     `refine_result_<hypothesis>` (R,)."""
-    from ..refine import result_codes
-
     by_code = {v: k for k, v in result_codes().items()}
     out = {}
     for n in names:
@@ -510,8 +511,6 @@ def exact_accuracy(cfg: NorthFinding, n_headings: int = 8) -> dict:
     Mean squares are averaged over `n_headings` true headings in [0, π) (the accuracy has
     period π in K). Also `<name>_formal_sd_deg`: the estimator's own SD, RMS over headings
     (LSQ: σ_v² (XᵀX)⁻¹)."""
-    from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
-
     ts = cfg.times().astype(cfg_dtype())
     truth = cfg.truth_model()
     idx = np.round(saved_times(cfg) / cfg.dt_s).astype(int) - 1
@@ -548,8 +547,6 @@ def adaptive_kf_headings(cfg: NorthFinding, ys, ts) -> dict:
     at the nominal σ_w (the geometric centre of the bank's σ_w grid): Sage–Husa (forgetting
     0.999, R and σ_w²), covariance matching (Myers–Tapley window of 10 s, R and σ_w²), the
     VB filter (R; σ_w nominal). SD = sqrt(gᵀ P_ab g), g = ∇K = [b, −a]/(a² + b²)."""
-    from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
-
     lo, hi = cfg.sigma_w_range
     model = kf_design_model(cfg, math.sqrt(lo * hi))
     window = max(2, int(round(10.0 / cfg.dt_s)))
