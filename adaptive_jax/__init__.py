@@ -24,7 +24,8 @@ refinement (the module is `adaptive_jax.refinement`; `refine` here is the functi
 beside the bank
     smooth_bank -> SmoothResult, lag_init, lag_update, lag_smooth, LagState;
     error_covariance -> ErrorAnalysis, with KalmanEstimator, FixedGainEstimator, LSQEstimator,
-    LinearEstimator, AbstractLinearEstimator, LinearError, HeadingError, angle_moments;
+    LinearEstimator, AbstractLinearEstimator, LinearError, HeadingError,
+    AbstractErrorFunction, angle_moments;
     sage_husa, covariance_matching, vb_akf -> AdaptiveKFResult
 studies
     monte_carlo -> MonteCarloResult, Metrics, Quantity, load_study, load_runs,
@@ -125,6 +126,7 @@ from ._result import Result as Result
 from . import refinement as refinement
 
 # exact error analysis of linear estimators against a truth model (covariance analysis)
+from .error_analysis import AbstractErrorFunction as AbstractErrorFunction
 from .error_analysis import AbstractLinearEstimator as AbstractLinearEstimator
 from .error_analysis import ErrorAnalysis as ErrorAnalysis
 from .error_analysis import FixedGainEstimator as FixedGainEstimator

@@ -52,6 +52,7 @@ from ._models import AbstractModel, Theta
 from ._result import Result, first_failure
 
 __all__ = [
+    "AbstractErrorFunction",
     "AbstractLinearEstimator",
     "ErrorAnalysis",
     "FixedGainEstimator",
@@ -286,7 +287,34 @@ class LinearEstimator(AbstractLinearEstimator):
 # Error functions
 
 
-class LinearError(eqx.Module):
+class AbstractErrorFunction(eqx.Module):
+    """An error e = f(x, x̂, t) (p,) of the truth state x (n,) and the estimate x̂ (k̂,).
+
+    `moments` gives E e and cov e when z = [x; s] ~ N(m, S) and x̂ = D s (the joint moments
+    `error_covariance` propagates): by default f linearised at the mean, exact for a linear f;
+    a subclass with exact moments of its own (`HeadingError`) overrides it."""
+
+    def __call__(self, x, xhat, t):
+        raise NotImplementedError
+
+    def moments(self, m, S, D, t, n: int):
+        mx, ms = m[:n], m[n:]
+        xhat = D @ ms
+        Jx, Jh = jax.jacfwd(self, argnums=(0, 1))(mx, xhat, t)
+        J = jnp.concatenate([Jx, Jh @ D], 1)
+        return self(mx, xhat, t), kf.symmetrize(J @ S @ J.T)
+
+
+class _Callable(AbstractErrorFunction):
+    """A plain callable f(x, x̂, t) as an error function (linearised moments)."""
+
+    fn: Callable
+
+    def __call__(self, x, xhat, t):
+        return self.fn(x, xhat, t)
+
+
+class LinearError(AbstractErrorFunction):
     """e = M x − N x̂ for fixed M (p, n) and N (p, k̂) (e.g. M = N = I: minus the error)."""
 
     M: Float[Array, "p n"]
@@ -303,7 +331,7 @@ class LinearError(eqx.Module):
         return self.M.astype(x.dtype) @ x - self.N.astype(x.dtype) @ xhat
 
 
-class HeadingError(eqx.Module):
+class HeadingError(AbstractErrorFunction):
     """K̂ − K for K̂ = atan2(−b̂, â) (the LSQ heading): â = x̂[a_index], b̂ = x̂[b_index].
 
     Written as atan2(−b̂ cos K − â sin K, â cos K − b̂ sin K), the wrapped difference in
@@ -325,6 +353,20 @@ class HeadingError(eqx.Module):
         K = jnp.asarray(self.heading, xhat.dtype)
         c, s = jnp.cos(K), jnp.sin(K)
         return jnp.reshape(jnp.arctan2(-b * c - a * s, a * c - b * s), (1,))
+
+    def moments(self, m, S, D, t, n: int):
+        if not self.exact:
+            return super().moments(m, S, D, t, n)
+        # u = [â c − b̂ s, −b̂ c − â s] = L x̂ = L D s: exactly Gaussian, e = atan2(u₂, u₁)
+        dtype = m.dtype
+        K = jnp.asarray(self.heading, dtype)
+        c, s_ = jnp.cos(K), jnp.sin(K)
+        L = jnp.zeros((2, D.shape[0]), dtype)
+        L = L.at[0, self.a_index].set(c).at[0, self.b_index].add(-s_)
+        L = L.at[1, self.a_index].set(-s_).at[1, self.b_index].add(-c)
+        LD = L @ D
+        e1, e2, _ = angle_moments(LD @ m[n:], kf.symmetrize(LD @ S[n:, n:] @ LD.T))
+        return jnp.reshape(e1, (1,)), jnp.reshape(e2 - e1**2, (1, 1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -402,7 +444,7 @@ def error_covariance(
     truth_theta: Theta,
     estimator: AbstractLinearEstimator,
     ts: Float[Array, " T"],
-    function: Callable | None = None,
+    function: AbstractErrorFunction | Callable | None = None,
     *,
     unroll: int = 1,
 ) -> ErrorAnalysis:
@@ -425,7 +467,9 @@ def error_covariance(
         truth_theta: its parameters θ_true (a dict; vmap over its values).
         estimator: an `AbstractLinearEstimator`.
         ts: measurement times (T,).
-        function: e = f(x (n,), x̂ (k̂,), t) -> (p,).
+        function: the error e = f(x (n,), x̂ (k̂,), t) -> (p,): an `AbstractErrorFunction`
+            (`LinearError`, `HeadingError`: its `moments` method gives E e and cov e) or any
+            callable (linearised at the mean).
         unroll: scan unroll factor (speed only).
 
     Returns:
@@ -445,6 +489,8 @@ def error_covariance(
     n_truth = truth.check(truth_theta)["n"]
     if function is None:
         function = LinearError(jnp.eye(n_truth, dtype=dtype), jnp.eye(n_truth, dtype=dtype))
+    elif not isinstance(function, AbstractErrorFunction):
+        function = _Callable(function)
     dims = _check_shapes(truth, truth_theta, estimator, function, dtype)
     n = dims["n"]
     x0, P0 = truth.initial(truth_theta)
@@ -480,24 +526,9 @@ def error_covariance(
     )
 
     def out(m, S, t, D, P, valid):
-        mx, ms = m[:n], m[n:]
-        xhat = D @ ms
-        e = function(mx, xhat, t)
-        Jx, Jh = jax.jacfwd(function, argnums=(0, 1))(mx, xhat, t)
-        J = jnp.concatenate([Jx, Jh @ D], 1)
-        cov = kf.symmetrize(J @ S @ J.T)
-        if isinstance(function, HeadingError) and function.exact:
-            # u = [â c − b̂ s, −b̂ c − â s] = L x̂: exactly Gaussian, e = atan2(u₂, u₁)
-            K = jnp.asarray(function.heading, dtype)
-            c, s_ = jnp.cos(K), jnp.sin(K)
-            L = jnp.zeros((2, xhat.shape[0]), dtype)
-            L = L.at[0, function.a_index].set(c).at[0, function.b_index].add(-s_)
-            L = L.at[1, function.a_index].set(-s_).at[1, function.b_index].add(-c)
-            LD = L @ D
-            Su = kf.symmetrize(LD @ S[n:, n:] @ LD.T)
-            e1, e2, _ = angle_moments(LD @ ms, Su)
-            e = jnp.reshape(e1, (1,))
-            cov = jnp.reshape(e2 - e1**2, (1, 1))
+        e, cov = function.moments(m, S, D, t, n)
+        # the estimator's own covariance of e is always the linearised one (what it reports)
+        Jh = jax.jacfwd(function, argnums=1)(m[:n], D @ m[n:], t)
         own = None if P is None else kf.symmetrize(Jh @ P @ Jh.T)
         ok = valid & jnp.all(jnp.isfinite(cov)) & jnp.all(jnp.isfinite(e))
         nan = jnp.asarray(jnp.nan, dtype)
