@@ -5,7 +5,7 @@ hypothesised model, weighted by their likelihoods (Stepanov & Motorin, eqs (4)-(
 posterior of θ, of the model structure and of the state, exact on the grid, under `jit`,
 `vmap` and `grad`. The design and the maths are in the repository's docs/ (docs/README.md).
 
-The public API, layer by layer (each layer uses only the ones above it):
+The public API, layer by layer (each layer uses only those listed before it):
 
 models (shaping filters, eqs (2)-(3))
     AbstractModel, LinearGaussian, RandomConstant, RandomWalk, GaussMarkov, Flicker,
@@ -15,7 +15,7 @@ one filter
 hypotheses and grids (eq. (4))
     Hypothesis, Nodes, CircularNodes, linear_axis, log_axis, circular_axis, dependent_params
 the bank (eqs (5)-(8))
-    run_bank -> BankResult (`res["name"]`: one hypothesis), continue_bank, bank_init,
+    run_bank -> BankResult (`res["name"]` or `res[k]`: one hypothesis), continue_bank, bank_init,
     bank_update, bank_summary -> BankSummary / HypothesisSummary, BankState,
     shared_estimates -> SharedEstimates
 refinement (the module is `adaptive_jax.refinement`; `refine` here is the function)
