@@ -43,13 +43,16 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _kalman as kf
 from ._filter import time_steps
 from ._models import AbstractModel, Theta
+from ._result import Result, first_failure
 
 __all__ = [
+    "AbstractErrorFunction",
     "AbstractLinearEstimator",
     "ErrorAnalysis",
     "FixedGainEstimator",
@@ -291,7 +294,34 @@ class LinearEstimator(AbstractLinearEstimator):
 # Error functions
 
 
-class LinearError(eqx.Module):
+class AbstractErrorFunction(eqx.Module):
+    """An error e = f(x, x̂, t) (p,) of the truth state x (n,) and the estimate x̂ (k̂,).
+
+    `moments` gives E e and cov e when z = [x; s] ~ N(m, S) and x̂ = D s (the joint moments
+    `error_covariance` propagates): by default f linearised at the mean, exact for a linear f;
+    a subclass with exact moments of its own (`HeadingError`) overrides it."""
+
+    def __call__(self, x, xhat, t):
+        raise NotImplementedError
+
+    def moments(self, m, S, D, t, n: int):
+        mx, ms = m[:n], m[n:]
+        xhat = D @ ms
+        Jx, Jh = jax.jacfwd(self, argnums=(0, 1))(mx, xhat, t)
+        J = jnp.concatenate([Jx, Jh @ D], 1)
+        return self(mx, xhat, t), kf.symmetrize(J @ S @ J.T)
+
+
+class _Callable(AbstractErrorFunction):
+    """A plain callable f(x, x̂, t) as an error function (linearised moments)."""
+
+    fn: Callable
+
+    def __call__(self, x, xhat, t):
+        return self.fn(x, xhat, t)
+
+
+class LinearError(AbstractErrorFunction):
     """e = M x − N x̂ for fixed M (p, n) and N (p, k̂) (e.g. M = N = I: minus the error)."""
 
     M: Float[Array, "p n"]
@@ -308,7 +338,7 @@ class LinearError(eqx.Module):
         return self.M.astype(x.dtype) @ x - self.N.astype(x.dtype) @ xhat
 
 
-class HeadingError(eqx.Module):
+class HeadingError(AbstractErrorFunction):
     """K̂ − K for K̂ = atan2(−b̂, â) (the LSQ heading): â = x̂[a_index], b̂ = x̂[b_index].
 
     Written as atan2(−b̂ cos K − â sin K, â cos K − b̂ sin K), the wrapped difference in
@@ -331,6 +361,20 @@ class HeadingError(eqx.Module):
         c, s = jnp.cos(K), jnp.sin(K)
         return jnp.reshape(jnp.arctan2(-b * c - a * s, a * c - b * s), (1,))
 
+    def moments(self, m, S, D, t, n: int):
+        if not self.exact:
+            return super().moments(m, S, D, t, n)
+        # u = [â c − b̂ s, −b̂ c − â s] = L x̂ = L D s: exactly Gaussian, e = atan2(u₂, u₁)
+        dtype = m.dtype
+        K = jnp.asarray(self.heading, dtype)
+        c, s_ = jnp.cos(K), jnp.sin(K)
+        L = jnp.zeros((2, D.shape[0]), dtype)
+        L = L.at[0, self.a_index].set(c).at[0, self.b_index].add(-s_)
+        L = L.at[1, self.a_index].set(-s_).at[1, self.b_index].add(-c)
+        LD = L @ D
+        e1, e2, _ = angle_moments(LD @ m[n:], kf.symmetrize(LD @ S[n:, n:] @ LD.T))
+        return jnp.reshape(e1, (1,)), jnp.reshape(e2 - e1**2, (1, 1))
+
 
 # --------------------------------------------------------------------------------------------
 # The analysis
@@ -343,6 +387,9 @@ class ErrorAnalysis(eqx.Module):
     covariance: Float[Array, "T p p"]  # cov e_i: the true error covariance
     estimator_covariance: Float[Array, "T p p"] | None  # what the estimator computes for e_i
     valid: Bool[Array, " T"]  # the estimate is determined and the recursion finite
+    # `Result.nonfinite` if the recursion went non-finite at a step where the estimate is
+    # determined, else `Result.undetermined` if the last step is undetermined, else successful
+    result: Result
 
     @property
     def rmse(self) -> Float[Array, "T p"]:
@@ -436,7 +483,7 @@ def error_covariance(
     truth_theta: Theta,
     estimator: AbstractLinearEstimator,
     ts: Float[Array, " T"],
-    function: Callable | None = None,
+    function: AbstractErrorFunction | Callable | None = None,
     *,
     method: str = "scan",
     unroll: int = 1,
@@ -467,7 +514,9 @@ def error_covariance(
         truth_theta: its parameters θ_true (a dict; vmap over its values).
         estimator: an `AbstractLinearEstimator`.
         ts: measurement times (T,).
-        function: e = f(x (n,), x̂ (k̂,), t) -> (p,).
+        function: the error e = f(x (n,), x̂ (k̂,), t) -> (p,): an `AbstractErrorFunction`
+            (`LinearError`, `HeadingError`: its `moments` method gives E e and cov e) or any
+            callable (linearised at the mean).
         method: "scan" (default) or "parallel", how the joint recursion is evaluated (both
             exact; they differ only in rounding, speed and memory).
         unroll: scan unroll factor (speed only).
@@ -491,6 +540,8 @@ def error_covariance(
     n_truth = truth.check(truth_theta)["n"]
     if function is None:
         function = LinearError(jnp.eye(n_truth, dtype=dtype), jnp.eye(n_truth, dtype=dtype))
+    elif not isinstance(function, AbstractErrorFunction):
+        function = _Callable(function)
     dims = _check_shapes(truth, truth_theta, estimator, function, dtype)
     n = dims["n"]
     x0, P0 = truth.initial(truth_theta)
@@ -557,32 +608,18 @@ def error_covariance(
         )
 
     def out(m, S, t, D, P, valid):
-        mx, ms = m[:n], m[n:]
-        xhat = D @ ms
-        e = function(mx, xhat, t)
-        Jx, Jh = jax.jacfwd(function, argnums=(0, 1))(mx, xhat, t)
-        J = jnp.concatenate([Jx, Jh @ D], 1)
-        cov = kf.symmetrize(J @ S @ J.T)
-        if isinstance(function, HeadingError) and function.exact:
-            # u = [â c − b̂ s, −b̂ c − â s] = L x̂: exactly Gaussian, e = atan2(u₂, u₁)
-            K = jnp.asarray(function.heading, dtype)
-            c, s_ = jnp.cos(K), jnp.sin(K)
-            L = jnp.zeros((2, xhat.shape[0]), dtype)
-            L = L.at[0, function.a_index].set(c).at[0, function.b_index].add(-s_)
-            L = L.at[1, function.a_index].set(-s_).at[1, function.b_index].add(-c)
-            LD = L @ D
-            Su = kf.symmetrize(LD @ S[n:, n:] @ LD.T)
-            e1, e2, _ = angle_moments(LD @ ms, Su)
-            e = jnp.reshape(e1, (1,))
-            cov = jnp.reshape(e2 - e1**2, (1, 1))
+        e, cov = function.moments(m, S, D, t, n)
+        # the estimator's own covariance of e is always the linearised one (what it reports)
+        Jh = jax.jacfwd(function, argnums=1)(m[:n], D @ m[n:], t)
         own = None if P is None else kf.symmetrize(Jh @ P @ Jh.T)
         ok = valid & jnp.all(jnp.isfinite(cov)) & jnp.all(jnp.isfinite(e))
         nan = jnp.asarray(jnp.nan, dtype)
         own = None if own is None else jnp.where(ok, own, nan)
         return jnp.where(ok, e, nan), jnp.where(ok, cov, nan), own, ok
 
-    mean, cov, own, valid = jax.vmap(out)(mu, Sig, ts, D, P, valid)
-    return ErrorAnalysis(mean, cov, own, valid)
+    mean, cov, own, ok = jax.vmap(out)(mu, Sig, ts, D, P, valid)
+    code = first_failure((jnp.any(valid & ~ok), Result.nonfinite), (~ok[-1], Result.undetermined))
+    return ErrorAnalysis(mean, cov, own, ok, code)
 
 
 # --------------------------------------------------------------------------------------------
@@ -592,8 +629,6 @@ _GL_NODES = 96  # Gauss–Legendre nodes per side of the mode (on the sinh-stret
 
 
 def _gauss_legendre(n):
-    import numpy as np
-
     t, w = np.polynomial.legendre.leggauss(n)
     return (t + 1.0) / 2.0, w / 2.0  # on [0, 1]
 

@@ -89,10 +89,15 @@ import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import equinox as eqx
 import jax
 import numpy as np
+from jax._src import distributed as jax_distributed
 
+from ._devices import init_distributed
 from ._progress import Progress
+from ._result import hypothesis_index
+from ._version import __version__
 
 FORMAT = "adaptive_jax.montecarlo/2"
 STUDY_FILE = "study.json"
@@ -160,8 +165,7 @@ class Metrics:
         return cls(**d)
 
 
-@dataclasses.dataclass
-class MonteCarloResult:
+class MonteCarloResult(eqx.Module):
     """Reduced study; every statistic says over how many runs it is taken.
 
     Per quantity (dict `quantities[name]`, arrays over saved steps (S,)): `count` (runs with a
@@ -175,7 +179,8 @@ class MonteCarloResult:
     (S, K) and `decision_counts` (runs deciding at each saved step) are over all runs;
     `decision_time`: runs, undecided, invalid, and per hypothesis the count and quantiles of
     the decision times. `final`: per-run final values (R, ...); `per_run`: all per-run
-    outputs (only with keep_runs=True)."""
+    outputs (only with keep_runs=True). `result[name]` (or an int index): the per-hypothesis
+    statistics of hypothesis `name` as a dict."""
 
     runs: int
     metrics: Metrics
@@ -193,6 +198,27 @@ class MonteCarloResult:
     out: str | None = None
     per_run: dict | None = None
     probability_count: np.ndarray | None = None
+
+    def __getitem__(self, key: str | int) -> dict:
+        """Per-hypothesis statistics of hypothesis `key` (name or index): probability_mean,
+        argmax_fraction, decided_fraction (S,) and decision_time (a dict), None where the
+        study did not record them."""
+        names = tuple(self.metrics.hypotheses)
+        if not names and self.probability_mean is not None:
+            names = tuple(f"h{k}" for k in range(self.probability_mean.shape[-1]))
+        k = hypothesis_index(names, key)
+
+        def col(a):
+            return None if a is None else a[..., k]
+
+        return {
+            "probability_mean": col(self.probability_mean),
+            "argmax_fraction": col(self.argmax_fraction),
+            "decided_fraction": col(self.decided_fraction),
+            "decision_time": None
+            if self.decision_time is None
+            else self.decision_time.get(names[k]),
+        }
 
     def summary(self) -> dict:
         """A JSON-able dict of everything but per_run (NaN → None)."""
@@ -509,8 +535,6 @@ def _run_fn_identity(run_fn) -> dict:
 
 
 def _library_versions() -> dict:
-    from . import __version__
-
     return {"adaptive_jax": __version__, "jax": jax.__version__, "numpy": np.__version__}
 
 
@@ -810,9 +834,8 @@ class _Sync:
     _count = 0
 
     def __init__(self, nproc: int, proc: int):
-        from jax._src import distributed
-
-        self.client = distributed.global_state.client
+        # the key-value store of jax.distributed's running client (no public handle)
+        self.client = jax_distributed.global_state.client
         if self.client is None:
             raise RuntimeError("jax.process_count() > 1 but jax.distributed is not running")
         # the n-th study of this job in every process (not its hash: a process with other
@@ -950,8 +973,6 @@ def monte_carlo(
     if isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     if distributed or any(v is not None for v in (coordinator, num_processes, process_id)):
-        from ._devices import init_distributed
-
         init_distributed(coordinator, num_processes, process_id)
     runs, chunk = int(runs), min(int(chunk), int(runs))
     metrics = metrics if metrics is not None else Metrics()

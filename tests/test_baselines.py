@@ -8,6 +8,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+import adaptive_jax as aj  # noqa: E402
 from adaptive_jax.baselines import (  # noqa: E402
     heading_bound,
     heading_bound_asymptotic,
@@ -86,6 +87,12 @@ def test_running_lsq_nan_gaps():
         np.testing.assert_allclose(res.coefficients[i], beta, rtol=1e-8, atol=1e-14)
     # a missing sample changes nothing
     np.testing.assert_array_equal(res.heading[300:700], res.heading[299])
+    assert res.result == aj.Result.successful
+    # an infinite measurement is not missing: it is reported, not blanked silently
+    ys[1500] = np.inf
+    assert running_lsq(ys, ts, OMEGA, trend=True).result == aj.Result.nonfinite
+    # three measurements cannot determine four coefficients
+    assert running_lsq(ys[:3], ts[:3], OMEGA, trend=True).result == aj.Result.undetermined
 
 
 def test_running_lsq_heading_wraps():
@@ -116,8 +123,11 @@ def test_running_lsq_vmap_equals_loop():
     batched = f(ys)
     for r in range(len(recs)):
         one = running_lsq(ys[r], ts, OMEGA, trend=True)
-        for got, want in zip(batched, one, strict=True):
+        for name in ("heading", "heading_sd", "amplitude", "coefficients", "residual_sd"):
+            got, want = getattr(batched, name), getattr(one, name)
             np.testing.assert_allclose(got[r], want, rtol=1e-8, atol=1e-14)
+        assert bool((batched.result == aj.Result.successful)[r])
+        assert one.result == aj.Result.successful
 
 
 # --------------------------------------------------------------------------------------------
@@ -213,3 +223,26 @@ def test_bound_equals_dense_fisher(sd):
             h = 1e-3
             hess = (loglik(K + h) - 2 * loglik(K) + loglik(K - h)) / h**2
             np.testing.assert_allclose(-hess, J, rtol=1e-5)
+
+
+def test_signal_parameter_bound_equals_dense_fisher_under_a_markov_drift():
+    """The general bound (Kalman innovations of ∂μ/∂K) against J = μ'ᵀ Σ⁻¹ μ' with the dense
+    covariance of bias + stationary Gauss–Markov drift + white noise, and its refusal of a
+    parameter that enters the covariance."""
+    T, A, omega, K, sv, sd, sm, tau = 120, 1.5, 2 * np.pi / 50, 0.3, 1.0, 2.0, 0.8, 7.0
+    ts = np.arange(1, T + 1) * 1.0
+    model = (
+        aj.Harmonic(A, omega, aj.Param("K"))
+        + aj.RandomConstant(sd)
+        + aj.GaussMarkov(sm, aj.Param("tau"))
+        + aj.WhiteNoise(sv)
+    )
+    bound = np.asarray(aj.baselines.signal_parameter_bound(model, {"tau": tau}, "K", ts, K))
+    lag = np.abs(np.subtract.outer(ts, ts))
+    Sigma = sd**2 + sm**2 * np.exp(-lag / tau) + sv**2 * np.eye(T)
+    dmu = -A * np.sin(omega * ts + K)
+    for n in (5, 60, T):
+        J = dmu[:n] @ np.linalg.solve(Sigma[:n, :n], dmu[:n])
+        np.testing.assert_allclose(bound[n - 1], 1 / np.sqrt(J), rtol=1e-9)
+    with pytest.raises(ValueError, match="'tau' enters"):
+        aj.baselines.signal_parameter_bound(model, {"K": K}, "tau", ts, tau)

@@ -61,7 +61,10 @@ __all__ = [
     "summarise",
 ]
 from .._grid import Hypothesis, circular_axis, log_axis
-from ..baselines import running_lsq
+from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
+from ..baselines import running_lsq, signal_parameter_bound
+from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
+from ..refine import result_codes
 
 EARTH_RATE_DEG_H = 15.041
 
@@ -227,26 +230,12 @@ def wrap_deg(a):
 def heading_bound(cfg: NorthFinding, n_headings: int = 8):
     """Exact Cramér–Rao bound (SD, radians) on K from measurements 1..i, for the true model.
 
-    y ~ N(μ(K), Σ) with Σ independent of K, so J_i = Σ_{j≤i} (∂e_j/∂K)ᵀ Λ_j⁻¹ (∂e_j/∂K) with e
-    the Kalman innovations of the true model (∂e/∂K does not depend on the data). Averaged over
+    `baselines.signal_parameter_bound` of the truth (K enters χ only, so Σ does not depend on
+    it and the Fisher information comes from the Kalman innovations of ∂μ/∂K), averaged over
     `n_headings` headings in [0, π) in the variance, like `baselines.heading_bound`.
     """
-    model = cfg.truth_model()
-    ts = cfg.times()
-    zeros = jnp.zeros_like(ts)
-
-    # Λ does not depend on K (it enters χ only): one filter gives it for every heading
-    lam = kalman_filter(model, {"K": jnp.zeros(())}, zeros, ts).innovation_covariances[:, 0, 0]
-
-    def info(K):
-        def innov(k):
-            return kalman_filter(model, {"K": k}, zeros, ts).innovations[:, 0]
-
-        return jnp.cumsum(jax.jacfwd(innov)(K) ** 2 / lam)
-
     Ks = jnp.arange(n_headings) * (math.pi / n_headings)
-    J = jax.vmap(info)(Ks)
-    return jnp.sqrt(jnp.mean(1.0 / J, axis=0))
+    return signal_parameter_bound(cfg.truth_model(), {}, "K", cfg.times(), Ks)
 
 
 def simulate_run(cfg: NorthFinding, key):
@@ -389,8 +378,6 @@ def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, pr
 def _code_counts(runs: dict, names) -> dict:
     """{hypothesis: {RefineResult name: number of runs}} from the per-run codes
     `refine_result_<hypothesis>` (R,)."""
-    from ..refine import result_codes
-
     by_code = {v: k for k, v in result_codes().items()}
     out = {}
     for n in names:
@@ -524,8 +511,6 @@ def exact_accuracy(cfg: NorthFinding, n_headings: int = 8) -> dict:
     Mean squares are averaged over `n_headings` true headings in [0, π) (the accuracy has
     period π in K). Also `<name>_formal_sd_deg`: the estimator's own SD, RMS over headings
     (LSQ: σ_v² (XᵀX)⁻¹)."""
-    from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
-
     ts = cfg.times().astype(cfg_dtype())
     truth = cfg.truth_model()
     idx = np.round(saved_times(cfg) / cfg.dt_s).astype(int) - 1
@@ -562,8 +547,6 @@ def adaptive_kf_headings(cfg: NorthFinding, ys, ts) -> dict:
     at the nominal σ_w (the geometric centre of the bank's σ_w grid): Sage–Husa (forgetting
     0.999, R and σ_w²), covariance matching (Myers–Tapley window of 10 s, R and σ_w²), the
     VB filter (R; σ_w nominal). SD = sqrt(gᵀ P_ab g), g = ∇K = [b, −a]/(a² + b²)."""
-    from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
-
     lo, hi = cfg.sigma_w_range
     model = kf_design_model(cfg, math.sqrt(lo * hi))
     window = max(2, int(round(10.0 / cfg.dt_s)))
