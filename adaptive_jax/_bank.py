@@ -284,6 +284,10 @@ class _RegressionCarry(eqx.Module):
     s0_c: Array | None = None  # (p, Mc)
     S_c: Array | None = None  # (p, p, Mc)
     c_c: Array | None = None  # (Mc,)
+    # plain local sums of s00 and s0 inside a sub-block of steps (`_with_local_sums`): one
+    # compensated addition per sub-block instead of one per step on the batched data sums
+    s00_l: Array | None = None  # (Mc,)
+    s0_l: Array | None = None  # (p, Mc)
 
 
 def _init_carry(plan: _Plan, arrs: _Arrays):
@@ -325,6 +329,43 @@ def _cov_matrices(arrs: _Arrays, t, dt):
     return _over_cov(arrs, one)
 
 
+def _regression_cov_step(plan: _Plan, arrs: _Arrays, carry, t, dt, y=None, obs=None):
+    """The data-free half of one regression-path step: P, the regressor columns' recursion X
+    and their sums S and c (the data fields of `carry` pass through untouched).
+
+    Returns the new carry and this step's coefficients of the data column's recursion,
+    (Φ, H_obs, K, Λ⁻¹, Eᵀ): x̂_d ← Φ x̂_d + K e0 with e0 = y_obs − H_obs Φ x̂_d,
+    s00 += e0ᵀ Λ⁻¹ e0, s0 += Eᵀ Λ⁻¹ e0. With `obs` given (True or a boolean (m,)) none of it
+    reads y, so under vmap over records sharing `obs` all of it is computed once per batch;
+    `obs=None` takes the missing components from y's NaNs.
+    """
+    dtype = arrs.log_prior.dtype
+    Phi, Gamma, H, R = (a.astype(dtype) for a in _cov_matrices(arrs, t, dt))
+    zero_chi = jnp.zeros((plan.m,), dtype)
+    if obs is True:
+        Hm, Rm, f = H, R, None
+        nobs = jnp.asarray(plan.m, dtype)
+    else:
+        mask = ~jnp.isnan(y) if obs is None else obs
+        _, Hm, Rm, _, f = kf.mask_observed(mask, jnp.zeros((plan.m,), dtype), H, R, zero_chi)
+        nobs = jnp.sum(f)
+    Pp = kf.predict_cov(carry.P, Phi, Gamma)
+    S, K, logdet = kf.gain(Pp, Hm, Rm)
+    S_inv, _ = kf.spd_solve(S, kf.eye_like(plan.m, S))
+    S_inv = kf.symmetrize(jnp.broadcast_to(S_inv, S.shape))
+    P = kf.joseph_cov(Pp, K, Hm, Rm)
+    B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)
+    B = B if f is None else B * f[:, None]
+    Xp = kf.mm(Phi, carry.X)  # (n, p, Mc)
+    E = B[:, :, None] - kf.mm(Hm, Xp)  # (m, p, Mc)
+    SiE = kf.mm(S_inv, E)
+    ET = kf.mT(E)
+    S_, S_c = _kadd(carry.S, carry.S_c, kf.mm(ET, SiE))
+    c, c_c = _kadd(carry.c, carry.c_c, logdet + nobs * kf.LOG_2PI)
+    new = dataclasses.replace(carry, X=Xp + kf.mm(K, E), P=P, S=S_, c=c, S_c=S_c, c_c=c_c)
+    return new, (Phi, Hm, K, S_inv, ET)
+
+
 def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt, obs=None):
     """One time step of one hypothesis' sub-bank (predict, update, accumulate eq. (5)).
 
@@ -333,6 +374,19 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt, obs=None):
     the regressor columns' recursions depend on obs, not on y: under vmap over records that
     share obs they stay unbatched and are computed once per batch.
     """
+    if plan.kind == "regression":
+        carry, (Phi, Hm, K, S_inv, ET) = _regression_cov_step(plan, arrs, carry, t, dt, y, obs)
+        y0 = y if obs is True else jnp.where(~jnp.isnan(y) if obs is None else obs, y, 0.0)
+        xdp = kf.mv(Phi, carry.xd)  # (n, Mc)
+        e0 = y0[:, None] - kf.mv(Hm, xdp)  # (m, Mc)
+        Sie0 = kf.mv(S_inv, e0)
+        q, r = kf.sum0(e0 * Sie0), kf.mv(ET, Sie0)
+        xd = xdp + kf.mv(K, e0)
+        if carry.s00_l is not None:
+            return dataclasses.replace(carry, xd=xd, s00_l=carry.s00_l + q, s0_l=carry.s0_l + r)
+        s00, s00_c = _kadd(carry.s00, carry.s00_c, q)
+        s0, s0_c = _kadd(carry.s0, carry.s0_c, r)
+        return dataclasses.replace(carry, xd=xd, s00=s00, s0=s0, s00_c=s00_c, s0_c=s0_c)
     dtype = arrs.log_prior.dtype
     Phi, Gamma, H, R = (a.astype(dtype) for a in _cov_matrices(arrs, t, dt))
     zero_chi = jnp.zeros((plan.m,), dtype)
@@ -348,23 +402,6 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt, obs=None):
     S_inv, _ = kf.spd_solve(S, kf.eye_like(plan.m, S))
     S_inv = kf.symmetrize(jnp.broadcast_to(S_inv, S.shape))
     P = kf.joseph_cov(Pp, K, Hm, Rm)
-    if plan.kind == "regression":
-        B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)
-        B = B if f is None else B * f[:, None]
-        xdp = kf.mv(Phi, carry.xd)  # (n, Mc)
-        Xp = kf.mm(Phi, carry.X)  # (n, p, Mc)
-        e0 = y0[:, None] - kf.mv(Hm, xdp)  # (m, Mc)
-        E = B[:, :, None] - kf.mm(Hm, Xp)  # (m, p, Mc)
-        Sie0 = kf.mv(S_inv, e0)
-        SiE = kf.mm(S_inv, E)
-        ET = kf.mT(E)
-        s00, s00_c = _kadd(carry.s00, carry.s00_c, kf.sum0(e0 * Sie0))
-        s0, s0_c = _kadd(carry.s0, carry.s0_c, kf.mv(ET, Sie0))
-        S_, S_c = _kadd(carry.S, carry.S_c, kf.mm(ET, SiE))
-        c, c_c = _kadd(carry.c, carry.c_c, logdet + nobs * kf.LOG_2PI)
-        return _RegressionCarry(
-            xdp + kf.mv(K, e0), Xp + kf.mm(K, E), P, s00, s0, S_, c, s00_c, s0_c, S_c, c_c
-        )
     if plan.linear:  # χ per node from the precomputed coefficients: p multiply-adds
         B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)  # (m, p)
         chi = jnp.zeros((plan.m, plan.Mc, plan.Mm), dtype)
@@ -394,9 +431,12 @@ def _node_loglik(plan: _Plan, arrs: _Arrays, carry) -> Float[Array, "Mc Mm"]:
     if plan.kind == "regression":
         G = arrs.G  # (p, Mc, Mm); the quadratic form unrolled over the p regressors
         s0 = _ksum(carry.s0, carry.s0_c)
+        s00 = _ksum(carry.s00, carry.s00_c)
+        if carry.s00_l is not None:  # inside a sub-block (the probability floor reads it)
+            s0, s00 = s0 + carry.s0_l, s00 + carry.s00_l
         S = _ksum(carry.S, carry.S_c)
         # the quadratic form (of order T) before c (of order T log σ²): its digits first
-        acc = jnp.broadcast_to(_ksum(carry.s00, carry.s00_c)[:, None], arrs.log_prior.shape)
+        acc = jnp.broadcast_to(s00[:, None], arrs.log_prior.shape)
         for i in range(plan.p):
             acc = acc - 2 * G[i] * s0[i][:, None]
             for j in range(plan.p):
@@ -788,6 +828,7 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, ob
     `obs`: None (NaN = missing), True (complete record) or a boolean (T, m) of observed
     components (see `_step_one`)."""
     T = ys.shape[0]
+    plans = state.plans
     # the scan carries only the arrays: a model may hold callables (LinearGaussian)
     state, static = eqx.partition(state, eqx.is_array)
     scanned = obs is not None and obs is not True
@@ -797,8 +838,21 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, ob
         o = inp[3] if scanned else obs
         return eqx.filter(_advance(eqx.combine(st, static), y, t, dt, o), eqx.is_array), None
 
-    def block(st, inp):
+    local = any(p.kind == "regression" for p in plans)
+
+    def sub_block(st, inp):
+        st = eqx.tree_at(lambda s: s.carries, st, _with_local_sums(st.carries, True))
         st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
+        return eqx.tree_at(lambda s: s.carries, st, _with_local_sums(st.carries, False)), None
+
+    def block(st, inp):
+        L = inp[0].shape[0]
+        sub = _sub_length(L) if local else None
+        if sub is None:
+            st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
+        else:  # the data sums in sub-blocks (`_with_local_sums`)
+            parts = jax.tree.map(lambda a: a.reshape((L // sub, sub) + a.shape[1:]), inp)
+            st, _ = jax.lax.scan(sub_block, st, parts)
         st = eqx.combine(st, static)
         summ = bank_summary(st)
         st = _observe_decision(st, summ.probabilities)
@@ -819,6 +873,42 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, ob
         outs.append(summ)
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *outs) if len(outs) > 1 else outs[0]
     return eqx.combine(state, static), summ
+
+
+# Sub-blocks of the regression path's data sums: within one, s00 and s0 add plainly into
+# local sums (≤ _SUB_MAX terms), which join the running sums in one compensated addition
+_SUB_MIN, _SUB_MAX = 8, 256
+
+
+def _sub_length(steps: int) -> int | None:
+    """Sub-block length for blocks of `steps` steps (its largest divisor in [_SUB_MIN,
+    _SUB_MAX]), or None when it has none (then every step's addition is compensated)."""
+    for d in range(min(steps, _SUB_MAX), _SUB_MIN - 1, -1):
+        if steps % d == 0:
+            return d
+    return None
+
+
+def _with_local_sums(carries, on: bool):
+    """Regression carries with (on) zero local sums of s00 and s0 for a sub-block, or (off)
+    with their local sums folded into the running sums and dropped."""
+    out = []
+    for c in carries:
+        if not isinstance(c, _RegressionCarry):
+            out.append(c)
+        elif on:
+            out.append(
+                dataclasses.replace(c, s00_l=jnp.zeros_like(c.s00), s0_l=jnp.zeros_like(c.s0))
+            )
+        else:
+            s00, s00_c = _kadd(c.s00, c.s00_c, c.s00_l)
+            s0, s0_c = _kadd(c.s0, c.s0_c, c.s0_l)
+            out.append(
+                dataclasses.replace(
+                    c, s00=s00, s0=s0, s00_c=s00_c, s0_c=s0_c, s00_l=None, s0_l=None
+                )
+            )
+    return tuple(out)
 
 
 def _saved_indices(T: int, save_every: int) -> np.ndarray:

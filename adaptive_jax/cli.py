@@ -358,6 +358,11 @@ def _montecarlo_parser(sub):
         help="refine each run's sigma_w and Gauss-Markov (sigma, tau) grids on its record",
     )
     q.add_argument("--resume", action="store_true", help="continue the study in --out")
+    q.add_argument(
+        "--baselines",
+        action="store_true",
+        help="also the adaptive-KF baselines and the KFs tuned to sigma_w x 0.1, x 10 per run",
+    )
     q.add_argument("--quiet", action="store_true", help="no progress line")
     q.add_argument(
         "--distributed",
@@ -423,6 +428,7 @@ def montecarlo(args) -> int:
             out=args.out,
             resume=args.resume,
             progress=Progress("runs", quiet=args.quiet),
+            baselines=args.baselines,
         )
     except (ValueError, RuntimeError) as err:
         raise SystemExit(f"error: {err}") from err

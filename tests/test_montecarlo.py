@@ -247,7 +247,7 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
 
     out = tmp_path / "nf"
     args = ["montecarlo", "north-finding", "--runs", "3", "--out", str(out), "--duration", "2"]
-    args += ["--chunk", "2", "--sigma-w", "3e-3", "--quiet"]
+    args += ["--chunk", "2", "--sigma-w", "3e-3", "--quiet", "--baselines"]
     assert cli.main(args) == 0
     err = capsys.readouterr().err
     assert "warning: true sigma_w 0.003 is outside the grid" in err

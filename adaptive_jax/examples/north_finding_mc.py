@@ -10,9 +10,11 @@ adaptive bank and both LSQ baselines) at a `NorthFinding` config. Quantities:
 - lsq, lsq_trend: least squares on [cos, sin, 1] and [cos, sin, 1, t], errors and formal SDs;
 - sigma_w (Wiener truth only): posterior mean of σ_w − true σ_w and its posterior SD, deg/s;
   markov_sigma, markov_tau (Gauss–Markov truth, both hypotheses): alike under h2;
-- sage_husa, cov_matching, vb_akf: the adaptive-KF baselines, and kf_x0.1, kf_x10: the
-  Kalman filter tuned to σ_w × 0.1 and × 10 (`estimate_run_all`), heading errors and computed
-  SDs.
+- with `baselines=True` only: sage_husa, cov_matching, vb_akf, the adaptive-KF baselines,
+  and kf_x0.1, kf_x10, the Kalman filter tuned to σ_w × 0.1 and × 10 (`estimate_run_all`),
+  heading errors and computed SDs. Off by default: the default study (both hypotheses, both
+  LSQ, the bound) does not need them, and they cost more per run than the bank and its
+  batch-shared work together (five more filters per run, none of them shared across runs).
 
 With `cfg.refine` every run refines its own grids (`north_finding.refine_options`) inside the
 compiled batch; each run stores its `RefineResult` code per hypothesis as
@@ -34,16 +36,18 @@ from ..montecarlo import Metrics, Quantity, monte_carlo
 from . import north_finding as nf
 
 
-def run_fn(cfg: nf.NorthFinding, observed=True):
-    """key -> per-run outputs of `estimate_run`, plus heading_true (rad) and sigma_w_error.
+def run_fn(cfg: nf.NorthFinding, observed=True, baselines: bool = False):
+    """key -> per-run outputs of `estimate_run` (`estimate_run_all` with `baselines`), plus
+    heading_true (rad) and sigma_w_error.
 
     The simulated records are complete (`observed=True`): a vmapped chunk of runs computes
     the bank's covariance side, the regressor recursions and the LSQ Gram sums once for the
     chunk. `observed=None` gives the per-run path (for comparison; same results)."""
+    estimate = nf.estimate_run_all if baselines else nf.estimate_run
 
     def one(key):
         K, _, ys = nf.simulate_run(cfg, key)
-        out = nf.estimate_run_all(cfg, K, ys, observed=observed)
+        out = estimate(cfg, K, ys, observed=observed)
         out["heading_true"] = K
         if cfg.drift == "wiener":
             out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
@@ -60,7 +64,8 @@ def saved_steps(cfg: nf.NorthFinding) -> np.ndarray:
     return np.round(nf.saved_times(cfg) / cfg.dt_s).astype(int) - 1
 
 
-def metrics(cfg: nf.NorthFinding) -> Metrics:
+def metrics(cfg: nf.NorthFinding, baselines: bool = False) -> Metrics:
+    """The study's quantities (those `run_fn(cfg, baselines=baselines)` outputs)."""
     q = {
         "adaptive": Quantity("error_deg", "sd_deg", "deg"),
         "adaptive_most_probable": Quantity("map_error_deg", "map_sd_deg", "deg"),
@@ -74,7 +79,9 @@ def metrics(cfg: nf.NorthFinding) -> Metrics:
         q["markov_sigma"] = Quantity("markov_sigma_error", "markov_sigma_sd", "deg/s")
         q["markov_tau"] = Quantity("markov_tau_error", "markov_tau_sd", "s")
     # the adaptive-KF baselines and the mistuned KFs (`estimate_run_all`)
-    for name in (*nf.ADAPTIVE_KF, *(f"kf_x{f:g}" for f in nf.EXACT_KF_FACTORS)):
+    for name in (
+        (*nf.ADAPTIVE_KF, *(f"kf_x{f:g}" for f in nf.EXACT_KF_FACTORS)) if baselines else ()
+    ):
         q[name] = Quantity(f"{name}_error_deg", f"{name}_sd_deg", "deg")
     return Metrics(
         quantities=q,
@@ -88,8 +95,11 @@ def metrics(cfg: nf.NorthFinding) -> Metrics:
     )
 
 
-def settings(cfg: nf.NorthFinding, seed: int) -> dict:
-    return {"problem": "north-finding", "config": dataclasses.asdict(cfg), "seed": int(seed)}
+def settings(cfg: nf.NorthFinding, seed: int, baselines: bool = False) -> dict:
+    out = {"problem": "north-finding", "config": dataclasses.asdict(cfg), "seed": int(seed)}
+    if baselines:  # only then: the default study's hash stays what it was
+        out["baselines"] = True
+    return out
 
 
 def bound_extra(cfg: nf.NorthFinding) -> dict:
@@ -111,17 +121,26 @@ def exact_extra(cfg: nf.NorthFinding) -> dict:
     return {"exact_rmse": {k: np.asarray(v).tolist() for k, v in nf.exact_accuracy(cfg).items()}}
 
 
-def study(cfg: nf.NorthFinding, runs: int, seed: int = 0, *, bound: bool = True, **kwargs):
+def study(
+    cfg: nf.NorthFinding,
+    runs: int,
+    seed: int = 0,
+    *,
+    bound: bool = True,
+    baselines: bool = False,
+    **kwargs,
+):
     """`monte_carlo` of the north-finding problem; kwargs go to `monte_carlo` (chunk, out,
-    resume, progress, devices, keep_runs, on_chunk). Run r uses fold_in(PRNGKey(seed), r)."""
+    resume, progress, devices, keep_runs, on_chunk). Run r uses fold_in(PRNGKey(seed), r).
+    `baselines`: also the adaptive-KF baselines and the mistuned KFs in every run."""
     import jax
 
     return monte_carlo(
-        run_fn(cfg),
+        run_fn(cfg, baselines=baselines),
         runs,
         jax.random.PRNGKey(seed),
-        metrics=metrics(cfg),
-        settings=settings(cfg, seed),
+        metrics=metrics(cfg, baselines=baselines),
+        settings=settings(cfg, seed, baselines=baselines),
         extra=(lambda: {**bound_extra(cfg), **exact_extra(cfg)}) if bound else None,
         **kwargs,
     )
