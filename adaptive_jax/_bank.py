@@ -486,9 +486,12 @@ def _node_logw(plan: _Plan, arrs: _Arrays, carry):
 
 
 def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
-    # The moments are two contractions over the (Mc, Mm) nodes, of the stacked per-node
-    # values (first moments) and of their centred deviations (second moments, two-pass for
-    # float32): a handful of passes over the nodes instead of one reduction per entry.
+    # Every grid parameter varies along one side of the (Mc, Mm) layout only (a covariance
+    # parameter with c, a mean parameter with m), so its moments need the marginal weights
+    # on that side and, between the two sides, one contraction μ d_m per pair; on the
+    # regression path the mixture moments of the state follow from per-covariance-node
+    # contractions of μ with the regression coefficients (`_regression_state_moments`).
+    # Deviations are centred before they are squared (two-pass, for float32).
     logw, ok = _node_logw(plan, arrs, carry)
     top = jax.lax.stop_gradient(jnp.max(logw))
     top = jnp.where(jnp.isfinite(top), top, 0.0)
@@ -498,34 +501,39 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     # (Mc, Mm), sums to 1; NaN everywhere when no node is usable (every filter failed), so
     # that θ and x read NaN, not a confident 0 ± 0
     mu = jnp.where(Z > 0, w / jnp.where(Z > 0, Z, 1.0), jnp.nan)
-    xs, Ps = _node_means(plan, arrs, carry)
-    # failed nodes carry weight 0 but may hold NaN states: keep 0 × NaN out of the sums
-    xs = jnp.where(ok, xs, 0.0)
-    Ps = jnp.where(jnp.any(ok, 1), Ps, 0.0)
-    feats = []
-    for vals, trig, period in zip(arrs.node_values, arrs.node_trig, plan.periods, strict=True):
-        feats.extend([vals] if period is None else list(trig))
-    feats.extend(xs[i] for i in range(plan.n))
-    first = _moments(mu, feats)
+    mu_c, mu_m = jnp.sum(mu, 1), jnp.sum(mu, 0)
     means, sds, devs = {}, {}, []
-    pos = 0
-    for k, vals, period in zip(plan.names, arrs.node_values, plan.periods, strict=True):
+    for i, (k, vals, trig, period) in enumerate(
+        zip(plan.names, arrs.node_values, arrs.node_trig, plan.periods, strict=True)
+    ):
+        on_c = i in plan.cov_axes
+        wts = mu_c if on_c else mu_m
+
+        def side(a, on_c=on_c):
+            return a[:, 0] if on_c else a[0, :]
+
+        v = side(vals)
         if period is None:
-            mean = first[pos]
-            dev = vals - mean
-            pos += 1
+            mean = _dot(wts, v)
+            dev = v - mean
         else:
-            mean = jnp.arctan2(first[pos], first[pos + 1]) * (period / (2 * math.pi))
-            dev = _wrap(vals - mean, period)
-            pos += 2
+            mean = jnp.arctan2(_dot(wts, side(trig[0])), _dot(wts, side(trig[1])))
+            mean = mean * (period / (2 * math.pi))
+            dev = _wrap(v - mean, period)
         means[k] = mean
-        devs.append(dev)
-    x_mean = first[pos:] if plan.n else jnp.zeros(0, mu.dtype)
-    d = len(devs)
-    full = _weighted_cov(mu, devs + [xs[i] - x_mean[i] for i in range(plan.n)])
-    cov = full[:d, :d]
+        devs.append((on_c, dev))
+    cov = _side_cov(mu, mu_c, mu_m, devs)
     for i, k in enumerate(plan.names):
         sds[k] = jnp.sqrt(jnp.maximum(cov[i, i], 0.0))
+    # failed nodes carry weight 0 but may hold NaN states: keep 0 × NaN out of the sums
+    okc = jnp.any(ok, 1)
+    Ps = jnp.where(okc, carry.P, 0.0)
+    if plan.kind == "regression":
+        x_mean, x_cov = _regression_state_moments(plan, arrs, carry, mu, mu_c, okc)
+    else:
+        xs = jnp.where(ok, carry.x, 0.0)
+        x_mean = _moments(mu, [xs[i] for i in range(plan.n)])
+        x_cov = _weighted_cov(mu, [xs[i] - x_mean[i] for i in range(plan.n)])
     marg = {}
     if plan.product:
         order = plan.cov_axes + plan.mean_axes
@@ -533,13 +541,8 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
         for pos_, axis in enumerate(order):
             others = tuple(j for j in range(len(order)) if j != pos_)
             marg[plan.names[axis]] = jnp.sum(grid, axis=others)
-    mu_c = jnp.sum(mu, 1)
-    x_cov = full[d:, d:] + jnp.reshape(
-        jnp.stack([jnp.sum(mu_c * Ps[i, j]) for i in range(plan.n) for j in range(plan.n)])
-        if plan.n
-        else jnp.zeros(0, mu.dtype),
-        (plan.n, plan.n),
-    )
+    if plan.n:
+        x_cov = x_cov + jnp.sum(mu_c * Ps, -1)
     lw = None
     if save_nodes:
         lw = _to_grid_order(plan, logw - logZ)
@@ -547,6 +550,56 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     return HypothesisSummary(
         logZ, means, sds, cov, marg, x_mean, kf.symmetrize(x_cov), lw, nonfinite
     )
+
+
+def _dot(a, b):
+    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
+def _side_cov(mu, mu_c, mu_m, devs):
+    """Σ μ d_i d_j over the nodes for deviations d_i given on one side each: (on_c, (Mc,))
+    or (False, (Mm,)); same side: one weighted sum, across: d_cᵀ μ d_m."""
+    d = len(devs)
+    if d == 0:
+        return jnp.zeros((0, 0), mu.dtype)
+    rows = [[None] * d for _ in range(d)]
+    hp = jax.lax.Precision.HIGHEST
+    for i, (ci, di) in enumerate(devs):
+        for j in range(i, d):
+            cj, dj = devs[j]
+            if ci == cj:
+                val = _dot(mu_c if ci else mu_m, di * dj)
+            elif ci:
+                val = _dot(di, jnp.matmul(mu, dj, precision=hp))
+            else:
+                val = _dot(dj, jnp.matmul(mu, di, precision=hp))
+            rows[i][j] = rows[j][i] = val
+    return jnp.stack([jnp.stack(r) for r in rows])
+
+
+def _regression_state_moments(plan: _Plan, arrs: _Arrays, carry, mu, mu_c, okc):
+    """Mixture mean and spread of the node state means x_cm = x̂_d,c − X_c g_cm (eq. (8)
+    without the Σ μ P term), from per-covariance-node contractions over the mean nodes:
+    ḡ_c = Σ_m μ_cm g_cm / μ_c, x̄_c = x̂_d,c − X_c ḡ_c, x̄ = Σ_c μ_c x̄_c and
+    Σ_cm μ_cm (x_cm − x̄)(x_cm − x̄)ᵀ = Σ_c μ_c (x̄_c − x̄)(x̄_c − x̄)ᵀ + Σ_c X_c M_c X_cᵀ with
+    M_c = Σ_m μ_cm (g_cm − ḡ_c)(g_cm − ḡ_c)ᵀ (both terms sums of centred squares)."""
+    xd = jnp.where(okc, carry.xd, 0.0)  # (n, Mc)
+    X = jnp.where(okc, carry.X, 0.0)  # (n, p, Mc)
+    G = arrs.G  # (p, Mc, Mm)
+    p = plan.p
+    safe = jnp.where(mu_c > 0, mu_c, 1.0)
+    gbar = jnp.stack([jnp.sum(mu * G[k], 1) for k in range(p)]) / safe if p else G[:, :, 0]
+    xc = xd - kf.mv(X, gbar)  # (n, Mc)
+    x_mean = jnp.stack([_dot(mu_c, xc[i]) for i in range(plan.n)])
+    a = xc - x_mean[:, None]
+    dg = [G[k] - gbar[k][:, None] for k in range(p)]
+    M = (
+        jnp.stack([jnp.stack([jnp.sum(mu * dg[k] * dg[l], 1) for l in range(p)]) for k in range(p)])
+        if p
+        else jnp.zeros((0, 0) + mu_c.shape, mu.dtype)
+    )
+    spread = jnp.sum(mu_c * a[:, None] * a[None, :] + kf.mm(kf.mm(X, M), kf.mT(X)), -1)
+    return x_mean, spread
 
 
 def _moments(mu, feats):
