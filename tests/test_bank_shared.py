@@ -9,6 +9,7 @@ long enough (2e4 steps) that uncompensated accumulation drifts by nats.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import equinox as eqx
@@ -196,3 +197,26 @@ def test_running_lsq_steps_float32():
     assert r32.heading.dtype == jnp.float32
     np.testing.assert_allclose(r32.heading, r64.heading, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(r32.heading_sd, r64.heading_sd, rtol=1e-2)
+
+
+# --------------------------------------------------------------------------------------------
+# The north-finding study's run function: the baselines only when asked for
+
+
+def test_north_finding_run_fn_outputs_match_its_metrics():
+    # the default study only (traced, not compiled); `--baselines` runs in test_montecarlo
+    baselines = False
+    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.examples import north_finding_mc as nfm
+
+    cfg = nf.NorthFinding(duration_s=2.0, n_heading=8, n_sigma_w=2, n_markov_sigma=2)
+    cfg = dataclasses.replace(cfg, n_markov_tau=2)
+    shapes = jax.eval_shape(nfm.run_fn(cfg, baselines=baselines), jax.random.PRNGKey(0))
+    q = nfm.metrics(cfg, baselines=baselines).quantities
+    fields = {f for v in q.values() for f in (v.error, v.sd)}
+    assert fields <= set(shapes)
+    extra = {"sage_husa", "cov_matching", "vb_akf", "kf_x0.1", "kf_x10"}
+    assert (extra <= set(q)) == baselines
+    assert bool(extra & set(q)) == baselines
+    assert any(k.startswith("vb_akf") for k in shapes) == baselines
+    assert ("baselines" in nfm.settings(cfg, 0, baselines=baselines)) == baselines
