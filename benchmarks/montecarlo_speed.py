@@ -42,17 +42,21 @@ from adaptive_jax.examples import north_finding as nf  # noqa: E402
 from adaptive_jax.examples import north_finding_mc as nfm  # noqa: E402
 
 
-def _timed(fn, arg):
-    """(trace s, compile s, run s of a warm call) of jax.jit(fn) at arg."""
+def _timed(fn, arg, cpu=None):
+    """(trace s, compile s, run s of a warm call) of jax.jit(fn) at arg, wall clock; with a
+    dict `cpu`, the same three in process CPU seconds are stored in it (on a loaded machine
+    they are the steadier measure)."""
     f = jax.jit(fn)
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     lowered = f.lower(arg)
-    t1 = time.perf_counter()
+    c1, t1 = time.process_time(), time.perf_counter()
     comp = lowered.compile()
-    t2 = time.perf_counter()
+    c2, t2 = time.process_time(), time.perf_counter()
     jax.block_until_ready(comp(arg))
-    t3 = time.perf_counter()
+    c3, t3 = time.process_time(), time.perf_counter()
     jax.block_until_ready(comp(arg))
+    if cpu is not None:
+        cpu.update(trace_cpu_s=c1 - c0, compile_cpu_s=c2 - c1, run_cpu_s=time.process_time() - c3)
     return t1 - t0, t2 - t1, time.perf_counter() - t3
 
 
@@ -72,17 +76,21 @@ def sharing(args):
     ts = cfg.times()
     y1 = nf.simulate_run(cfg, jax.random.PRNGKey(1))[2]
     hyps = cfg.hypotheses_list()
+    cpu = {}
     tr, co, run = _timed(
         lambda y: run_bank(hyps, y, ts, save_every=cfg.save_stride, observed=True).log_evidence,
         y1,
+        cpu,
     )
-    info["bank_default"] = {"trace_s": tr, "compile_s": co, "run_s": run}
+    info["bank_default"] = {"trace_s": tr, "compile_s": co, "run_s": run, **cpu}
     for obs in (True, None):
         name = "shared" if obs else "per_run"
         for R in (1, 32):
-            tr, co, run = _timed(jax.vmap(nfm.run_fn(cfg, observed=obs)), keys(R))
+            cpu = {}
+            tr, co, run = _timed(jax.vmap(nfm.run_fn(cfg, observed=obs)), keys(R), cpu)
             info[f"run_fn_{name}_R{R}"] = {
-                "trace_s": tr, "compile_s": co, "per_run_ms": 1e3 * run / R
+                "trace_s": tr, "compile_s": co, "per_run_ms": 1e3 * run / R,
+                "per_run_cpu_ms": 1e3 * cpu["run_cpu_s"] / R, **cpu,
             }  # fmt: skip
         a, b = info[f"run_fn_{name}_R32"], info[f"run_fn_{name}_R1"]
         info[f"run_fn_{name}_ratio_32_over_1"] = a["per_run_ms"] / b["per_run_ms"]
@@ -94,13 +102,18 @@ def sharing(args):
         name = "shared" if obs else "per_run"
         for R in (1, 128):
             ys = jax.vmap(lambda k: nf.simulate_run(pcfg, k)[2])(keys(R))
+            cpu = {}
             tr, co, run = _timed(
                 jax.vmap(
                     lambda y, o=obs: run_bank(ph, y, pts, save_every=100, observed=o).log_evidence
                 ),
                 ys,
+                cpu,
             )
-            info[f"paper_bank_{name}_R{R}"] = {"compile_s": co, "per_run_ms": 1e3 * run / R}
+            info[f"paper_bank_{name}_R{R}"] = {
+                "compile_s": co, "per_run_ms": 1e3 * run / R,
+                "per_run_cpu_ms": 1e3 * cpu["run_cpu_s"] / R, **cpu,
+            }  # fmt: skip
     info["load_average_end"] = os.getloadavg()
     for k, v in info.items():
         print(f"{k:>32}: {v}")
