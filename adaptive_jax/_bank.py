@@ -287,6 +287,10 @@ class _RegressionCarry(eqx.Module):
     s0_c: Array | None = None  # (p, Mc)
     S_c: Array | None = None  # (p, p, Mc)
     c_c: Array | None = None  # (Mc,)
+    # plain local sums of s00 and s0 inside a sub-block of steps (`_with_local_sums`): one
+    # compensated addition per sub-block instead of one per step on the batched data sums
+    s00_l: Array | None = None  # (Mc,)
+    s0_l: Array | None = None  # (p, Mc)
 
 
 def _init_carry(plan: _Plan, arrs: _Arrays):
@@ -328,6 +332,43 @@ def _cov_matrices(arrs: _Arrays, t, dt):
     return _over_cov(arrs, one)
 
 
+def _regression_cov_step(plan: _Plan, arrs: _Arrays, carry, t, dt, y=None, obs=None):
+    """The data-free half of one regression-path step: P, the regressor columns' recursion X
+    and their sums S and c (the data fields of `carry` pass through untouched).
+
+    Returns the new carry and this step's coefficients of the data column's recursion,
+    (Φ, H_obs, K, Λ⁻¹, Eᵀ): x̂_d ← Φ x̂_d + K e0 with e0 = y_obs − H_obs Φ x̂_d,
+    s00 += e0ᵀ Λ⁻¹ e0, s0 += Eᵀ Λ⁻¹ e0. With `obs` given (True or a boolean (m,)) none of it
+    reads y, so under vmap over records sharing `obs` all of it is computed once per batch;
+    `obs=None` takes the missing components from y's NaNs.
+    """
+    dtype = arrs.log_prior.dtype
+    Phi, Gamma, H, R = (a.astype(dtype) for a in _cov_matrices(arrs, t, dt))
+    zero_chi = jnp.zeros((plan.m,), dtype)
+    if obs is True:
+        Hm, Rm, f = H, R, None
+        nobs = jnp.asarray(plan.m, dtype)
+    else:
+        mask = ~jnp.isnan(y) if obs is None else obs
+        _, Hm, Rm, _, f = kf.mask_observed(mask, jnp.zeros((plan.m,), dtype), H, R, zero_chi)
+        nobs = jnp.sum(f)
+    Pp = kf.predict_cov(carry.P, Phi, Gamma)
+    S, K, logdet = kf.gain(Pp, Hm, Rm)
+    S_inv, _ = kf.spd_solve(S, kf.eye_like(plan.m, S))
+    S_inv = kf.symmetrize(jnp.broadcast_to(S_inv, S.shape))
+    P = kf.joseph_cov(Pp, K, Hm, Rm)
+    B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)
+    B = B if f is None else B * f[:, None]
+    Xp = kf.mm(Phi, carry.X)  # (n, p, Mc)
+    E = B[:, :, None] - kf.mm(Hm, Xp)  # (m, p, Mc)
+    SiE = kf.mm(S_inv, E)
+    ET = kf.mT(E)
+    S_, S_c = _kadd(carry.S, carry.S_c, kf.mm(ET, SiE))
+    c, c_c = _kadd(carry.c, carry.c_c, logdet + nobs * kf.LOG_2PI)
+    new = dataclasses.replace(carry, X=Xp + kf.mm(K, E), P=P, S=S_, c=c, S_c=S_c, c_c=c_c)
+    return new, (Phi, Hm, K, S_inv, ET)
+
+
 def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt, obs=None):
     """One time step of one hypothesis' sub-bank (predict, update, accumulate eq. (5)).
 
@@ -336,6 +377,19 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt, obs=None):
     the regressor columns' recursions depend on obs, not on y: under vmap over records that
     share obs they stay unbatched and are computed once per batch.
     """
+    if plan.kind == "regression":
+        carry, (Phi, Hm, K, S_inv, ET) = _regression_cov_step(plan, arrs, carry, t, dt, y, obs)
+        y0 = y if obs is True else jnp.where(~jnp.isnan(y) if obs is None else obs, y, 0.0)
+        xdp = kf.mv(Phi, carry.xd)  # (n, Mc)
+        e0 = y0[:, None] - kf.mv(Hm, xdp)  # (m, Mc)
+        Sie0 = kf.mv(S_inv, e0)
+        q, r = kf.sum0(e0 * Sie0), kf.mv(ET, Sie0)
+        xd = xdp + kf.mv(K, e0)
+        if carry.s00_l is not None:
+            return dataclasses.replace(carry, xd=xd, s00_l=carry.s00_l + q, s0_l=carry.s0_l + r)
+        s00, s00_c = _kadd(carry.s00, carry.s00_c, q)
+        s0, s0_c = _kadd(carry.s0, carry.s0_c, r)
+        return dataclasses.replace(carry, xd=xd, s00=s00, s0=s0, s00_c=s00_c, s0_c=s0_c)
     dtype = arrs.log_prior.dtype
     Phi, Gamma, H, R = (a.astype(dtype) for a in _cov_matrices(arrs, t, dt))
     zero_chi = jnp.zeros((plan.m,), dtype)
@@ -351,23 +405,6 @@ def _step_one(plan: _Plan, arrs: _Arrays, carry, y, t, dt, obs=None):
     S_inv, _ = kf.spd_solve(S, kf.eye_like(plan.m, S))
     S_inv = kf.symmetrize(jnp.broadcast_to(S_inv, S.shape))
     P = kf.joseph_cov(Pp, K, Hm, Rm)
-    if plan.kind == "regression":
-        B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)
-        B = B if f is None else B * f[:, None]
-        xdp = kf.mv(Phi, carry.xd)  # (n, Mc)
-        Xp = kf.mm(Phi, carry.X)  # (n, p, Mc)
-        e0 = y0[:, None] - kf.mv(Hm, xdp)  # (m, Mc)
-        E = B[:, :, None] - kf.mm(Hm, Xp)  # (m, p, Mc)
-        Sie0 = kf.mv(S_inv, e0)
-        SiE = kf.mm(S_inv, E)
-        ET = kf.mT(E)
-        s00, s00_c = _kadd(carry.s00, carry.s00_c, kf.sum0(e0 * Sie0))
-        s0, s0_c = _kadd(carry.s0, carry.s0_c, kf.mv(ET, Sie0))
-        S_, S_c = _kadd(carry.S, carry.S_c, kf.mm(ET, SiE))
-        c, c_c = _kadd(carry.c, carry.c_c, logdet + nobs * kf.LOG_2PI)
-        return _RegressionCarry(
-            xdp + kf.mv(K, e0), Xp + kf.mm(K, E), P, s00, s0, S_, c, s00_c, s0_c, S_c, c_c
-        )
     if plan.linear:  # χ per node from the precomputed coefficients: p multiply-adds
         B = arrs.model.linear_chi()[0](_theta_any(arrs), t).astype(dtype)  # (m, p)
         chi = jnp.zeros((plan.m, plan.Mc, plan.Mm), dtype)
@@ -397,9 +434,12 @@ def _node_loglik(plan: _Plan, arrs: _Arrays, carry) -> Float[Array, "Mc Mm"]:
     if plan.kind == "regression":
         G = arrs.G  # (p, Mc, Mm); the quadratic form unrolled over the p regressors
         s0 = _ksum(carry.s0, carry.s0_c)
+        s00 = _ksum(carry.s00, carry.s00_c)
+        if carry.s00_l is not None:  # inside a sub-block (the probability floor reads it)
+            s0, s00 = s0 + carry.s0_l, s00 + carry.s00_l
         S = _ksum(carry.S, carry.S_c)
         # the quadratic form (of order T) before c (of order T log σ²): its digits first
-        acc = jnp.broadcast_to(_ksum(carry.s00, carry.s00_c)[:, None], arrs.log_prior.shape)
+        acc = jnp.broadcast_to(s00[:, None], arrs.log_prior.shape)
         for i in range(plan.p):
             acc = acc - 2 * G[i] * s0[i][:, None]
             for j in range(plan.p):
@@ -449,41 +489,49 @@ def _node_logw(plan: _Plan, arrs: _Arrays, carry):
 
 
 def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
-    # The moments are two contractions over the (Mc, Mm) nodes, of the stacked per-node
-    # values (first moments) and of their centred deviations (second moments, two-pass for
-    # float32): a handful of passes over the nodes instead of one reduction per entry.
+    # Every grid parameter varies along one side of the (Mc, Mm) layout only (a covariance
+    # parameter with c, a mean parameter with m), so its moments need the marginal weights
+    # on that side and, between the two sides, one contraction μ d_m per pair; on the
+    # regression path the mixture moments of the state follow from per-covariance-node
+    # contractions of μ with the regression coefficients (`_regression_state_moments`).
+    # Deviations are centred before they are squared (two-pass, for float32).
     logw, ok = _node_logw(plan, arrs, carry)
     # (Mc, Mm), sums to 1; NaN everywhere when no node is usable (every filter failed), so
     # that θ and x read NaN, not a confident 0 ± 0
     mu, logZ = normalise_log_weights(logw)
-    xs, Ps = _node_means(plan, arrs, carry)
-    # failed nodes carry weight 0 but may hold NaN states: keep 0 × NaN out of the sums
-    xs = jnp.where(ok, xs, 0.0)
-    Ps = jnp.where(jnp.any(ok, 1), Ps, 0.0)
-    feats = []
-    for vals, trig, period in zip(arrs.node_values, arrs.node_trig, plan.periods, strict=True):
-        feats.extend([vals] if period is None else list(trig))
-    feats.extend(xs[i] for i in range(plan.n))
-    first = _moments(mu, feats)
+    mu_c, mu_m = jnp.sum(mu, 1), jnp.sum(mu, 0)
     means, sds, devs = {}, {}, []
-    pos = 0
-    for k, vals, period in zip(plan.names, arrs.node_values, plan.periods, strict=True):
+    for i, (k, vals, trig, period) in enumerate(
+        zip(plan.names, arrs.node_values, arrs.node_trig, plan.periods, strict=True)
+    ):
+        on_c = i in plan.cov_axes
+        wts = mu_c if on_c else mu_m
+
+        def side(a, on_c=on_c):
+            return a[:, 0] if on_c else a[0, :]
+
+        v = side(vals)
         if period is None:
-            mean = first[pos]
-            dev = vals - mean
-            pos += 1
+            mean = _dot(wts, v)
+            dev = v - mean
         else:
-            mean = jnp.arctan2(first[pos], first[pos + 1]) * (period / (2 * math.pi))
-            dev = _wrap(vals - mean, period)
-            pos += 2
+            mean = jnp.arctan2(_dot(wts, side(trig[0])), _dot(wts, side(trig[1])))
+            mean = mean * (period / (2 * math.pi))
+            dev = _wrap(v - mean, period)
         means[k] = mean
-        devs.append(dev)
-    x_mean = first[pos:] if plan.n else jnp.zeros(0, mu.dtype)
-    d = len(devs)
-    full = _weighted_cov(mu, devs + [xs[i] - x_mean[i] for i in range(plan.n)])
-    cov = full[:d, :d]
+        devs.append((on_c, dev))
+    cov = _side_cov(mu, mu_c, mu_m, devs)
     for i, k in enumerate(plan.names):
         sds[k] = jnp.sqrt(jnp.maximum(cov[i, i], 0.0))
+    # failed nodes carry weight 0 but may hold NaN states: keep 0 × NaN out of the sums
+    okc = jnp.any(ok, 1)
+    Ps = jnp.where(okc, carry.P, 0.0)
+    if plan.kind == "regression":
+        x_mean, x_cov = _regression_state_moments(plan, arrs, carry, mu, mu_c, okc)
+    else:
+        xs = jnp.where(ok, carry.x, 0.0)
+        x_mean = _moments(mu, [xs[i] for i in range(plan.n)])
+        x_cov = _weighted_cov(mu, [xs[i] - x_mean[i] for i in range(plan.n)])
     marg = {}
     if plan.product:
         order = plan.cov_axes + plan.mean_axes
@@ -491,13 +539,8 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
         for pos_, axis in enumerate(order):
             others = tuple(j for j in range(len(order)) if j != pos_)
             marg[plan.names[axis]] = jnp.sum(grid, axis=others)
-    mu_c = jnp.sum(mu, 1)
-    x_cov = full[d:, d:] + jnp.reshape(
-        jnp.stack([jnp.sum(mu_c * Ps[i, j]) for i in range(plan.n) for j in range(plan.n)])
-        if plan.n
-        else jnp.zeros(0, mu.dtype),
-        (plan.n, plan.n),
-    )
+    if plan.n:
+        x_cov = x_cov + jnp.sum(mu_c * Ps, -1)
     lw = None
     if save_nodes:
         lw = _to_grid_order(plan, logw - logZ)
@@ -505,6 +548,56 @@ def _summarise(plan: _Plan, arrs: _Arrays, carry, save_nodes: bool):
     return HypothesisSummary(
         logZ, means, sds, cov, marg, x_mean, kf.symmetrize(x_cov), lw, nonfinite
     )
+
+
+def _dot(a, b):
+    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
+def _side_cov(mu, mu_c, mu_m, devs):
+    """Σ μ d_i d_j over the nodes for deviations d_i given on one side each: (on_c, (Mc,))
+    or (False, (Mm,)); same side: one weighted sum, across: d_cᵀ μ d_m."""
+    d = len(devs)
+    if d == 0:
+        return jnp.zeros((0, 0), mu.dtype)
+    rows = [[None] * d for _ in range(d)]
+    hp = jax.lax.Precision.HIGHEST
+    for i, (ci, di) in enumerate(devs):
+        for j in range(i, d):
+            cj, dj = devs[j]
+            if ci == cj:
+                val = _dot(mu_c if ci else mu_m, di * dj)
+            elif ci:
+                val = _dot(di, jnp.matmul(mu, dj, precision=hp))
+            else:
+                val = _dot(dj, jnp.matmul(mu, di, precision=hp))
+            rows[i][j] = rows[j][i] = val
+    return jnp.stack([jnp.stack(r) for r in rows])
+
+
+def _regression_state_moments(plan: _Plan, arrs: _Arrays, carry, mu, mu_c, okc):
+    """Mixture mean and spread of the node state means x_cm = x̂_d,c − X_c g_cm (eq. (8)
+    without the Σ μ P term), from per-covariance-node contractions over the mean nodes:
+    ḡ_c = Σ_m μ_cm g_cm / μ_c, x̄_c = x̂_d,c − X_c ḡ_c, x̄ = Σ_c μ_c x̄_c and
+    Σ_cm μ_cm (x_cm − x̄)(x_cm − x̄)ᵀ = Σ_c μ_c (x̄_c − x̄)(x̄_c − x̄)ᵀ + Σ_c X_c M_c X_cᵀ with
+    M_c = Σ_m μ_cm (g_cm − ḡ_c)(g_cm − ḡ_c)ᵀ (both terms sums of centred squares)."""
+    xd = jnp.where(okc, carry.xd, 0.0)  # (n, Mc)
+    X = jnp.where(okc, carry.X, 0.0)  # (n, p, Mc)
+    G = arrs.G  # (p, Mc, Mm)
+    p = plan.p
+    safe = jnp.where(mu_c > 0, mu_c, 1.0)
+    gbar = jnp.stack([jnp.sum(mu * G[k], 1) for k in range(p)]) / safe if p else G[:, :, 0]
+    xc = xd - kf.mv(X, gbar)  # (n, Mc)
+    x_mean = jnp.stack([_dot(mu_c, xc[i]) for i in range(plan.n)])
+    a = xc - x_mean[:, None]
+    dg = [G[k] - gbar[k][:, None] for k in range(p)]
+    M = (
+        jnp.stack([jnp.stack([jnp.sum(mu * dg[k] * dg[l], 1) for l in range(p)]) for k in range(p)])
+        if p
+        else jnp.zeros((0, 0) + mu_c.shape, mu.dtype)
+    )
+    spread = jnp.sum(mu_c * a[:, None] * a[None, :] + kf.mm(kf.mm(X, M), kf.mT(X)), -1)
+    return x_mean, spread
 
 
 def _moments(mu, feats):
@@ -774,6 +867,7 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, ob
     `obs`: None (NaN = missing), True (complete record) or a boolean (T, m) of observed
     components (see `_step_one`)."""
     T = ys.shape[0]
+    plans = state.plans
     # the scan carries only the arrays: a model may hold callables (LinearGaussian)
     state, static = eqx.partition(state, eqx.is_array)
     scanned = obs is not None and obs is not True
@@ -783,8 +877,21 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, ob
         o = inp[3] if scanned else obs
         return eqx.filter(_advance(eqx.combine(st, static), y, t, dt, o), eqx.is_array), None
 
-    def block(st, inp):
+    local = any(p.kind == "regression" for p in plans)
+
+    def sub_block(st, inp):
+        st = eqx.tree_at(lambda s: s.carries, st, _with_local_sums(st.carries, True))
         st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
+        return eqx.tree_at(lambda s: s.carries, st, _with_local_sums(st.carries, False)), None
+
+    def block(st, inp):
+        L = inp[0].shape[0]
+        sub = _sub_length(L) if local else None
+        if sub is None:
+            st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
+        else:  # the data sums in sub-blocks (`_with_local_sums`)
+            parts = jax.tree.map(lambda a: a.reshape((L // sub, sub) + a.shape[1:]), inp)
+            st, _ = jax.lax.scan(sub_block, st, parts)
         st = eqx.combine(st, static)
         summ = bank_summary(st)
         st = _observe_decision(st, summ.probabilities)
@@ -805,6 +912,42 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, ob
         outs.append(summ)
     summ = jax.tree.map(lambda *a: jnp.concatenate(a), *outs) if len(outs) > 1 else outs[0]
     return eqx.combine(state, static), summ
+
+
+# Sub-blocks of the regression path's data sums: within one, s00 and s0 add plainly into
+# local sums (≤ _SUB_MAX terms), which join the running sums in one compensated addition
+_SUB_MIN, _SUB_MAX = 8, 256
+
+
+def _sub_length(steps: int) -> int | None:
+    """Sub-block length for blocks of `steps` steps (its largest divisor in [_SUB_MIN,
+    _SUB_MAX]), or None when it has none (then every step's addition is compensated)."""
+    for d in range(min(steps, _SUB_MAX), _SUB_MIN - 1, -1):
+        if steps % d == 0:
+            return d
+    return None
+
+
+def _with_local_sums(carries, on: bool):
+    """Regression carries with (on) zero local sums of s00 and s0 for a sub-block, or (off)
+    with their local sums folded into the running sums and dropped."""
+    out = []
+    for c in carries:
+        if not isinstance(c, _RegressionCarry):
+            out.append(c)
+        elif on:
+            out.append(
+                dataclasses.replace(c, s00_l=jnp.zeros_like(c.s00), s0_l=jnp.zeros_like(c.s0))
+            )
+        else:
+            s00, s00_c = _kadd(c.s00, c.s00_c, c.s00_l)
+            s0, s0_c = _kadd(c.s0, c.s0_c, c.s0_l)
+            out.append(
+                dataclasses.replace(
+                    c, s00=s00, s0=s0, s00_c=s00_c, s0_c=s0_c, s00_l=None, s0_l=None
+                )
+            )
+    return tuple(out)
 
 
 def _saved_indices(T: int, save_every: int) -> np.ndarray:

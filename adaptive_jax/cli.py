@@ -352,6 +352,11 @@ def _montecarlo_parser(sub):
     )
     q.add_argument("--resume", action="store_true", help="continue the study in --out")
     q.add_argument(
+        "--baselines",
+        action="store_true",
+        help="also the adaptive-KF baselines and the KFs tuned to sigma_w x 0.1, x 10 per run",
+    )
+    q.add_argument(
         "--distributed",
         action="store_true",
         help="several processes / hosts on jax.distributed, their coordinator, count and "
@@ -410,6 +415,7 @@ def montecarlo(args) -> int:
             out=args.out,
             resume=args.resume,
             progress=Progress("runs", quiet=args.quiet),
+            baselines=args.baselines,
         )
     except (ValueError, RuntimeError) as err:
         raise SystemExit(f"error: {err}") from err
