@@ -230,9 +230,22 @@ def north_finding(args) -> int:
             "adaptive_sd_deg": runs["sd_deg"][0],
             "lsq_error_deg": runs["lsq_error_deg"][0],
             "lsq_trend_error_deg": runs["lsq_trend_error_deg"][0],
+            "probabilities": runs["probabilities"][0],
+            "names": list(names),
+            "threshold": 0.99,  # run_bank's default, which the job uses
         }
+        step0 = int(runs["decision_step"][0])
+        if step0 >= 0:
+            real["decision_time_s"] = (step0 + 1) * cfg.dt_s
         truth = cfg.drift if cfg.sensor is None else f"sensor {cfg.sensor['structure']}"
-        north_finding_figure(args.plot, real, summary, title=f"North finding, true drift: {truth}")
+        cap = (
+            f"{args.runs} runs, {cfg.duration_s:g} s at {1 / cfg.dt_s:g} Hz, ω {cfg.omega_deg_s:g} "
+            f"deg/s, latitude {cfg.latitude_deg:g} deg, σ_v {cfg.sigma_v:g} deg/s, grid "
+            f"{cfg.n_heading} K × {cfg.n_sigma_w} σ_w, seed {args.seed}"
+        )
+        north_finding_figure(
+            args.plot, real, summary, title=f"North finding, true drift: {truth}", caption_text=cap
+        )
         print(f"figure written to {args.plot}")
     if args.json:
         out = {

@@ -14,34 +14,71 @@ def _pyplot():
     return plt
 
 
-def north_finding_figure(path, realisation: dict, summary: dict, title: str = ""):
-    """Left: one realisation (measurements, error-free signal, drift). Middle: heading errors of
-    LSQ and of the adaptive estimate with its computed ±SD band, same run. Right: over all
-    runs, RMSE and RMS computed SD against the Cramér–Rao bound."""
+def north_finding_figure(
+    path, realisation: dict, summary: dict, title: str = "", caption_text: str = ""
+):
+    """The paper's Fig. 1 and more, in four panels with letters, saved to `path` (None:
+    the figure is returned instead).
+
+    (a) one realisation: measurements, error-free signal A cos(ωt + K), bias plus drift.
+    (b) the same run's heading errors of LSQ and of the adaptive estimate with its computed
+    ±SD band, on a log time axis and a symmetric-log error axis, so the first seconds
+    (errors of tens of degrees) and the end (hundredths) are both readable.
+    (c) the same run's hypothesis probabilities over time (`realisation["probabilities"]`
+    (S, K) with `realisation["names"]`) and the decision moment (`decision_time_s`), when given.
+    (d) over all runs: RMSE and RMS computed SD against the Cramér–Rao bound and the other
+    estimators in `summary`. `caption_text`: a line with the settings under the panels."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8), constrained_layout=True)
+    has_p = realisation.get("probabilities") is not None
+    fig, axes = plt.subplots(2, 2, figsize=(13, 8.6), constrained_layout=True)
+    axes = axes.ravel()
     ax = axes[0]
-    t = realisation["t_s"]
+    t = np.asarray(realisation["t_s"])
     ax.plot(t, realisation["y"], lw=0.3, color="0.6", label="measurement y")
     ax.plot(t, realisation["signal"], lw=0.8, color="C0", label="signal A cos(ωt + K)")
     ax.plot(t, realisation["bias_plus_drift"], lw=1.2, color="C3", label="bias + drift d + ξ")
-    ax.set(xlabel="t, s", ylabel="deg/s", title="one realisation")
+    ax.set(xlabel="t, s", ylabel="angular rate, deg/s", title="one realisation")
     ax.legend(loc="upper right", fontsize=8)
 
     ax = axes[1]
-    ts = realisation["saved_t_s"]
-    sd = realisation["adaptive_sd_deg"]
-    ax.fill_between(ts, -sd, sd, color="C2", alpha=0.25, label="adaptive ±SD (computed)")
+    ts = np.asarray(realisation["saved_t_s"], dtype=float)
+    sd = np.asarray(realisation["adaptive_sd_deg"], dtype=float)
+    ax.fill_between(ts, -sd, sd, color="C2", alpha=0.25, lw=0, label="adaptive ±SD (computed)")
     ax.plot(ts, realisation["adaptive_error_deg"], color="C2", label="adaptive")
-    ax.plot(ts, realisation["lsq_error_deg"], color="C1", label="LSQ [cos, sin, 1]")
-    ax.plot(ts, realisation["lsq_trend_error_deg"], color="C4", label="LSQ [cos, sin, 1, t]")
+    ax.plot(ts, realisation["lsq_error_deg"], color="C1", lw=0.9, label="LSQ [cos, sin, 1]")
+    ax.plot(
+        ts, realisation["lsq_trend_error_deg"], color="C4", lw=0.9, label="LSQ [cos, sin, 1, t]"
+    )
     ax.axhline(0, color="k", lw=0.5)
-    lim = 4 * np.nanmax(np.abs(sd[len(sd) // 10 :])) if len(sd) > 10 else 30
-    ax.set_ylim(-lim, lim)
-    ax.set(xlabel="t, s", ylabel="heading error, deg", title="heading error, same run")
-    ax.legend(loc="upper right", fontsize=8)
+    fin = sd[np.isfinite(sd) & (sd > 0)]
+    # linear within a few final SDs, logarithmic beyond: the whole ±180° range fits
+    ax.set_yscale("symlog", linthresh=max(float(np.min(fin)) * 2 if fin.size else 1.0, 1e-3))
+    ax.set_ylim(-200, 200)
+    if ts.size and ts[0] > 0:
+        ax.set_xscale("log")
+    ax.set(xlabel="t, s (log scale)", ylabel="heading error, deg (symmetric log)",
+           title="heading error, same run")  # fmt: skip
+    ax.legend(loc="lower left", fontsize=8)
 
     ax = axes[2]
+    if has_p:
+        names = list(
+            realisation.get("names")
+            or [f"h{k}" for k in range(np.shape(realisation["probabilities"])[1])]
+        )
+        plot_probabilities(
+            ax, ts, realisation["probabilities"], names,
+            decision_time=realisation.get("decision_time_s"),
+            threshold=realisation.get("threshold"),
+            xlabel="t, s (log scale)", logx=bool(ts.size and ts[0] > 0),
+        )  # fmt: skip
+        ax.set_title("hypothesis probabilities, same run")
+    else:
+        ax.text(0.5, 0.5, "no hypothesis probabilities given", ha="center", va="center",
+                transform=ax.transAxes)  # fmt: skip
+        ax.set_axis_off()
+
+    ax = axes[3]
     ts = summary["time_s"]
     ax.semilogy(ts, summary["adaptive_rmse_deg"], color="C2", label="adaptive RMSE")
     ax.semilogy(ts, summary["adaptive_rms_sd_deg"], "--", color="C2", label="adaptive RMS SD")
@@ -49,13 +86,18 @@ def north_finding_figure(path, realisation: dict, summary: dict, title: str = ""
     ax.semilogy(ts, summary["lsq_trend_rmse_deg"], color="C4", label="LSQ with trend RMSE")
     ax.semilogy(ts, summary["bound_deg"], color="k", lw=1, label="Cramér–Rao bound")
     _other_estimators(ax, ts, summary)
-    ax.set(xlabel="t, s", ylabel="deg", title=f"over {summary['runs']} runs")
+    ax.set(xlabel="t, s", ylabel="heading RMSE / SD, deg", title=f"over {summary['runs']} runs")
     ax.set_ylim(bottom=max(0.3 * np.nanmin(summary["bound_deg"]), 1e-3))
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper right", fontsize=7, ncol=2)
+    panel_letters(axes)
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=110)
+    caption(fig, caption_text)
+    if path is None:
+        return fig
+    fig.savefig(path, dpi=100)
     plt.close(fig)
+    return None
 
 
 # every estimator side by side: exact (error analysis) dotted, Monte Carlo solid
@@ -181,3 +223,229 @@ def state_band(ax, t, mean, cov, weights, *, truth=None, label="", color="C0"):
     if truth is not None:
         ax.plot(t, np.asarray(truth, dtype=float), color="k", lw=0.7, label="truth")
     return v, sd
+
+
+# ---------------------------------------------------------------------------------------
+# axis-level helpers for bank results (used by the CLI's figures and the notebooks)
+
+_LETTERS = "abcdefghijklmnopqrstuvwxyz"
+
+
+def panel_letters(axes, *, start: int = 0):
+    """Write (a), (b), … at the top left of each axis, outside the plotting area (above the
+    title line, so it never covers data). Returns the axes as a flat list."""
+    flat = list(np.ravel(np.asarray(axes, dtype=object)))
+    for i, ax in enumerate(flat):
+        ax.set_title(f"({_LETTERS[(start + i) % 26]})", loc="left", fontweight="bold", fontsize=10)
+    return flat
+
+
+def caption(fig, text: str, *, fontsize: float = 8):
+    """A caption line with the settings under the panels (`fig.supxlabel`, so constrained
+    layout makes room for it instead of overlapping the axes' labels)."""
+    if text:
+        fig.supxlabel(text, fontsize=fontsize, color="0.25")
+    return fig
+
+
+def _np(x, name: str, ndim: int) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimension(s), got shape {a.shape}")
+    return a
+
+
+def plot_probabilities(
+    ax,
+    t,
+    probabilities,
+    names,
+    *,
+    decision_time=None,
+    threshold: float | None = None,
+    xlabel: str = "t, s",
+    logx: bool = False,
+):
+    """Hypothesis probabilities P(h_k | Y_i) over time on `ax` (one line per hypothesis),
+    the decision threshold as a dotted line and the decision moment (the first saved time the
+    top probability passes it, e.g. from `BankResult.decision_step`) as a vertical line.
+
+    t (S,); probabilities (S, K); names K labels. ValueError when the shapes disagree."""
+    t = _np(t, "t", 1)
+    p = _np(probabilities, "probabilities", 2)
+    names = list(names)
+    if p.shape != (t.shape[0], len(names)):
+        raise ValueError(
+            f"probabilities must be (len(t), len(names)) = ({t.shape[0]}, {len(names)}), "
+            f"got {p.shape}"
+        )
+    for k, n in enumerate(names):
+        ax.plot(t, p[:, k], color=f"C{k}", lw=1.3, label=f"P({n} | Y)")
+    if threshold is not None:
+        ax.axhline(threshold, color="0.4", ls=":", lw=0.9, label=f"threshold {threshold:g}")
+    if decision_time is not None and np.isfinite(decision_time):
+        ax.axvline(
+            decision_time, color="k", ls="--", lw=0.9, label=f"decision {decision_time:.3g} s"
+        )
+    if logx:
+        ax.set_xscale("log")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set(xlabel=xlabel, ylabel="probability", title="hypothesis probabilities")
+    ax.legend(fontsize=7, loc="center right")
+    return ax
+
+
+def plot_theta(
+    ax,
+    t,
+    mean,
+    sd,
+    *,
+    truth=None,
+    label: str = "θ",
+    unit: str = "",
+    color: str = "C0",
+    logy: bool = False,
+    logx: bool = False,
+    xlabel: str = "t, s",
+):
+    """A parameter's posterior mean E[θ | Y_i] ± SD over time (eq. (7)) with the true value
+    as a horizontal line when given. t, mean, sd (S,). With `logy` the band is drawn as
+    mean·exp(±SD/mean) (the same relative width, never below zero)."""
+    t = _np(t, "t", 1)
+    m = _np(mean, "mean", 1)
+    s = _np(sd, "sd", 1)
+    if not (m.shape == s.shape == t.shape):
+        raise ValueError(f"t, mean and sd must have one shape, got {t.shape}, {m.shape}, {s.shape}")
+    if logy:
+        r = np.exp(s / np.where(m > 0, m, np.nan))
+        lo, hi = m / r, m * r
+    else:
+        lo, hi = m - s, m + s
+    ax.fill_between(t, lo, hi, color=color, alpha=0.25, lw=0, label="± SD")
+    ax.plot(t, m, color=color, lw=1.2, label=f"posterior mean of {label}")
+    if truth is not None:
+        ax.axhline(float(truth), color="k", lw=0.8, ls="--", label=f"true {label}")
+    if logy:
+        ax.set_yscale("log")
+    if logx:
+        ax.set_xscale("log")
+    ax.set(xlabel=xlabel, ylabel=f"{label}, {unit}" if unit else label)
+    ax.legend(fontsize=7, loc="best")
+    return ax
+
+
+def plot_grid_weights(
+    ax,
+    x_values,
+    y_values,
+    weights,
+    *,
+    truth=None,
+    xlabel: str = "",
+    ylabel: str = "",
+    logx: bool = False,
+    logy: bool = False,
+    decades: float = 4.0,
+):
+    """The grid's node weights μ_i^j (eq. (6)) over a 2-D product grid, as log10 of the
+    weight relative to the largest, clipped `decades` below it (a posterior that has
+    collapsed onto a few nodes stays visible). x_values (nx,), y_values (ny,), weights
+    (nx, ny) (axis order of the grid); truth (x, y) marked with a star. Returns the image."""
+    x = _np(x_values, "x_values", 1)
+    y = _np(y_values, "y_values", 1)
+    w = _np(weights, "weights", 2)
+    if w.shape != (x.shape[0], y.shape[0]):
+        raise ValueError(
+            f"weights must be (len(x), len(y)) = {(x.shape[0], y.shape[0])}, got {w.shape}"
+        )
+    with np.errstate(divide="ignore"):
+        lw = np.log10(np.maximum(w, 0.0) / np.max(w))
+    im = ax.pcolormesh(
+        _edges(x, logx), _edges(y, logy), np.maximum(lw, -decades).T, cmap="viridis",
+        vmin=-decades, vmax=0.0, shading="flat",
+    )  # fmt: skip
+    if truth is not None:
+        ax.plot([truth[0]], [truth[1]], marker="*", color="r", ms=12, ls="", label="truth")
+        ax.legend(fontsize=7, loc="upper right")
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set(xlabel=xlabel, ylabel=ylabel)
+    ax.figure.colorbar(im, ax=ax, label="log10(weight / max weight)")
+    return im
+
+
+def _edges(v: np.ndarray, log: bool) -> np.ndarray:
+    """Cell edges around node values (midpoints; in log space for a log axis)."""
+    u = np.log(v) if log else v
+    if u.shape[0] == 1:
+        e = np.array([u[0] - 0.5, u[0] + 0.5])
+    else:
+        mid = 0.5 * (u[1:] + u[:-1])
+        e = np.concatenate([[2 * u[0] - mid[0]], mid, [2 * u[-1] - mid[-1]]])
+    return np.exp(e) if log else e
+
+
+def plot_accuracy(
+    ax,
+    t,
+    rmse,
+    rms_sd=None,
+    *,
+    bound=None,
+    label: str = "",
+    unit: str = "",
+    color: str = "C0",
+    bound_label: str = "Cramér–Rao bound",
+    xlabel: str = "t, s",
+    logx: bool = False,
+):
+    """Monte Carlo accuracy: RMSE over runs (solid) and the RMS of the computed SD (dashed)
+    on a log scale, with a bound (black) when given. All (S,)."""
+    t = _np(t, "t", 1)
+    ax.semilogy(t, _np(rmse, "rmse", 1), color=color, lw=1.3, label=f"{label} RMSE".strip())
+    if rms_sd is not None:
+        ax.semilogy(t, _np(rms_sd, "rms_sd", 1), "--", color=color, lw=1.1,
+                    label=f"{label} RMS computed SD".strip())  # fmt: skip
+    if bound is not None:
+        ax.semilogy(t, _np(bound, "bound", 1), color="k", lw=0.9, label=bound_label)
+    if logx:
+        ax.set_xscale("log")
+    ax.set(xlabel=xlabel, ylabel=unit or "error")
+    ax.legend(fontsize=7, loc="best")
+    return ax
+
+
+def plot_calibration(ax, t, ratio, lo=None, hi=None, *, label: str = "", color: str = "C0",
+                     ylabel: str = "RMSE / RMS computed SD", xlabel: str = "t, s"):  # fmt: skip
+    """Calibration: RMSE / RMS computed SD over time (1 = the computed SD is right) with its
+    Monte Carlo interval [lo, hi] shaded when given. All (S,)."""
+    t = _np(t, "t", 1)
+    r = _np(ratio, "ratio", 1)
+    if lo is not None and hi is not None:
+        ax.fill_between(t, _np(lo, "lo", 1), _np(hi, "hi", 1), color=color, alpha=0.2, lw=0,
+                        label="95 % Monte Carlo interval")  # fmt: skip
+    ax.plot(t, r, color=color, lw=1.2, label=label or "ratio")
+    ax.axhline(1.0, color="k", lw=0.7)
+    top = np.nanmax(np.concatenate([r, np.atleast_1d(hi) if hi is not None else r]))
+    ax.set_ylim(0, max(2.0, min(1.15 * top, 5.0)) if np.isfinite(top) else 2.0)
+    ax.set(xlabel=xlabel, ylabel=ylabel)
+    ax.legend(fontsize=7, loc="best")
+    return ax
+
+
+def plot_nees(ax, t, nees, dof: int, runs: int, *, xlabel: str = "t, s", color: str = "C0"):
+    """Mean NEES over `runs` runs against its 95 % interval for a consistent estimator:
+    runs·NEES ~ χ²(runs·dof), so the mean lies in [χ²_{0.025}, χ²_{0.975}](runs·dof) / runs."""
+    from scipy.stats import chi2
+
+    t = _np(t, "t", 1)
+    lo, hi = chi2.ppf([0.025, 0.975], runs * dof) / runs
+    ax.plot(t, _np(nees, "nees", 1), color=color, lw=1.2, label="mean NEES")
+    ax.axhspan(lo, hi, color="0.7", alpha=0.4, lw=0, label=f"95 % interval ({runs} runs)")
+    ax.axhline(dof, color="k", lw=0.7)
+    ax.set(xlabel=xlabel, ylabel=f"NEES (dimension {dof})")
+    ax.legend(fontsize=7, loc="best")
+    return ax
