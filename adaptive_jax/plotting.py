@@ -6,9 +6,12 @@ import numpy as np
 
 
 def _pyplot():
+    import sys
+
     import matplotlib
 
-    matplotlib.use("Agg", force=False)
+    if "matplotlib.pyplot" not in sys.modules:  # a notebook's inline backend stays as it is
+        matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     return plt
@@ -50,15 +53,12 @@ def north_finding_figure(
         ts, realisation["lsq_trend_error_deg"], color="C4", lw=0.9, label="LSQ [cos, sin, 1, t]"
     )
     ax.axhline(0, color="k", lw=0.5)
-    fin = sd[np.isfinite(sd) & (sd > 0)]
-    # linear within a few final SDs, logarithmic beyond: the whole ±180° range fits
-    ax.set_yscale("symlog", linthresh=max(float(np.min(fin)) * 2 if fin.size else 1.0, 1e-3))
-    ax.set_ylim(-200, 200)
+    _symlog_degrees(ax, sd)
     if ts.size and ts[0] > 0:
         ax.set_xscale("log")
     ax.set(xlabel="t, s (log scale)", ylabel="heading error, deg (symmetric log)",
            title="heading error, same run")  # fmt: skip
-    ax.legend(loc="lower left", fontsize=8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=4, fontsize=8)
 
     ax = axes[2]
     if has_p:
@@ -98,6 +98,21 @@ def north_finding_figure(
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return None
+
+
+def _symlog_degrees(ax, sd):
+    """A ±180° error axis, linear below a power of ten under the smallest SD and logarithmic
+    above it, ticked at 0 and ±powers of ten only (no crowded labels at the threshold)."""
+    fin = np.asarray(sd, dtype=float)
+    fin = fin[np.isfinite(fin) & (fin > 0)]
+    lin = 10.0 ** np.floor(np.log10(np.min(fin))) if fin.size else 1.0
+    lin = float(min(max(lin, 1e-3), 10.0))
+    ax.set_yscale("symlog", linthresh=lin, linscale=0.5)
+    ax.set_ylim(-200, 200)
+    pos = [v for v in (1e-3, 1e-2, 0.1, 1.0, 10.0, 100.0) if v >= lin]
+    ax.set_yticks([-v for v in pos[::-1]] + [0.0] + pos)
+    ax.set_yticklabels([f"{-v:g}" for v in pos[::-1]] + ["0"] + [f"{v:g}" for v in pos])
+    ax.minorticks_off()
 
 
 # every estimator side by side: exact (error analysis) dotted, Monte Carlo solid
@@ -232,11 +247,15 @@ _LETTERS = "abcdefghijklmnopqrstuvwxyz"
 
 
 def panel_letters(axes, *, start: int = 0):
-    """Write (a), (b), … at the top left of each axis, outside the plotting area (above the
-    title line, so it never covers data). Returns the axes as a flat list."""
+    """Letter the panels (a), (b), …: each axis' title becomes "(a) title", left-aligned (one
+    line, so a long title cannot run into its letter). Call it after the titles are set.
+    Returns the axes as a flat list."""
     flat = list(np.ravel(np.asarray(axes, dtype=object)))
     for i, ax in enumerate(flat):
-        ax.set_title(f"({_LETTERS[(start + i) % 26]})", loc="left", fontweight="bold", fontsize=10)
+        title = ax.get_title() or ax.get_title(loc="left")
+        ax.set_title("")
+        letter = f"({_LETTERS[(start + i) % 26]})"
+        ax.set_title(f"{letter} {title}".strip(), loc="left", fontsize=10)
     return flat
 
 
@@ -291,7 +310,7 @@ def plot_probabilities(
         ax.set_xscale("log")
     ax.set_ylim(-0.03, 1.03)
     ax.set(xlabel=xlabel, ylabel="probability", title="hypothesis probabilities")
-    ax.legend(fontsize=7, loc="center right")
+    ax.legend(fontsize=7, loc="best")
     return ax
 
 
@@ -419,14 +438,15 @@ def plot_accuracy(
 
 
 def plot_calibration(ax, t, ratio, lo=None, hi=None, *, label: str = "", color: str = "C0",
-                     ylabel: str = "RMSE / RMS computed SD", xlabel: str = "t, s"):  # fmt: skip
+                     ylabel: str = "RMSE / RMS computed SD", xlabel: str = "t, s",
+                     interval_label: str | None = "95 % Monte Carlo interval"):  # fmt: skip
     """Calibration: RMSE / RMS computed SD over time (1 = the computed SD is right) with its
     Monte Carlo interval [lo, hi] shaded when given. All (S,)."""
     t = _np(t, "t", 1)
     r = _np(ratio, "ratio", 1)
     if lo is not None and hi is not None:
         ax.fill_between(t, _np(lo, "lo", 1), _np(hi, "hi", 1), color=color, alpha=0.2, lw=0,
-                        label="95 % Monte Carlo interval")  # fmt: skip
+                        label=interval_label)  # fmt: skip
     ax.plot(t, r, color=color, lw=1.2, label=label or "ratio")
     ax.axhline(1.0, color="k", lw=0.7)
     top = np.nanmax(np.concatenate([r, np.atleast_1d(hi) if hi is not None else r]))
@@ -436,16 +456,21 @@ def plot_calibration(ax, t, ratio, lo=None, hi=None, *, label: str = "", color: 
     return ax
 
 
-def plot_nees(ax, t, nees, dof: int, runs: int, *, xlabel: str = "t, s", color: str = "C0"):
+def plot_nees(ax, t, nees, dof: int, runs: int, *, xlabel: str = "t, s", color: str = "C0",
+              label: str = "mean NEES", interval: bool = True, logy: bool = False):  # fmt: skip
     """Mean NEES over `runs` runs against its 95 % interval for a consistent estimator:
-    runs·NEES ~ χ²(runs·dof), so the mean lies in [χ²_{0.025}, χ²_{0.975}](runs·dof) / runs."""
+    runs·NEES ~ χ²(runs·dof), so the mean lies in [χ²_{0.025}, χ²_{0.975}](runs·dof) / runs.
+    `interval=False` draws the curve only (for a second estimator on the same axis)."""
     from scipy.stats import chi2
 
     t = _np(t, "t", 1)
     lo, hi = chi2.ppf([0.025, 0.975], runs * dof) / runs
-    ax.plot(t, _np(nees, "nees", 1), color=color, lw=1.2, label="mean NEES")
-    ax.axhspan(lo, hi, color="0.7", alpha=0.4, lw=0, label=f"95 % interval ({runs} runs)")
-    ax.axhline(dof, color="k", lw=0.7)
+    ax.plot(t, _np(nees, "nees", 1), color=color, lw=1.2, label=label)
+    if interval:
+        ax.axhspan(lo, hi, color="0.7", alpha=0.4, lw=0, label=f"95 % interval ({runs} runs)")
+        ax.axhline(dof, color="k", lw=0.7)
+    if logy:
+        ax.set_yscale("log")
     ax.set(xlabel=xlabel, ylabel=f"NEES (dimension {dof})")
     ax.legend(fontsize=7, loc="best")
     return ax

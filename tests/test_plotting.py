@@ -26,7 +26,7 @@ def test_axis_helpers_label_their_axes():
     pl.plot_calibration(ax[4], t, np.ones_like(t), 0.8 * np.ones_like(t), 1.2 * np.ones_like(t))
     pl.plot_nees(ax[5], t, np.full_like(t, 2.0), dof=2, runs=100)
     pl.caption(fig, "settings line")
-    assert [a.get_title(loc="left") for a in ax] == [f"({c})" for c in "abcdef"]
+    assert [a.get_title(loc="left")[:3] for a in ax] == [f"({c})" for c in "abcdef"]
     for a in ax:
         assert a.get_xlabel() and a.get_ylabel(), a
     assert ax[1].get_ylabel() == "σ, deg/s" and ax[1].get_yscale() == "log"
@@ -73,7 +73,8 @@ def test_north_finding_figure_has_four_lettered_panels(tmp_path):
     }  # fmt: skip
     fig = pl.north_finding_figure(None, real, summary, title="t", caption_text="cap")
     axes = fig.axes
-    assert [a.get_title(loc="left") for a in axes] == ["(a)", "(b)", "(c)", "(d)"]
+    assert [a.get_title(loc="left")[:3] for a in axes] == ["(a)", "(b)", "(c)", "(d)"]
+    assert axes[0].get_title(loc="left") == "(a) one realisation" and not axes[0].get_title()
     # the heading-error panel shows the first seconds: ±90° at t = 1 s is inside the limits
     lo, hi = axes[1].get_ylim()
     assert lo <= -120 and hi >= 120 and axes[1].get_yscale() == "symlog"
