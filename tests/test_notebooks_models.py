@@ -84,3 +84,39 @@ def test_own_model_notebook(monkeypatch):
     # values), the mean normalised innovation within 4 SE of 1
     assert np.abs(ns["z_sd"]).max() < 4.0
     assert abs(ns["nis"].mean() - 1) < 4 * np.sqrt(2 / ns["nis"].size)
+
+
+def test_potential_accuracy_notebook(monkeypatch):
+    """At the end of its small record: the Cramér–Rao bound it plots equals the dense
+    Gaussian's Fisher information μ'ᵀ Σ⁻¹ μ' (Σ the stacked measurements' covariance), and
+    the exact LSQ RMSE equals a Monte Carlo over the exactly Gaussian LSQ coefficients
+    (β̂ = S⁻¹ Xᵀ y with y ~ N(μ, Σ)), within 4 standard errors."""
+    import reference as ref
+
+    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
+    ns = run_notebook("potential_accuracy.ipynb")
+    cfg = ns["cfg"]
+    t = np.asarray(ns["ts"])
+    Ks = np.asarray(ns["Ks"])
+    mats = ref.sample_model(cfg.truth_model(), {"K": 0.0}, t)
+    _, _, _, S = ref.joint_moments(mats)  # Σ does not depend on K (K enters χ only)
+    A, om = cfg.amplitude, cfg.omega
+    Si = np.linalg.inv(S)
+    J = [(A * np.sin(om * t + K)) @ Si @ (A * np.sin(om * t + K)) for K in Ks]
+    bound_deg = np.degrees(np.sqrt(np.mean(1.0 / np.asarray(J))))
+    assert ns["bound"][-1] == pytest.approx(bound_deg, rel=1e-6)
+    rng = np.random.default_rng(0)
+    for name, trend in (("LSQ [cos, sin, 1]", False), ("LSQ [cos, sin, 1, t]", True)):
+        cols = [np.cos(om * t), np.sin(om * t), np.ones_like(t)]
+        X = np.stack(cols + ([(t - t[0]) / (t[-1] - t[0])] if trend else []), 1)
+        W = np.linalg.solve(X.T @ X, X.T)[:2]  # (â, b̂) = W y
+        C = W @ S @ W.T
+        e2, var = [], []
+        for K in Ks:
+            ab = rng.multivariate_normal(W @ (A * np.cos(om * t + K)), C, size=100_000)
+            e = ref.wrap(np.arctan2(-ab[:, 1], ab[:, 0]) - K, 2 * np.pi)
+            e2.append(np.mean(e**2))
+            var.append(np.var(e**2) / e.size)
+        want, se = np.mean(e2), np.sqrt(np.sum(var)) / len(Ks)
+        got = np.radians(ns["curves"][name][0][-1]) ** 2
+        assert abs(got - want) < 4 * se, (name, got, want, se)

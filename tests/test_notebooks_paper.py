@@ -26,11 +26,11 @@ def _bank_reference(hyps, ys, ts):
     )
 
 
-def test_paper_example_notebook(monkeypatch):
+def test_north_finding_notebook(monkeypatch):
     """The bank's probabilities and heading posterior equal the loop-filter bank; the LSQ
     heading error it plots equals numpy's least squares on the same record."""
     monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("paper_example.ipynb")
+    ns = run_notebook("north_finding.ipynb")
     res, cfg = ns["res"], ns["cfg"]
     want = _bank_reference(ns["hyps"], ns["ys"], ns["ts"])
     steps = np.asarray(res.saved_steps)
