@@ -939,7 +939,7 @@ class Refinement(eqx.Module):
 class _Options:
     """Static options of the traceable refinement (hashable: part of the compiled structure)."""
 
-    counts: tuple
+    counts: tuple  # refined nodes per covariance axis: inner + 2 × outer
     width: float
     rule: str
     rotated: bool
@@ -951,6 +951,8 @@ class _Options:
     max_starts: int
     exact_hessian: bool
     retry_autodiff: bool  # a non-PD lattice Hessian is retried with the autodiff one
+    inner: tuple = ()  # per covariance axis: nodes of the rule over ±width Laplace SDs
+    outer: tuple = ()  # per covariance axis: graded cells on each side out to the coarse range
 
 
 class _Spec(eqx.Module):
@@ -962,6 +964,7 @@ class _Spec(eqx.Module):
     coarse_u: Array  # (Mc, d) coarse covariance nodes in u (C order of the cov axes)
     coarse_u_logvol: Array  # (Mc,) their log cell volumes in u
     spacing: Array  # (d,) coarse node steps in u: the first lattice's scale
+    u_edges: Array  # (d, 2) the coarse grid's outer cell edges in u per covariance axis
     mean_theta: dict  # mean name -> (Mm,) mean nodes (C order of the mean axes)
     mean_logvol: Array  # (Mm,)
     cov_axes: tuple = eqx.field(static=True)
@@ -1046,12 +1049,18 @@ def _prepare(h: Hypothesis, plan, log_pdf, structure: str, dtype):
             _median_step(np.unique(nodes[n]), k) if k != "angle" else 1.0
             for n, k in zip(cov_names, kinds, strict=True)
         ]
+    # the coarse range per axis: its nodes' extent plus half a median step on either side (the
+    # outer cell edges of a regular grid in u; the support of a grid-implied prior)
+    u_edges = np.stack(
+        [U.min(0) - 0.5 * np.asarray(spacing), U.max(0) + 0.5 * np.asarray(spacing)], -1
+    )
     spec = _Spec(
         h=h,
         problem=problem,
         coarse_u=jnp.asarray(U, dtype),
         coarse_u_logvol=jnp.asarray(lv, dtype),
         spacing=jnp.asarray(np.asarray(spacing, dtype=float), dtype),
+        u_edges=jnp.asarray(u_edges, dtype),
         mean_theta=mean_theta,
         mean_logvol=jnp.asarray(mean_logvol),
         cov_axes=tuple(cov_axes),
@@ -1218,7 +1227,7 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
             too_wide = too_wide | (2 * opts.width * jnp.sqrt(C[i, i]) > h.periods[a])
 
     # 3. refined nodes in u and their log quadrature weights in u
-    rules = [_rule_nodes(opts.rule, c, opts.width) for c in opts.counts]
+    rules = [_rule_nodes(opts.rule, c, opts.width) for c in (opts.inner or opts.counts)]
     if opts.rotated:
         wv, V = jnp.linalg.eigh(C)
         wv = jnp.maximum(wv, 0.0)
@@ -1232,9 +1241,17 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         axes_u = None
     else:
         sd_u = jnp.sqrt(jnp.maximum(jnp.diag(C), 0.0))
-        axes_u = [u[i] + sd_u[i] * jnp.asarray(rules[i][0], dtype) for i in range(d)]
+        axes_u, logq_axes = [], []
+        for i in range(d):
+            z, lq = rules[i]
+            ax = u[i] + sd_u[i] * jnp.asarray(z, dtype)
+            lq = jnp.asarray(lq, dtype) + jnp.log(sd_u[i])
+            if opts.outer and opts.outer[i] and kinds[i] != "angle":
+                h_in = sd_u[i] * (2 * opts.width / max(len(z) - 1, 1))
+                ax, lq = _with_outer_cells(ax, lq, h_in, spec.u_edges[i], opts.outer[i])
+            axes_u.append(ax)
+            logq_axes.append(lq)
         U = jnp.stack([m.reshape(-1) for m in jnp.meshgrid(*axes_u, indexing="ij")], -1)
-        logq_axes = [jnp.asarray(rules[i][1], dtype) + jnp.log(sd_u[i]) for i in range(d)]
         logq = sum(m.reshape(-1) for m in jnp.meshgrid(*logq_axes, indexing="ij"))
     logs = [i for i, k in enumerate(kinds) if k == "log"]
     overflow = ~jnp.all(jnp.isfinite(U))
@@ -1256,7 +1273,7 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
 
     lp = jax.vmap(pdf_at)(th_c) + (logq + logjac)[:, None] + spec.mean_logvol[None, :]
     any_in = jnp.any(jnp.isfinite(lp))
-    all_in = jnp.all(jnp.isfinite(lp))
+    all_in = jnp.all(jnp.isfinite(lp) | ~jnp.isfinite(logq)[:, None])  # −inf cells: unused
 
     R = RefineResult
     result = R.successful
@@ -1300,6 +1317,56 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         kinds=kinds,
     )
     return combined, outcome
+
+
+def _graded_widths(h0, D, n: int, iters: int = 60):
+    """n cell widths h0·r^k (k = 0 … n−1) that sum to D > 0, r ≥ 1 (equal widths D/n where
+    n·h0 ≥ D already): r by bisection on log r, a fixed number of steps (traceable)."""
+    k = jnp.arange(n, dtype=D.dtype)
+    if n == 1:
+        return jnp.reshape(D, (1,))
+    h0 = jnp.maximum(h0, jnp.finfo(D.dtype).tiny)
+
+    def total(lr):
+        return jnp.sum(h0 * jnp.exp(lr * k))
+
+    hi0 = jnp.maximum(jnp.log(jnp.maximum(D / h0, 1.0)), 0.0)  # r^(n−1) ≤ D/h0
+
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        big = total(mid) > D
+        return jnp.where(big, lo, mid), jnp.where(big, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, iters, body, (jnp.zeros_like(hi0), hi0))
+    w = h0 * jnp.exp(0.5 * (lo + hi) * k)
+    w = w * (D / jnp.sum(w))  # the bisection's last relative error, removed exactly
+    return jnp.where(n * h0 >= D, jnp.full((n,), D / n, D.dtype), w)
+
+
+def _with_outer_cells(ax, lq, h_in, edges, n_out: int):
+    """Regular inner nodes `ax` (spacing h_in, log weights lq) extended by `n_out` cells on
+    each side out to the coarse range `edges` = (lo, hi) in u, their widths growing
+    geometrically from h_in (`_graded_widths`); node = cell midpoint, weight = cell width (the
+    midpoint rule). A side the inner block already passes gets cells of log weight −inf (kept
+    as zero-weight nodes just outside the block, so the shape is static)."""
+    lo, hi = edges[0], edges[1]
+    a = ax[0] - 0.5 * h_in  # the inner block's cell edges
+    b = ax[-1] + 0.5 * h_in
+
+    def side(start, D, sign):
+        use = D > 0
+        w = _graded_widths(h_in, jnp.where(use, D, h_in), n_out)
+        right = jnp.cumsum(w)
+        mid = start + sign * (right - 0.5 * w)
+        return mid, jnp.where(use, jnp.log(w), -jnp.inf)
+
+    ml, ll = side(a, a - lo, -1.0)
+    mr, lr = side(b, hi - b, 1.0)
+    return (
+        jnp.concatenate([ml[::-1], ax, mr]),
+        jnp.concatenate([ll[::-1], lq, lr]),
+    )
 
 
 def _pad(a, n, axis=0, fill=None):
@@ -1362,8 +1429,15 @@ def _combine(spec: _Spec, ok, th_c, axes_u, lp, opts: _Options) -> Hypothesis:
 
 
 def _options(h, spec: _Spec, *, num_nodes, width, rule, rotate, solver, max_steps, newton_tol,
-             mode_threshold, max_starts, exact_hessian, fallback):  # fmt: skip
+             mode_threshold, max_starts, exact_hessian, fallback, outer_nodes=0):  # fmt: skip
     cov_names = spec.problem.cov_names
+    inner = tuple(_counts(num_nodes, cov_names))
+    outer = _outer_counts(outer_nodes, cov_names, spec.problem.kinds)
+    if any(outer) and rule != "regular":
+        raise ValueError(
+            f"outer_nodes needs rule='regular' (cells that join the inner block's), got "
+            f"rule={rule!r}"
+        )
     if solver is None:  # the lattice grows as 5^d / 3^d: beyond 6 parameters, BFGS
         solver = LatticeNewton() if len(cov_names) <= 6 else optx.BFGS(rtol=1e-5, atol=1e-5)
     lattice = isinstance(solver, LatticeNewton)
@@ -1373,10 +1447,10 @@ def _options(h, spec: _Spec, *, num_nodes, width, rule, rotate, solver, max_step
             f"{len(cov_names)}: pass solver=optx.BFGS(...)"
         )
     return _Options(
-        counts=tuple(_counts(num_nodes, cov_names)),
+        counts=tuple(c + 2 * o for c, o in zip(inner, outer, strict=True)),
         width=float(width),
         rule=rule,
-        rotated=bool(rotate and len(cov_names) >= 2 and not spec.mean_axes),
+        rotated=bool(rotate and len(cov_names) >= 2 and not spec.mean_axes and not any(outer)),
         solver=solver,
         lattice=lattice,
         max_steps=int(max_steps),
@@ -1385,7 +1459,21 @@ def _options(h, spec: _Spec, *, num_nodes, width, rule, rotate, solver, max_step
         max_starts=int(max_starts),
         exact_hessian=bool(exact_hessian),
         retry_autodiff=bool(fallback == "grid" and lattice and not exact_hessian),
+        inner=inner,
+        outer=outer,
     )
+
+
+def _outer_counts(outer_nodes, cov_names, kinds) -> tuple:
+    """Per covariance axis the outer cells per side (0 on an angle axis: it has no range)."""
+    if isinstance(outer_nodes, dict):  # as num_nodes: entries for other hypotheses' axes pass
+        counts = [outer_nodes.get(n, 0) for n in cov_names]
+    else:
+        counts = [outer_nodes] * len(cov_names)
+    for c in counts:
+        if isinstance(c, bool) or int(c) != c or c < 0:
+            raise ValueError(f"outer_nodes must be integers >= 0, got {outer_nodes!r}")
+    return tuple(0 if k == "angle" else int(c) for c, k in zip(counts, kinds, strict=True))
 
 
 _refine_jit = eqx.filter_jit(_refine_traced)
@@ -1418,6 +1506,7 @@ def refine_in_jit(
     structure: str = "auto",
     coarse: Sequence | None = None,
     exact_hessian: bool = False,
+    outer_nodes: int | dict = 0,
 ) -> tuple[list[Hypothesis], Refinement]:
     """The traceable refinement: `refine`'s computation with static shapes, for `jax.jit`,
     `jax.vmap` over records and `monte_carlo`.
@@ -1472,6 +1561,7 @@ def refine_in_jit(
             h, spec, num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
             max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
             max_starts=max_starts, exact_hessian=exact_hessian, fallback=None,
+            outer_nodes=outer_nodes,
         )  # fmt: skip
         new, entry = _refine_traced(spec, ys, ts, coarse[k], opts)
         out.append(new)
@@ -1503,6 +1593,7 @@ def refine(
     exact_hessian: bool = False,
     fallback: str | None = None,
     fallback_nodes: int = 5,
+    outer_nodes: int | dict = 0,
 ) -> tuple[list[Hypothesis], RefineReport]:
     """Refine each hypothesis' grid over its covariance parameters onto its Laplace region.
 
@@ -1555,6 +1646,14 @@ def refine(
             covariance until they settle (up to 6 batched passes): the truncated posterior,
             status "truncated". Host-side (its passes depend on the data): not traceable.
         fallback_nodes: cells per covariance axis of that grid.
+        outer_nodes: per covariance axis (int, or {name: int}; default 0: none) this many
+            cells on each side of the regular rule's ±`width` SD block, out to the coarse
+            grid's outer cell edges, their widths growing geometrically from the block's
+            spacing (node = cell midpoint, weight = cell width). The refined grid then covers
+            every posterior the coarse grid covers — the early, wider ones of a long record as
+            well as the final one, which the inner block resolves as before. Needs
+            rule="regular"; angle axes get none; a grid with outer cells is never rotated.
+            The refined axis has `num_nodes` + 2 × `outer_nodes` nodes.
 
     Returns (hypotheses, report): a refined hypothesis where the refinement succeeded and the
     input hypothesis (unchanged) where it did not, with the reason in the report. Hypotheses
@@ -1607,7 +1706,7 @@ def refine(
             num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
             max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
             max_starts=max_starts, structure=structure, exact_hessian=exact_hessian,
-            fallback=fallback, fallback_nodes=int(fallback_nodes),
+            fallback=fallback, fallback_nodes=int(fallback_nodes), outer_nodes=outer_nodes,
         )  # fmt: skip
         out_h.append(nh)
         entries.append(entry)
@@ -1618,7 +1717,7 @@ def refine(
 
 def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotate, solver,
                 max_steps, newton_tol, mode_threshold, max_starts, structure, exact_hessian,
-                fallback, fallback_nodes):  # fmt: skip
+                fallback, fallback_nodes, outer_nodes=0):  # fmt: skip
     names = h.names
     why, spec = _prepare(h, plan, log_pdf, structure, _record_dtype(ys))
     cov_axes = spec.cov_axes if spec is not None else ()
@@ -1645,6 +1744,7 @@ def _refine_one(h, plan, logw, log_pdf, ys, ts, *, num_nodes, width, rule, rotat
         h, spec, num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
         max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
         max_starts=max_starts, exact_hessian=exact_hessian, fallback=fallback,
+        outer_nodes=outer_nodes,
     )  # fmt: skip
     lw = None if logw is None else jnp.asarray(logw)
     new_padded, oc = _refine_jit(spec, ys, ts, lw, opts)

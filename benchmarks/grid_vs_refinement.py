@@ -21,7 +21,16 @@ over chunks of runs. Per estimator, at every saved step, over the runs where it 
 is the single true node): the heading posterior given θ, against which the heading calibration
 of the fixed and refined banks is read.
 
-    python benchmarks/grid_vs_refinement.py [--runs 500] [--chunk 16] [--json PATH]
+The per-run function is the job's own `estimate_run` (bank, model average, σ_w, the two
+LSQ baselines) without the adaptive-KF baselines the job's full study adds: the study reports
+neither, and they would cost both estimators the same time.
+
+With `--out DIR` every chunk of runs is written to DIR as it finishes (`chunk_<first run>.npz`,
+with its side-by-side times) and a rerun of the same command resumes: only the missing chunks
+run, and the report is taken over every chunk in DIR. `--cache DIR` keeps XLA's compiled
+programs on disk (JAX's persistent compilation cache), so a resumed run does not compile again.
+
+    python benchmarks/grid_vs_refinement.py [--runs 500] [--chunk 16] [--out DIR] [--json PATH]
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import time
 
 import jax
@@ -104,6 +114,23 @@ def known_theta_cfg(cfg: nf.NorthFinding) -> nf.NorthFinding:
     )
 
 
+def run_fn(cfg: nf.NorthFinding):
+    """key -> the job's per-run outputs (`estimate_run`) on the simulated record, plus
+    sigma_w_error (or the Gauss–Markov parameters' errors)."""
+
+    def one(key):
+        K, _, ys = nf.simulate_run(cfg, key)
+        out = nf.estimate_run(cfg, K, ys, observed=True)
+        if cfg.drift == "wiener":
+            out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
+        elif cfg.hypotheses == "both":
+            out["markov_sigma_error"] = out["markov_sigma_mean"] - cfg.markov_sigma
+            out["markov_tau_error"] = out["markov_tau_mean"] - cfg.markov_tau_s
+        return out
+
+    return one
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=500)
@@ -121,7 +148,13 @@ def main():
         help="also the bank with the true hypothesis' drift parameters known (one node)",
     )
     ap.add_argument("--json", default=None)
+    ap.add_argument("--out", default=None, help="folder of per-chunk results (resumable)")
+    ap.add_argument("--cache", default=None, help="persistent compilation cache folder")
     args = ap.parse_args()
+    if args.cache:
+        jax.config.update("jax_compilation_cache_dir", args.cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
     base = nf.NorthFinding(duration_s=args.duration, drift=args.drift, hypotheses=args.hypotheses)
     cfgs = {"fixed": base, "refined": dataclasses.replace(base, refine=True)}
@@ -131,7 +164,7 @@ def main():
     root = jax.random.PRNGKey(args.seed)
     t_saved = nf.saved_times(base)
 
-    fns = {name: jax.jit(jax.vmap(nfm.run_fn(c))) for name, c in cfgs.items()}
+    fns = {name: jax.jit(jax.vmap(run_fn(c))) for name, c in cfgs.items()}
     ts_ref = ref_cfg.times()
     ref_hyps = ref_cfg.hypotheses_list()
 
@@ -144,38 +177,96 @@ def main():
     def keys_of(lo, n):
         return jax.vmap(lambda r: jax.random.fold_in(root, r))(jnp.arange(lo, lo + n))
 
-    compile_s, per_run, outs = {}, {n: [] for n in fns}, {n: [] for n in fns}
-    k0 = keys_of(0, args.chunk)
-    for name, f in fns.items():
-        t = time.perf_counter()
-        fns[name] = f.lower(k0).compile()
-        compile_s[name] = time.perf_counter() - t
-        print(f"compiled {name} in {compile_s[name]:.1f} s", flush=True)
+    # the folder's settings must be this command's (apart from how it is run and reported)
+    study = {
+        k: v for k, v in vars(args).items() if k not in ("json", "out", "cache", "time_budget")
+    }
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        sfile = os.path.join(args.out, "settings.json")
+        if os.path.exists(sfile):
+            with open(sfile) as fh:
+                old = json.load(fh)
+            diff = {k: (old.get(k), v) for k, v in study.items() if old.get(k) != v}
+            if diff:
+                raise SystemExit(f"--out {args.out} holds another study: (theirs, ours) {diff}")
+        else:
+            with open(sfile, "w") as fh:
+                json.dump(study, fh, indent=1)
+
+    def chunk_file(lo):
+        return os.path.join(args.out, f"chunk_{lo:05d}.npz") if args.out else None
+
+    starts = list(range(0, args.runs, args.chunk))
+    todo = [lo for lo in starts if not (args.out and os.path.exists(chunk_file(lo)))]
+    compile_s, per_run, outs = {}, {n: [] for n in fns}, {lo: None for lo in starts}
+    if args.out and os.path.exists(os.path.join(args.out, "compile.json")):
+        with open(os.path.join(args.out, "compile.json")) as fh:
+            compile_s = json.load(fh)
+    for lo in starts:  # earlier chunks of a resumed study
+        if lo not in todo:
+            with np.load(chunk_file(lo)) as z:
+                outs[lo] = {
+                    n: {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(n + "/")}
+                    for n in fns
+                }
+                for n in fns:
+                    per_run[n].append(float(z[f"time/{n}"]))
+    if todo:
+        k0 = keys_of(0, args.chunk)
+        first = {}
+        for name, f in fns.items():
+            t = time.perf_counter()
+            fns[name] = f.lower(k0).compile()
+            first[name] = time.perf_counter() - t
+            print(f"compiled {name} in {first[name]:.1f} s", flush=True)
+        if not compile_s:  # the first process's compile times (a resumed one may hit the cache)
+            compile_s = first
+            if args.out:
+                with open(os.path.join(args.out, "compile.json"), "w") as fh:
+                    json.dump(compile_s, fh)
     t_start = time.perf_counter()
-    done = 0
-    while done < args.runs:
-        n = min(args.chunk, args.runs - done)
-        keys = keys_of(done, args.chunk)  # a constant batch shape; the tail is dropped
+    for lo in todo:
+        n = min(args.chunk, args.runs - lo)
+        keys = keys_of(lo, args.chunk)  # a constant batch shape; the tail is dropped
+        res, times = {}, {}
         for name, f in fns.items():
             t = time.perf_counter()
             out = jax.block_until_ready(f(keys))
-            per_run[name].append((time.perf_counter() - t) / args.chunk)
-            outs[name].append({k: np.asarray(v)[:n] for k, v in out.items()})
-        done += n
+            times[name] = (time.perf_counter() - t) / args.chunk
+            per_run[name].append(times[name])
+            res[name] = {k: np.asarray(v)[:n] for k, v in out.items()}
+        outs[lo] = res
+        if args.out:
+            flat = {f"{a}/{k}": v for a, d in res.items() for k, v in d.items()}
+            flat.update({f"time/{a}": np.asarray(v) for a, v in times.items()})
+            tmp = chunk_file(lo) + ".part.npz"
+            np.savez(tmp, **flat)
+            os.replace(tmp, chunk_file(lo))  # a chunk is there whole or not at all
         el = time.perf_counter() - t_start
-        print(f"{done}/{args.runs} runs, {el:.0f} s", flush=True)
+        print(f"runs {lo}-{lo + n - 1} done, {el:.0f} s, {times}", flush=True)
         if args.time_budget is not None and el > args.time_budget:
-            print(f"time budget reached: {done} runs", flush=True)
+            print(f"time budget reached after run {lo + n - 1}", flush=True)
             break
-    R = done
-    data = {n: {k: np.concatenate([o[k] for o in v]) for k in v[0]} for n, v in outs.items()}
+    done = [lo for lo in starts if outs[lo] is not None]
+    R = sum(min(args.chunk, args.runs - lo) for lo in done)
+    data = {
+        n: {k: np.concatenate([outs[lo][n][k] for lo in done]) for k in outs[done[0]][n]}
+        for n in fns
+    }
 
-    # fine reference log-evidence of the Wiener hypothesis on the first runs
+    # fine reference log-evidence of the Wiener hypothesis on the first runs (cached in --out)
     nref = min(args.ref_runs, R)
+    ref_file = os.path.join(args.out, f"reference_{nref}.npy") if args.out else None
     t = time.perf_counter()
-    ref = np.concatenate(
-        [np.asarray(ref_fn(keys_of(lo, min(8, nref - lo)))) for lo in range(0, nref, 8)]
-    )
+    if ref_file and os.path.exists(ref_file):
+        ref = np.load(ref_file)
+    else:
+        ref = np.concatenate(
+            [np.asarray(ref_fn(keys_of(lo, min(8, nref - lo)))) for lo in range(0, nref, 8)]
+        )
+        if ref_file:
+            np.save(ref_file, ref)
     ref_s = time.perf_counter() - t
 
     bound = np.degrees(np.asarray(nf.heading_bound(base)))[nfm.saved_steps(base)]
@@ -185,6 +276,7 @@ def main():
         "compile_s": compile_s,
         "reference_s": ref_s,
         "per_run_s": {n: float(np.median(v)) for n, v in per_run.items()},
+        "per_run_s_by_chunk": per_run,
         "bound_deg": bound.tolist(),
         "estimators": {},
     }

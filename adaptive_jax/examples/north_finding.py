@@ -264,18 +264,24 @@ def cfg_dtype():
 def refine_options(cfg: NorthFinding) -> dict:
     """`run_bank(..., refine=...)` options of the job: per hypothesis as many refined nodes
     per covariance axis as the coarse grid has (so the fallback onto the coarse grid needs no
-    padding and the refined bank costs what the fixed one does), on a regular grid over
-    ±`refine_width` Laplace SDs of the whole record's posterior. Regular rather than
-    Gauss–Hermite: the posterior at the early saved steps is wider than the record's, and a
-    regular grid ±8 SDs wide still holds it (σ_w: 0.7 SD spacing; σ_m, τ: 1.6 SD) where 7
-    Gauss–Hermite nodes reach ±3.8 SDs only. One optimiser start (`max_starts=1`): extra starts
-    would run in every record under `vmap`; the number of coarse maxima is still reported."""
+    padding and the refined bank costs what the fixed one does). Of an axis' n nodes,
+    n − 2⌊n/6⌋ lie on a regular grid over ±`refine_width` Laplace SDs of the whole record's
+    posterior (σ_w: 16 nodes, 1.07 SD spacing) and ⌊n/6⌋ cells on each side, their widths
+    growing geometrically, reach out to the coarse grid's range (`outer_nodes`): the posterior
+    at the early saved steps is much wider than the record's, and without them it would be cut
+    to the final Laplace region (σ_w SD too small, log-evidence off by tenths of a nat before
+    ~15 s). Regular rather than Gauss–Hermite: the cells of both parts tile one range. One
+    optimiser start (`max_starts=1`): extra starts would run in every record under `vmap`; the
+    number of coarse maxima is still reported."""
+    counts = {
+        "sigma_w": cfg.n_sigma_w,
+        "markov_sigma": cfg.n_markov_sigma,
+        "markov_tau": cfg.n_markov_tau,
+    }
+    outer = {n: c // 6 for n, c in counts.items()}
     return dict(
-        num_nodes={
-            "sigma_w": cfg.n_sigma_w,
-            "markov_sigma": cfg.n_markov_sigma,
-            "markov_tau": cfg.n_markov_tau,
-        },
+        num_nodes={n: c - 2 * outer[n] for n, c in counts.items()},
+        outer_nodes=outer,
         rule="regular",
         width=cfg.refine_width,
         max_starts=1,
