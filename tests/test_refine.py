@@ -113,6 +113,64 @@ def test_coarse_node_weights_given_and_explicit_node_lists(problem_1d):
     assert abs(mom["sigma"][0] - m0) < 1e-3 * s0 and mom["sigma"][1] == pytest.approx(s0, rel=1e-3)
 
 
+def test_outer_cells_hold_the_early_wider_posterior(problem_1d):
+    """Refined on the whole record (400 samples), a regular block of ±6 Laplace SDs alone cuts
+    the posterior after 16 samples (5× wider): its SD comes out ~0.6 of the exact one and the
+    log-evidence 0.35 nats off. Graded outer cells out to the coarse range (the prior's
+    support, 4.6 log-units each side of the mode) hold it: posterior mean, SD and log-evidence
+    against the quadrature of the 16-sample record, and at the final step both are exact
+    (same node count)."""
+    model, ys, ts, exact = problem_1d
+    coarse = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 9)}, prior=PRIOR1)
+    te = 16
+    z_e, m_e, s_e = ref.white_sigma_quadrature(model, ys[:te], ts[:te], LO1, HI1, 40000)
+    got = {}
+    for name, kw in (
+        ("block", dict(num_nodes=29)),
+        ("outer", dict(num_nodes=13, outer_nodes=8)),
+    ):
+        hyps, rep = refine([coarse], ys, ts, rule="regular", width=6.0, **kw)
+        assert rep[0].status == "refined" and hyps[0].num_nodes == 29, rep
+        r = aj.run_bank(hyps, ys, ts, save_every=te)
+        assert int(r.saved_steps[0]) == te - 1 and int(r.saved_steps[-1]) == len(ts) - 1
+        got[name] = [
+            (float(r.log_evidence[i, 0]), float(r.theta_mean[0]["sigma"][i]),
+             float(r.theta_sd[0]["sigma"][i]))
+            for i in (0, -1)
+        ]  # fmt: skip
+    (zb, mb, sb), (zb_f, mb_f, sb_f) = got["block"]
+    (zo, mo, so), (zo_f, mo_f, so_f) = got["outer"]
+    # the cut: the block alone is off early (the reason for the outer cells)
+    assert abs(zb - z_e) > 0.05 and sb < 0.9 * s_e, (zb - z_e, sb / s_e)
+    assert abs(zo - z_e) < 0.015, zo - z_e
+    assert abs(mo - m_e) < 0.02 * s_e and so == pytest.approx(s_e, rel=0.02), (mo, m_e, so, s_e)
+    z_f, (m_f, s_f) = exact[0], exact[1]["sigma"]
+    for z, m, sd in ((zb_f, mb_f, sb_f), (zo_f, mo_f, so_f)):
+        assert abs(z - z_f) < 1e-4 and abs(m - m_f) < 1e-3 * s_f, (z - z_f, m, m_f)
+        assert sd == pytest.approx(s_f, rel=1e-3)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_graded_cell_widths(dtype):
+    """n widths h0·r^k summing to D: the first one h0, a constant ratio, r = 1 (D/n each) where
+    n·h0 ≥ D; in float32 too."""
+    from adaptive_jax.refine import _graded_widths
+
+    rtol = 1e-10 if dtype == np.float64 else 1e-5
+    for h0, D, n in ((0.07, 4.3, 5), (0.5, 1.0, 4), (0.01, 100.0, 3), (0.3, 0.2, 1)):
+        w = np.asarray(_graded_widths(jnp.asarray(h0, dtype), jnp.asarray(D, dtype), n))
+        assert w.dtype == dtype and w.shape == (n,)
+        assert w.sum() == pytest.approx(D, rel=rtol)
+        if n == 1:
+            continue
+        r = w[1:] / w[:-1]
+        assert np.allclose(r, r[0], rtol=10 * rtol)
+        if n * h0 >= D:
+            assert np.allclose(w, D / n, rtol=rtol)
+        else:
+            assert w[0] == pytest.approx(h0, rel=10 * rtol) and r[0] > 1
+
+
 # --------------------------------------------------------------------------------------------
 # 2-D: Gauss–Markov (σ, τ) + white noise
 
@@ -451,6 +509,10 @@ def test_bad_arguments_raise_value_error(problem_1d):
         refine([h], ys, ts, fallback="laplace")
     with pytest.raises(ValueError, match="fallback_nodes"):
         refine([h], ys, ts, fallback="grid", fallback_nodes=1)
+    with pytest.raises(ValueError, match="outer_nodes needs rule='regular'"):
+        refine([h], ys, ts, outer_nodes=2)
+    with pytest.raises(ValueError, match="outer_nodes must be integers >= 0"):
+        refine([h], ys, ts, rule="regular", outer_nodes=-1)
 
 
 # --------------------------------------------------------------------------------------------
