@@ -150,6 +150,12 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--out", default=None, help="folder of per-chunk results (resumable)")
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder")
+    ap.add_argument(
+        "--estimators", default=None, help="comma-separated subset of fixed,refined,known_theta"
+    )
+    ap.add_argument(
+        "--report-only", action="store_true", help="report over the chunks in --out, run none"
+    )
     args = ap.parse_args()
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", args.cache)
@@ -160,6 +166,12 @@ def main():
     cfgs = {"fixed": base, "refined": dataclasses.replace(base, refine=True)}
     if args.known_theta:
         cfgs["known_theta"] = known_theta_cfg(base)
+    if args.estimators:
+        keep = args.estimators.split(",")
+        unknown = set(keep) - set(cfgs)
+        if unknown:
+            raise SystemExit(f"--estimators: unknown {sorted(unknown)}, have {sorted(cfgs)}")
+        cfgs = {n: c for n, c in cfgs.items() if n in keep}
     ref_cfg = reference_cfg(base, args.ref_nodes)
     root = jax.random.PRNGKey(args.seed)
     t_saved = nf.saved_times(base)
@@ -178,9 +190,8 @@ def main():
         return jax.vmap(lambda r: jax.random.fold_in(root, r))(jnp.arange(lo, lo + n))
 
     # the folder's settings must be this command's (apart from how it is run and reported)
-    study = {
-        k: v for k, v in vars(args).items() if k not in ("json", "out", "cache", "time_budget")
-    }
+    how = ("json", "out", "cache", "time_budget", "report_only")
+    study = {k: v for k, v in vars(args).items() if k not in how}
     if args.out:
         os.makedirs(args.out, exist_ok=True)
         sfile = os.path.join(args.out, "settings.json")
@@ -199,6 +210,10 @@ def main():
 
     starts = list(range(0, args.runs, args.chunk))
     todo = [lo for lo in starts if not (args.out and os.path.exists(chunk_file(lo)))]
+    if args.report_only:
+        if not args.out:
+            raise SystemExit("--report-only needs --out")
+        todo = []
     compile_s, per_run, outs = {}, {n: [] for n in fns}, {lo: None for lo in starts}
     if args.out and os.path.exists(os.path.join(args.out, "compile.json")):
         with open(os.path.join(args.out, "compile.json")) as fh:
@@ -334,9 +349,10 @@ def main():
         if "refine_result_counts" in est:
             print(f"       refinement results: {est['refine_result_counts']}")
     print("bound (deg): " + ", ".join(f"t={t_saved[i]:.0f} {bound[i]:.3g}" for i in rows))
-    ratio = report["per_run_s"]["refined"] / report["per_run_s"]["fixed"]
-    print(f"refined / fixed per-run time: {ratio:.2f}")
-    report["refined_over_fixed_time"] = ratio
+    if "refined" in per_run and "fixed" in per_run:
+        ratio = report["per_run_s"]["refined"] / report["per_run_s"]["fixed"]
+        print(f"refined / fixed per-run time: {ratio:.2f}")
+        report["refined_over_fixed_time"] = ratio
     if args.json:
 
         def js(x):
