@@ -319,6 +319,11 @@ def main():
         }
         if cfgs[name].refine:
             est["refine_result_counts"] = nf._code_counts(d, base.hypothesis_names)
+        # mean posterior probability of each hypothesis per saved step: the model average's
+        # mixture, which widens its SD while the wrong structure still has weight
+        est["mean_probability"] = dict(
+            zip(base.hypothesis_names, np.mean(d["probabilities"], 0).T, strict=True)
+        )
         report["estimators"][name] = est
 
     rows = [int(np.searchsorted(t_saved, s - 1e-9)) for s in (10, 16, 60, 300)]
@@ -328,7 +333,7 @@ def main():
     for name, est in report["estimators"].items():
         print(f"--- {name}")
         for q, s in est.items():
-            if q in ("refine_result_counts", "log_evidence_error"):
+            if q in ("refine_result_counts", "log_evidence_error", "mean_probability"):
                 continue
             for i in rows:
                 print(
@@ -348,6 +353,14 @@ def main():
         )
         if "refine_result_counts" in est:
             print(f"       refinement results: {est['refine_result_counts']}")
+        print(
+            "       mean probability: "
+            + "; ".join(
+                f"t={t_saved[i]:.0f} "
+                + ", ".join(f"{h} {p[i]:.3f}" for h, p in est["mean_probability"].items())
+                for i in rows
+            )
+        )
     print("bound (deg): " + ", ".join(f"t={t_saved[i]:.0f} {bound[i]:.3g}" for i in rows))
     if "refined" in per_run and "fixed" in per_run:
         ratio = report["per_run_s"]["refined"] / report["per_run_s"]["fixed"]
