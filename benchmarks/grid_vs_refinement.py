@@ -215,6 +215,7 @@ def main():
             raise SystemExit("--report-only needs --out")
         todo = []
     compile_s, per_run, outs = {}, {n: [] for n in fns}, {lo: None for lo in starts}
+    per_run_cpu = {n: [] for n in fns}
     if args.out and os.path.exists(os.path.join(args.out, "compile.json")):
         with open(os.path.join(args.out, "compile.json")) as fh:
             compile_s = json.load(fh)
@@ -227,6 +228,8 @@ def main():
                 }
                 for n in fns:
                     per_run[n].append(float(z[f"time/{n}"]))
+                    if f"cpu/{n}" in z.files:
+                        per_run_cpu[n].append(float(z[f"cpu/{n}"]))
     if todo:
         k0 = keys_of(0, args.chunk)
         first = {}
@@ -244,22 +247,27 @@ def main():
     for lo in todo:
         n = min(args.chunk, args.runs - lo)
         keys = keys_of(lo, args.chunk)  # a constant batch shape; the tail is dropped
-        res, times = {}, {}
+        res, times, cpu = {}, {}, {}
         for name, f in fns.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             out = jax.block_until_ready(f(keys))
             times[name] = (time.perf_counter() - t) / args.chunk
+            # CPU seconds of all the process' threads: on a loaded machine the wall time
+            # measures the scheduler's share as much as the work
+            cpu[name] = (time.process_time() - c) / args.chunk
             per_run[name].append(times[name])
+            per_run_cpu[name].append(cpu[name])
             res[name] = {k: np.asarray(v)[:n] for k, v in out.items()}
         outs[lo] = res
         if args.out:
             flat = {f"{a}/{k}": v for a, d in res.items() for k, v in d.items()}
             flat.update({f"time/{a}": np.asarray(v) for a, v in times.items()})
+            flat.update({f"cpu/{a}": np.asarray(v) for a, v in cpu.items()})
             tmp = chunk_file(lo) + ".part.npz"
             np.savez(tmp, **flat)
             os.replace(tmp, chunk_file(lo))  # a chunk is there whole or not at all
         el = time.perf_counter() - t_start
-        print(f"runs {lo}-{lo + n - 1} done, {el:.0f} s, {times}", flush=True)
+        print(f"runs {lo}-{lo + n - 1} done, {el:.0f} s, wall {times}, cpu {cpu}", flush=True)
         if args.time_budget is not None and el > args.time_budget:
             print(f"time budget reached after run {lo + n - 1}", flush=True)
             break
@@ -292,6 +300,8 @@ def main():
         "reference_s": ref_s,
         "per_run_s": {n: float(np.median(v)) for n, v in per_run.items()},
         "per_run_s_by_chunk": per_run,
+        "per_run_cpu_s": {n: float(np.median(v)) for n, v in per_run_cpu.items() if v},
+        "per_run_cpu_s_by_chunk": per_run_cpu,
         "bound_deg": bound.tolist(),
         "estimators": {},
     }
@@ -366,6 +376,10 @@ def main():
         ratio = report["per_run_s"]["refined"] / report["per_run_s"]["fixed"]
         print(f"refined / fixed per-run time: {ratio:.2f}")
         report["refined_over_fixed_time"] = ratio
+        if per_run_cpu["refined"] and per_run_cpu["fixed"]:
+            r_cpu = report["per_run_cpu_s"]["refined"] / report["per_run_cpu_s"]["fixed"]
+            print(f"refined / fixed per-run CPU time: {r_cpu:.2f}")
+            report["refined_over_fixed_cpu"] = r_cpu
     if args.json:
 
         def js(x):
