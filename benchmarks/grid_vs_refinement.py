@@ -220,7 +220,7 @@ def main():
         with open(os.path.join(args.out, "compile.json")) as fh:
             compile_s = json.load(fh)
     for lo in starts:  # earlier chunks of a resumed study
-        if lo not in todo:
+        if args.out and os.path.exists(chunk_file(lo)):
             with np.load(chunk_file(lo)) as z:
                 outs[lo] = {
                     n: {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(n + "/")}
