@@ -31,10 +31,11 @@ structures look alike over a fraction of a second, but the Markov spectrum is fl
 is the centre node; the (σ_m, τ) posterior collapses onto one node within seconds, and a truth
 between nodes of this coarse grid makes the computed heading SD about 20 % conservative —
 measured — which grid refinement (`NorthFinding(refine=True)`) removes; early in the record
-the heading SD stays conservative for other reasons, the average over the still-wide (σ_m, τ)
-posterior and the mixture with the Wiener hypothesis, see benchmarks/README.md): τ stops at 10 s, far
-below the record length, so h2 cannot mimic a Wiener drift (a Gauss–Markov process with τ much
-longer than the record is a random walk) and a Wiener truth is decided as well. The heading
+the heading SD stays conservative for other reasons, the average over the still-wide
+(σ_m, τ) posterior and the mixture with the Wiener hypothesis, see benchmarks/README.md): τ
+stops at 10 s, far below the record length, so h2 cannot mimic a Wiener drift (a
+Gauss–Markov process with τ much longer than the record is a random walk) and a Wiener truth
+is decided as well. The heading
 grid has 180 nodes (2°), several nodes per posterior SD even at the end of the record.
 """
 
