@@ -21,7 +21,9 @@ each hypothesis by one laid over its Laplace approximation:
 3. the Laplace covariance C = (−∇²_u log p)⁻¹ at the mode gives a new grid on ±`width` SDs
    (regular nodes) or Gauss–Hermite nodes in z, u = u* + L z (L Lᵀ = C: rotated onto the
    posterior axes when the hypothesis has no mean axes, axis-aligned with the marginal SDs
-   otherwise);
+   otherwise); with `outer_nodes` (regular rule) each axis also gets cells of geometrically
+   growing width on either side out to the coarse grid's range, so that the bank re-run from
+   the start also holds the early posteriors of a long record, wider than its final one;
 4. the new hypothesis' node weights are prior pdf × quadrature weight × |dθ/du|, i.e. the cell
    volume of each node in the original parameter space, so re-running the bank gives the
    posterior and a log-evidence that is a quadrature of ∫ L(θ) p(θ) dθ over the refined region.
