@@ -29,7 +29,8 @@ With `--out DIR` every chunk of runs is written to DIR as it finishes (`chunk_<f
 with its side-by-side times) and a rerun of the same command resumes: only the missing chunks
 run, and the report is taken over every chunk in DIR. `--cache DIR` turns on JAX's persistent
 compilation cache; observed here, it stored only the small helper programs, not the two study
-programs (they hold host callbacks, e.g. `eqx.error_if`'s), so a resumed run compiles again.
+programs (likely their host callbacks, e.g. `eqx.error_if`'s, keep them out), so a resumed
+run compiles again.
 
     python benchmarks/grid_vs_refinement.py [--runs 500] [--chunk 16] [--out DIR] [--json PATH]
 """
