@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import sys
+
+import matplotlib
 import numpy as np
+
+from .montecarlo import chi2_quantile
 
 
 def _pyplot():
-    import sys
-
-    import matplotlib
 
     if "matplotlib.pyplot" not in sys.modules:  # a notebook's inline backend stays as it is
         matplotlib.use("Agg", force=False)
@@ -461,10 +463,9 @@ def plot_nees(ax, t, nees, dof: int, runs: int, *, xlabel: str = "t, s", color: 
     """Mean NEES over `runs` runs against its 95 % interval for a consistent estimator:
     runs·NEES ~ χ²(runs·dof), so the mean lies in [χ²_{0.025}, χ²_{0.975}](runs·dof) / runs.
     `interval=False` draws the curve only (for a second estimator on the same axis)."""
-    from scipy.stats import chi2
-
     t = _np(t, "t", 1)
-    lo, hi = chi2.ppf([0.025, 0.975], runs * dof) / runs
+    lo = chi2_quantile(0.025, float(runs * dof)) / runs
+    hi = chi2_quantile(0.975, float(runs * dof)) / runs
     ax.plot(t, _np(nees, "nees", 1), color=color, lw=1.2, label=label)
     if interval:
         ax.axhspan(lo, hi, color="0.7", alpha=0.4, lw=0, label=f"95 % interval ({runs} runs)")

@@ -13,22 +13,27 @@ jax.config.update("jax_enable_x64", True)
 # file with few tests last and left one worker idle for minutes. A file not listed goes last;
 # a stale number only costs balance, never coverage.
 FILE_CPU_S = {
+    "test_refine.py": 250,
+    "test_notebooks_models.py": 200,
+    "test_notebooks_paper.py": 200,
     "test_north_finding.py": 170,
     "test_notebooks.py": 150,
     "test_error_analysis.py": 105,
     "test_smooth.py": 105,
+    "test_bank.py": 95,
     "test_montecarlo.py": 90,
     "test_identify.py": 90,
-    "test_refine.py": 60,
+    "test_bank_shared.py": 80,
     "test_trust_bank.py": 45,
-    "test_bank.py": 45,
     "test_adaptive_kf.py": 25,
     "test_baselines.py": 25,
-    "test_bank_shared.py": 25,
     "test_study_folder.py": 22,
     "test_kalman.py": 20,
     "test_distributed.py": 15,
     "test_models.py": 12,
+    "test_plotting.py": 8,
+    "test_numerics.py": 7,
+    "test_layers.py": 5,
     "test_grid.py": 3,
 }
 

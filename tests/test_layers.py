@@ -71,8 +71,7 @@ ALLOWED = {
     ("cycle", "examples.north_finding", "examples.north_finding_mc"),
     ("inside_function", "examples.north_finding_mc", "jax"),
     ("private", "examples.north_finding_mc", "examples.north_finding._code_counts"),
-    # matplotlib is optional (an extra): the figure module imports it when a figure is drawn
-    ("inside_function", "plotting", "matplotlib"),
+    # pyplot is imported when a figure is drawn, after the backend has been chosen
     ("inside_function", "plotting", "matplotlib.pyplot"),
 }
 
@@ -227,7 +226,7 @@ def test_the_check_sees_violations():
     """The scan is not vacuous: it finds the allowed violations that stand today, and an
     upward import, a function-level import and a private name in a synthetic module."""
     assert ("private", "_smooth", "_bank._step_one") in VIOLATIONS
-    assert ("inside_function", "plotting", "matplotlib") in VIOLATIONS
+    assert ("inside_function", "plotting", "matplotlib.pyplot") in VIOLATIONS
     src = "import os\n\ndef f():\n    from .cli import main\n    from ._bank import _step_one\n"
     tree = ast.parse(src)
     funcs = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)]
