@@ -145,8 +145,9 @@ def test_decimation_gives_same_physical_parameters():
     th = {"sigma_wn": 0.3, "sigma_rw": 1.5e-3}  # inside both grids (above detectability)
     y = _simulate("WN+B+RW", th, 10.0, 20000, seed=5)
     g = idn.GridSpec(n_wn=11, n_rw=13, wn_halfwidth=0.1)
-    a = idn.identify(y, 10.0, ["WN+B+RW"], grid=g, n_saves=10).physical["WN+B+RW"]
-    b = idn.identify(y, 10.0, ["WN+B+RW"], grid=g, decimate_by=10, n_saves=10)
+    kw = {"grid": g, "n_saves": 10, "refine": False, "evidence": "grid"}  # the grid's posterior
+    a = idn.identify(y, 10.0, ["WN+B+RW"], **kw).physical["WN+B+RW"]
+    b = idn.identify(y, 10.0, ["WN+B+RW"], decimate_by=10, **kw)
     b = b.physical["WN+B+RW"]
     for k in ("arw_deg_sqrt_h", "rrw_deg_h_sqrt_h"):
         sd = math.hypot(a[k + "_sd"], b[k + "_sd"])
@@ -369,7 +370,7 @@ def test_decided_is_the_structure_above_threshold_at_the_end():
     assert d["decided"] == "WN+B+GM" and d["first_crossing"] == "WN+B"
     # on a real run: the decided structure is above the threshold at the end
     y = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (3000,))) * 0.1
-    ident = idn.identify(y, 1.0, ["WN+B", "WN+B+RW"], threshold=0.6)
+    ident = idn.identify(y, 1.0, ["WN+B", "WN+B+RW"], threshold=0.6, refine=False, evidence="grid")
     if ident.decided is not None:
         k = ident.structures.index(ident.decided)
         assert ident.probabilities[-1, k] > 0.6
@@ -404,8 +405,9 @@ def test_soft_pruning_prior_mass_and_nested_truth():
     # a WN+B+RW truth on an RW node: uniform priors stall, soft pruning decides
     rw = float(np.unique(np.asarray(s.nodes()["sigma_rw"]))[1])
     y = _simulate("WN+B+RW", {"sigma_wn": 0.04, "sigma_rw": rw}, f, n, seed=8)
-    p_flat = idn.identify(y, f, hypotheses=flat, n_saves=5).probabilities[-1, 0]
-    p_soft = idn.identify(y, f, hypotheses=soft, n_saves=5).probabilities[-1, 0]
+    kw = {"n_saves": 5, "refine": False, "evidence": "grid"}  # the grid's probabilities
+    p_flat = idn.identify(y, f, hypotheses=flat, **kw).probabilities[-1, 0]
+    p_soft = idn.identify(y, f, hypotheses=soft, **kw).probabilities[-1, 0]
     assert p_soft > 0.99 > p_flat, (p_soft, p_flat)
 
 
@@ -458,7 +460,8 @@ def test_identifies_flicker_and_its_bias_instability():
     hyps = idn.candidate_hypotheses(y[:, 0], f, cands, notes=notes)
     assert [h.name for h in hyps] == cands
     assert any(s.startswith("WN+B+FL+RW:") and "share prior mass" in s for s in notes), notes
-    r = idn.identify(y[:, 0], f, hypotheses=hyps, n_saves=10)
+    # the grid's probabilities and parameters (the refinement has its own tests)
+    r = idn.identify(y[:, 0], f, hypotheses=hyps, n_saves=10, refine=False, evidence="grid")
     assert r.best == "WN+B+FL", r.probabilities[-1]
     assert r.flicker_taus == band
     est, sd = r.theta["WN+B+FL"]["b_fl"], r.theta_sd["WN+B+FL"]["b_fl"]
@@ -466,6 +469,7 @@ def test_identifies_flicker_and_its_bias_instability():
     assert r.physical["WN+B+FL"]["bias_instability_deg_h"] == pytest.approx(est * 3600)
 
 
+@pytest.mark.slow
 def test_real_record_imu1z_full_default_set():
     """The ADIS16405 record that set the old GM+RW look-alike trade-off: on the default grids
     its GM+RW fit sits on a detectable node, so it is decided at the low look-alike mass and
@@ -592,7 +596,7 @@ def test_identify_evidence_modes_and_nested_truth():
 
     y = _white_record(3000, seed=5, sd=0.1)
     both = ["WN+B", "WN+B+RW"]
-    r = idn.identify(y, 1.0, both, n_saves=10, evidence="auto")
+    r = idn.identify(y, 1.0, both, n_saves=10, evidence="auto", refine=False)
     assert r.decided == "WN+B" and r.evidence == "grid" and r.final_probabilities is None
     r = idn.identify(y, 1.0, both, n_saves=10, evidence="auto", threshold=1 - 1e-12)
     assert r.decided is None and r.evidence == "refined"
