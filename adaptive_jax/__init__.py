@@ -64,7 +64,6 @@ from .identify import CANDIDATES as CANDIDATES
 from .identify import Identification as Identification
 from .identify import allan_deviation as allan_deviation
 from .identify import candidate_hypotheses as candidate_hypotheses
-from .identify import identify as identify_error_model  # noqa: F401
 from .identify import theoretical_adev as theoretical_adev
 
 # gradient-based grid refinement (docs/refinement.md)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import jax
@@ -386,28 +387,33 @@ def long_record(
         return {}
     stages = {}
 
-    def timed(mod, name, label):
-        fn = getattr(mod, name)
+    # the package's modules import these by name: wrap the name in every module that holds it
+    mods = [m for k, m in sorted(sys.modules.items()) if k.startswith("adaptive_jax.identify.")]
+    saved = []
 
-        def wrap(*a, **k):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                stages[label] = stages.get(label, 0.0) + time.perf_counter() - t0
+    def timed(name, label):
+        for mod in [*mods, _bank]:
+            fn = getattr(mod, name, None)
+            if fn is None:
+                continue
 
-        setattr(mod, name, wrap)
-        return fn
+            def wrap(*a, _fn=fn, **k):
+                t0 = time.perf_counter()
+                try:
+                    return _fn(*a, **k)
+                finally:
+                    stages[label] = stages.get(label, 0.0) + time.perf_counter() - t0
 
-    saved = [
-        (idn, "load_record", timed(idn, "load_record", "read")),
-        (idn, "choose_decimation", timed(idn, "choose_decimation", "choose decimation")),
-        (idn, "candidate_hypotheses", timed(idn, "candidate_hypotheses", "candidate grids")),
-        (_bank, "run_bank", timed(_bank, "run_bank", "bank runs (grid + refined)")),
-        (idn, "lookalike_density", timed(idn, "lookalike_density", "look-alike densities")),
-        (idn, "refine_parameters", timed(idn, "refine_parameters", "refine_parameters")),
-        (idn, "allan_deviation", timed(idn, "allan_deviation", "allan deviations")),
-    ]
+            setattr(mod, name, wrap)
+            saved.append((mod, name, fn))
+
+    timed("load_record", "read")
+    timed("choose_decimation", "choose decimation")
+    timed("candidate_hypotheses", "candidate grids")
+    timed("run_bank", "bank runs (grid + refined)")
+    timed("lookalike_density", "look-alike densities")
+    timed("refine_parameters", "refine_parameters")
+    timed("allan_deviation", "allan deviations")
     argv = ["identify", "--data", str(folder / f"{record}_gyro.npz"), "--rate", "100"]
     argv += ["--column", str(axis), "--quantisation", str(quantisation), "--evidence", evidence]
     if decimate is not None:
