@@ -946,3 +946,51 @@ def test_even_chunks_split_the_record_into_one_chunk_shape():
         assert n % c == 0 and c % save == 0 and 3 <= n // c <= 16
         assert n // 800 <= save <= n // 200
     assert idn.even_chunks(14285, 200) is None  # 5 · 2857: no split with saves in range
+
+
+# --------------------------------------------------------------------------------------------
+# Error components: each class's spectrum, Allan variance, model and units agree
+
+
+def _allan_from_spectrum(spec_of, m, n=400000):
+    """AVAR(m) = (1/2π) ∫_0^π S(ω) 4 sin⁴(mω/2) / (m² sin²(ω/2)) dω (the transfer function of
+    the difference of adjacent m-sample means), midpoint rule in ω."""
+    om = (np.arange(n) + 0.5) * np.pi / n
+    k = 4 * np.sin(m * om / 2) ** 4 / (m * m * np.sin(om / 2) ** 2)
+    return float(np.sum(spec_of(om) * k) * (np.pi / n) / (2 * np.pi))
+
+
+def test_each_component_spectrum_gives_its_allan_variance():
+    """For every registered component, its Allan variance (closed forms / autocovariance sums)
+    equals the quadrature of its own spectrum against the Allan transfer function; a GM's
+    spectrum integrates to its stationary variance."""
+    f, band = 2.0, (5.0, 50.0, 500.0)
+    th = {"sigma_wn": 0.3, "sigma_rw": 2e-3, "sigma_gm": 0.1, "tau_gm": 7.0}
+    th.update({"sigma_gm2": 0.05, "tau_gm2": 60.0, "b_fl": 0.04})
+    seen = set()
+    for code, comps in idn.COMPONENT_TYPES.items():
+        for c in comps:
+            if c in seen or not c.params:
+                continue
+            seen.add(c)
+            for m in (1, 3, 20, 150):
+                want = _allan_from_spectrum(
+                    lambda om, c=c: c.spectrum(th, f, om, flicker_taus=band), m
+                )
+                got = float(c.avar(th, f, np.array([float(m)]), flicker_taus=band)[0])
+                assert got == pytest.approx(want, rel=1e-4), (code, c, m, got, want)
+            name, _ = c.units(c.params[0], 1.0, f)
+            assert name in idn.to_physical({c.params[0]: 1.0}, f)
+    assert {type(c) for c in seen} == {idn.WhiteNoise, idn.RandomWalk, idn.GaussMarkov, idn.Flicker}
+    # a structure is its components, parsed once; its parameters and model follow from them
+    st = idn.parse_structure("wn + b + 2gm")
+    assert [type(c) for c in st] == [idn.WhiteNoise, idn.Bias, idn.GaussMarkov, idn.GaussMarkov]
+    assert st.params == ("sigma_wn", "sigma_gm", "tau_gm", "sigma_gm2", "tau_gm2")
+    assert idn.parse_structure(st) is st and st.gm_count == 2 and st.has(idn.Bias)
+    with pytest.raises(ValueError, match="repeats a component"):
+        idn.parse_structure("WN+WN")
+    # the GM's stationary variance from its spectrum, σ² = (1/2π)∫S dω
+    gm = idn.GaussMarkov()
+    om = (np.arange(200000) + 0.5) * np.pi / 200000
+    var = float(np.mean(gm.spectrum(th, f, om)))
+    assert var == pytest.approx(th["sigma_gm"] ** 2, rel=1e-6)
