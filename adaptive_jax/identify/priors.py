@@ -76,6 +76,14 @@ class LookalikeDensity(eqx.Module):
         return self.log_rest + self.share(theta) * (self.log_look - self.log_rest)
 
 
+@eqx.filter_jit
+def _draw_statistics(base, dens, th):
+    """At the prior draws θ: inside the support, min KL to the families, the region's share.
+    One compiled program (op-by-op evaluation compiled some 70 small programs per density)."""
+    mk = jax.lax.map(dens.min_kl, th, batch_size=512)
+    return jnp.isfinite(jax.vmap(base)(th)), mk, dens.share_of(mk)
+
+
 def lookalike_density(
     h: Hypothesis, mass: float, families, om, wts, q_var, rate_hz, kl_min, fl_unit=None,
     n_draws: int = 32768, seed: int = 0,
@@ -128,9 +136,8 @@ def lookalike_density(
     # the points are draws of the prior itself: equal weights (0 where one falls outside the
     # support). For 2GM the cells tile its τ pairs' cells (τ₂ ≥ 3.5 τ₁), not the whole
     # τ₂ > τ₁ support: pairs closer than that are a single GM's look-alikes, of ~0 factor.
-    w = np.isfinite(np.asarray(jax.vmap(base)(th))).astype(float)
-    mk = np.asarray(jax.lax.map(dens.min_kl, th, batch_size=512))
-    s = np.asarray(dens.share_of(jnp.asarray(mk)))
+    inside, mk, s = (np.asarray(v) for v in _draw_statistics(base, dens, th))
+    w = inside.astype(float)
     w = w / np.sum(w)
     a = float(np.sum(w * (mk < dens.kl_min)))
     if not 0 < a < 1:
