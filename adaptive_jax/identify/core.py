@@ -133,7 +133,7 @@ def identify(
     elif chunk_size is None:
         chunk_size = save_every * 50
     chunk_size = max(save_every, chunk_size // save_every * save_every)
-    ts = jnp.arange(1, n + 1) / f
+    ts = jnp.asarray(np.arange(1, n + 1) / f)  # host-side: no compiled programs
     if progress is not None:
         progress(0, n)
     res = run_bank(
@@ -152,12 +152,12 @@ def identify(
     theta, theta_sd, phys, bias = {}, {}, {}, {}
     for s in names:
         r = res[s]
-        theta[s] = {k: float(v[-1]) for k, v in r["theta_mean"].items()}
-        theta_sd[s] = {k: float(v[-1]) for k, v in r["theta_sd"].items()}
+        theta[s] = {k: float(np.asarray(v)[-1]) for k, v in r["theta_mean"].items()}
+        theta_sd[s] = {k: float(np.asarray(v)[-1]) for k, v in r["theta_sd"].items()}
         p = to_physical(theta[s], f)
         psd = {k + "_sd": v for k, v in to_physical(theta_sd[s], f).items()}
         phys[s] = {**p, **psd}
-        xm, xc = np.asarray(r["x_mean"][-1]), np.asarray(r["x_cov"][-1])
+        xm, xc = np.asarray(r["x_mean"])[-1], np.asarray(r["x_cov"])[-1]
         bias[s] = (
             {"bias_deg_s": float(xm[0]), "bias_sd_deg_s": float(math.sqrt(max(xc[0, 0], 0)))}
             if parse_structure(s).has(Bias)
@@ -172,8 +172,8 @@ def identify(
         if hypotheses is not None:
             notes.append("hypotheses given: refined evidences without look-alike factors")
         log_z, refined = refined_log_evidence(
-            hyps, y, f, np.asarray(res.log_evidence[-1]),
-            [np.asarray(res.log_weights[k][-1]) for k in range(len(hyps))],
+            hyps, y, f, np.asarray(res.log_evidence)[-1],
+            [np.asarray(res.log_weights[k])[-1] for k in range(len(hyps))],
             lookalikes=lookalikes, screen=screen, notes=notes,
         )  # fmt: skip
         p_final = np.exp(log_z - np.max(log_z))
@@ -193,7 +193,7 @@ def identify(
     if refine and structure_params(target):
         k = names.index(target)
         refinement = refined.get(target) or refine_parameters(
-            hyps[k], y, f, log_weights=np.asarray(res.log_weights[k][-1])
+            hyps[k], y, f, log_weights=np.asarray(res.log_weights[k])[-1]
         )
         if refinement.refined:
             grid_theta, grid_theta_sd = theta[target], theta_sd[target]

@@ -64,7 +64,7 @@ def refine_parameters(
     t0 = time.perf_counter()
     y = jnp.asarray(y, dtype=float)
     n = y.shape[0]
-    ts = jnp.arange(1, n + 1) / rate_hz
+    ts = jnp.asarray(np.arange(1, n + 1) / rate_hz)  # host-side: no compiled programs
     d = len(h.names)
     nn = num_nodes or (5 if d <= 4 else 3)
     prior = grid_prior(h, lookalike)
@@ -81,9 +81,9 @@ def refine_parameters(
         )  # fmt: skip
     res = run_bank(new, y, ts, save_every=n)
     r = res[h.name]
-    theta = {k: float(v[-1]) for k, v in r["theta_mean"].items()}
-    theta_sd = {k: float(v[-1]) for k, v in r["theta_sd"].items()}
-    xm, xc = np.asarray(r["x_mean"][-1]), np.asarray(r["x_cov"][-1])
+    theta = {k: float(np.asarray(v)[-1]) for k, v in r["theta_mean"].items()}
+    theta_sd = {k: float(np.asarray(v)[-1]) for k, v in r["theta_sd"].items()}
+    xm, xc = np.asarray(r["x_mean"])[-1], np.asarray(r["x_cov"])[-1]
     bias = (
         {"bias_deg_s": float(xm[0]), "bias_sd_deg_s": float(math.sqrt(max(xc[0, 0], 0)))}
         if parse_structure(h.name).has(Bias)
@@ -91,7 +91,7 @@ def refine_parameters(
     )
     return ParameterRefinement(
         h.name, e.status, e.message, theta, theta_sd, bias, e.map_theta, e.laplace_sd,
-        e.num_nodes, time.perf_counter() - t0, float(res.log_evidence[-1, 0]),
+        e.num_nodes, time.perf_counter() - t0, float(np.asarray(res.log_evidence)[-1, 0]),
     )  # fmt: skip
 
 
