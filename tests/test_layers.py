@@ -55,22 +55,14 @@ ALLOWED = {
     ("private", "_smooth", "_bank._saved_indices"),
     ("private", "_smooth", "_bank._step_one"),
     ("private", "_smooth", "_bank._to_grid_order"),
-    # identification is being split into a subpackage by its owner; today it imports the
-    # refinement, the bank, progress and the figure helpers inside functions
-    ("inside_function", "identify", "refine"),
-    ("inside_function", "identify", "_bank"),
-    ("inside_function", "identify", "_progress"),
-    ("inside_function", "identify", "plotting"),
-    ("inside_function", "identify", "jax"),
-    ("inside_function", "identify", "jax.numpy"),
-    ("private", "identify", "refine._cell_edges"),
-    ("private", "identify", "plotting._pyplot"),
-    ("upward", "identify", "plotting"),
+    # identification's figure draws with the figure module's pyplot handle; it moves to the
+    # applications with the figure module
+    ("upward", "identify.figure", "plotting"),
+    ("private", "identify.figure", "plotting._pyplot"),
     # the example and its study import each other (the study is the example's engine)
     ("inside_function", "examples.north_finding", "examples.north_finding_mc"),
     ("cycle", "examples.north_finding", "examples.north_finding_mc"),
     ("inside_function", "examples.north_finding_mc", "jax"),
-    ("private", "examples.north_finding_mc", "examples.north_finding._code_counts"),
     # pyplot is imported when a figure is drawn, after the backend has been chosen
     ("inside_function", "plotting", "matplotlib.pyplot"),
 }
@@ -155,6 +147,12 @@ def _scan():
 MODULES = _scan()
 
 
+def _same_subpackage(a: str, b: str) -> bool:
+    """Both modules in one subpackage (e.g. `identify.grids` and `identify.spectra`): its
+    private names are the subpackage's own, shared by its modules."""
+    return "." in a + b and a.split(".")[0] == b.split(".")[0]
+
+
 def _violations():
     found = set()
     graph = {m: set() for m in MODULES}
@@ -181,9 +179,11 @@ def _violations():
                 for n in names:
                     is_module = f"{name}.{n}".lstrip(".") in MODULES  # `from . import _kalman`
                     if n.startswith("_") and not n.startswith("__") and not is_module:
-                        found.add(("private", mod, f"{t}.{n}"))
+                        if not _same_subpackage(mod, t):
+                            found.add(("private", mod, f"{t}.{n}"))
         for attr in private_attrs:
-            found.add(("private", mod, attr))
+            if not _same_subpackage(mod, attr.rsplit(".", 1)[0]):
+                found.add(("private", mod, attr))
     # cycles: every pair of modules that reach each other
     reach = {}
     for m in graph:

@@ -9,8 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._grid import Hypothesis
-from ..refine import _cell_edges
+from .._grid import Hypothesis, outer_cell_edges
 from .components import components_in
 
 
@@ -197,7 +196,7 @@ class GridPrior(eqx.Module):
 def _log_span(values) -> tuple:
     """log of the outer cell edges of log-spaced nodes (`refine`'s cells; ±5 % for one node)."""
     xs = np.unique(np.asarray(values, dtype=float))
-    lo, hi = _cell_edges(xs) if xs.size > 1 else (xs[0] / 1.05, xs[0] * 1.05)
+    lo, hi = outer_cell_edges(xs) if xs.size > 1 else (xs[0] / 1.05, xs[0] * 1.05)
     return math.log(lo), math.log(hi)
 
 
