@@ -100,6 +100,9 @@ from .montecarlo import monte_carlo as monte_carlo
 
 # sensor error identification and Allan deviation
 from .identify import CANDIDATES as CANDIDATES
+
+# the identification function (`adaptive_jax.identify` is the subpackage that holds it)
+from .identify import identify as identify_error_model  # noqa: F401
 from .identify import Identification as Identification
 from .identify import allan_deviation as allan_deviation
 from .identify import candidate_hypotheses as candidate_hypotheses

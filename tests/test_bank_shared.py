@@ -180,8 +180,9 @@ def test_running_lsq_shared_gram_and_steps_equal_the_full_path():
     part = jax.jit(jax.vmap(lambda y: running_lsq(y, ts, OMEGA, trend=True, observed=True, at=at)))(
         ys
     )
-    for a, b in zip(part, full, strict=True):
-        np.testing.assert_allclose(a, b[:, np.asarray(at)], rtol=1e-9, atol=1e-13)
+    for name in ("heading", "heading_sd", "amplitude", "coefficients", "residual_sd"):
+        a, b = getattr(part, name), getattr(full, name)
+        np.testing.assert_allclose(a, b[:, np.asarray(at)], rtol=1e-9, atol=1e-13, err_msg=name)
     with pytest.raises(eqx.EquinoxRuntimeError, match="observed"):
         running_lsq(jnp.asarray(ys[0]).at[5].set(jnp.nan), ts, OMEGA, observed=True)
 

@@ -360,8 +360,21 @@ def one_realisation(cfg: NorthFinding, key):
     )
 
 
-def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, progress=None):
+def run_study(
+    cfg: NorthFinding,
+    runs: int,
+    seed: int = 0,
+    *,
+    batch: int = 8,
+    progress=None,
+    baselines: bool = True,
+):
     """Monte Carlo over `runs` realisations (run r uses fold_in(PRNGKey(seed), r)).
+
+    The job's study: with `baselines` (the default) every run also carries the adaptive-KF
+    baselines and the Kalman filters tuned to σ_w × 0.1 and × 10, so that the job's table and
+    figure show every estimator side by side (the large study, `north_finding_mc.study`, leaves
+    them out unless asked, for speed).
 
     Returns a dict of numpy arrays with a leading run axis. `progress(done, total)` is called
     after each batch of runs. Runs through `adaptive_jax.monte_carlo` (batches of `batch` runs
@@ -378,6 +391,7 @@ def run_study(cfg: NorthFinding, runs: int, seed: int = 0, *, batch: int = 8, pr
         chunk=batch,
         progress=progress if progress is not None else False,
         keep_runs=True,
+        baselines=baselines,
     )
     return res.per_run
 
