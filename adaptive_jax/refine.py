@@ -884,6 +884,9 @@ class RefinedHypothesis(eqx.Module):
     mode_weight: Float[Array, " Q"]  # their weight relative to the top
     distinct_optima: Bool[Array, ""]  # the extra starts reached other optima
     all_in_support: Bool[Array, ""]  # every refined node has a finite prior density
+    local_grid: Bool[Array, ""]  # the failed refinement fell back to the local grid
+    local_mean_u: Float[Array, " d"]  # that grid's posterior mean in u (its last pass)
+    local_sd_u: Float[Array, " d"]  # and its posterior SDs in u
     node_values: tuple  # refined covariance node values per cov name, before the fallback
     node_log_weights: Array  # refined node log-weights (refined layout), before the fallback
     name: str = eqx.field(static=True)
@@ -945,6 +948,7 @@ class _Options:
     retry_autodiff: bool  # a non-PD lattice Hessian is retried with the autodiff one
     inner: tuple = ()  # per covariance axis: nodes of the rule over ±width Laplace SDs
     outer: tuple = ()  # per covariance axis: graded cells on each side out to the coarse range
+    local: bool = False  # a failed refinement falls back to the local grid (`_local_grid_traced`)
 
 
 class _Spec(eqx.Module):
@@ -1280,7 +1284,40 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
     result = R.where(multimodal, R.multimodal, result)
     ok = result == R.successful
 
-    combined = _combine(spec, ok, th_c, axes_u, lp, opts)
+    node_values = tuple(
+        _from_u(k, axes_u[i]) if axes_u is not None else th_c[n]
+        for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
+    )
+    node_log_weights = lp
+
+    # 3b. no Laplace region (but one optimum): the local grid over the posterior's support
+    local = jnp.asarray(False)
+    loc_m = loc_s = jnp.full((d,), jnp.nan, dtype)
+    if opts.local:
+        c0 = jnp.where(jnp.all(jnp.isfinite(u)), u, start)
+        Hd = jnp.diag(H)
+        s0 = jnp.where(jnp.isfinite(Hd) & (Hd > 0), 1.0 / jnp.sqrt(jnp.abs(Hd)), spec.spacing)
+        s0 = jnp.clip(s0, 0.25 * spec.spacing, spec.u_edges[:, 1] - spec.u_edges[:, 0])
+        counts = tuple(opts.counts)
+        axes_l, lv_l, loc_m, loc_s, fin_l = _local_grid_traced(
+            problem, spec, c0, s0, counts, ys, ts
+        )
+        U_l = jnp.stack([g.reshape(-1) for g in jnp.meshgrid(*axes_l, indexing="ij")], -1)
+        lq_l = sum(g.reshape(-1) for g in jnp.meshgrid(*lv_l, indexing="ij"))
+        lj_l = _log_jac(kinds, U_l.T) if logs else jnp.zeros(U_l.shape[0], dtype)
+        th_l = {
+            n: _from_u(k, U_l[:, i]) for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
+        }
+        lp_l = jax.vmap(pdf_at)(th_l) + (lq_l + lj_l)[:, None] + spec.mean_logvol[None, :]
+        local = ~ok & ~(result == R.multimodal) & fin_l & jnp.any(jnp.isfinite(lp_l))
+        th_c = {n: jnp.where(local, th_l[n], th_c[n]) for n in cov_names}
+        lp = jnp.where(local, lp_l, lp)
+        if axes_u is not None:
+            axes_u = [jnp.where(local, a_l, a) for a_l, a in zip(axes_l, axes_u, strict=True)]
+        loc_m = jnp.where(local, loc_m, jnp.nan)
+        loc_s = jnp.where(local, loc_s, jnp.nan)
+
+    combined = _combine(spec, ok | local, th_c, axes_u, lp, opts)
     outcome = RefinedHypothesis(
         result=result,
         map_u=u,
@@ -1299,16 +1336,69 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         mode_weight=mode_weight,
         distinct_optima=distinct,
         all_in_support=all_in,
-        node_values=tuple(
-            _from_u(k, axes_u[i]) if axes_u is not None else th_c[n]
-            for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
-        ),
-        node_log_weights=lp,
+        local_grid=local,
+        local_mean_u=loc_m,
+        local_sd_u=loc_s,
+        node_values=node_values,
+        node_log_weights=node_log_weights,
         name=spec.label,
         cov_names=cov_names,
         kinds=kinds,
     )
     return combined, outcome
+
+
+_LOCAL_PASSES = 4  # batched passes of the local grid: each re-lays it on the last one's moments
+_LOCAL_WIDTH = 4.0  # the local grid spans ±this many posterior SDs, cut to the coarse range
+
+
+def _local_grid_traced(problem, spec: _Spec, c0, s0, counts, ys, ts):
+    """The honest fallback where no Laplace region exists (traceable, static shapes): a product
+    midpoint grid in u of `counts[i]` cells per covariance axis over
+    [m_i − 4 s_i, m_i + 4 s_i] ∩ [lo_i, hi_i] (the coarse grid's outer cell edges), re-laid
+    `_LOCAL_PASSES` times on the posterior mean m and SD s in u of the previous pass (one
+    batched bank pass each; the first from c0, s0). A posterior pressed against the edge of
+    the support is truncated there and resolved by the cells, never collapsed onto one node.
+    s never drops below a quarter of the last pass' cell width: a posterior narrower than a
+    cell shows an SD near 0 on that grid, so the next pass only narrows by a bounded factor.
+
+    Returns (axes_u: per axis (counts[i],) midpoints, logvol_u: per axis (counts[i],) log
+    cell widths, mean_u (d,), sd_u (d,), finite: some cell had a finite posterior)."""
+    lo, hi = spec.u_edges[:, 0], spec.u_edges[:, 1]
+    d = lo.shape[0]
+    dt = lo.dtype
+    ks = [jnp.arange(n, dtype=dt) + 0.5 for n in counts]
+
+    def lay(m, sd):
+        m = jnp.clip(m, lo, hi)
+        a = jnp.maximum(m - _LOCAL_WIDTH * sd, lo)
+        b = jnp.minimum(m + _LOCAL_WIDTH * sd, hi)
+        w = [(b[i] - a[i]) / counts[i] for i in range(d)]
+        return [a[i] + ks[i] * w[i] for i in range(d)], w
+
+    def moments(m, sd):
+        axes, w = lay(m, sd)
+        U = jnp.stack([g.reshape(-1) for g in jnp.meshgrid(*axes, indexing="ij")], -1)
+        lt = _node_log_targets(problem, U, ys, ts) + sum(jnp.log(wi) for wi in w)
+        lt = jnp.where(jnp.isfinite(lt), lt, -jnp.inf)
+        fin = jnp.any(jnp.isfinite(lt))
+        p = jnp.exp(lt - jnp.max(jnp.where(fin, lt, 0.0)))
+        p = jnp.where(fin, p / jnp.sum(p), 1.0 / p.shape[0])
+        mean = p @ U
+        var = p @ (U - mean[None, :]) ** 2
+        floor = jnp.stack(w) / 4.0
+        return mean, jnp.maximum(jnp.sqrt(var), floor), fin
+
+    m, sd = jnp.clip(c0, lo, hi), s0
+    fin = jnp.asarray(False)
+    for _ in range(_LOCAL_PASSES - 1):
+        m_new, sd_new, f = moments(m, sd)
+        m, sd = jnp.where(f, m_new, m), jnp.where(f, sd_new, sd)
+        fin = fin | f
+    axes, w = lay(m, sd)
+    m_last, sd_last, f = moments(m, sd)
+    logvol = [jnp.full((counts[i],), jnp.log(w[i]), dt) for i in range(d)]
+    return axes, logvol, m_last, sd_last, f
 
 
 def _graded_widths(h0, D, n: int, iters: int = 60):
@@ -1421,7 +1511,8 @@ def _combine(spec: _Spec, ok, th_c, axes_u, lp, opts: _Options) -> Hypothesis:
 
 
 def _options(h, spec: _Spec, *, num_nodes, width, rule, rotate, solver, max_steps, newton_tol,
-             mode_threshold, max_starts, exact_hessian, fallback, outer_nodes=0):  # fmt: skip
+             mode_threshold, max_starts, exact_hessian, fallback, outer_nodes=0,
+             local_fallback=False):  # fmt: skip
     cov_names = spec.problem.cov_names
     inner = tuple(_counts(num_nodes, cov_names))
     outer = _outer_counts(outer_nodes, cov_names, spec.problem.kinds)
@@ -1453,6 +1544,7 @@ def _options(h, spec: _Spec, *, num_nodes, width, rule, rotate, solver, max_step
         retry_autodiff=bool(fallback == "grid" and lattice and not exact_hessian),
         inner=inner,
         outer=outer,
+        local=bool(local_fallback and "angle" not in spec.problem.kinds),
     )
 
 
@@ -1499,6 +1591,7 @@ def refine_in_jit(
     coarse: Sequence | None = None,
     exact_hessian: bool = False,
     outer_nodes: int | dict = 0,
+    fallback: str = "local",
 ) -> tuple[list[Hypothesis], Refinement]:
     """The traceable refinement: `refine`'s computation with static shapes, for `jax.jit`,
     `jax.vmap` over records and `monte_carlo`.
@@ -1521,10 +1614,26 @@ def refine_in_jit(
     `jax.vmap`: each record gets its own nodes). `coarse`: per hypothesis a (traced) array of
     final node log-weights of a coarse `run_bank(..., save_nodes=True)`, or None.
 
+    `fallback`: what a hypothesis gets where its code is neither `successful` nor
+    `multimodal` (one optimum, but no Laplace region: a mode on or near the edge of the
+    prior's support, −∇² log p not positive definite, the optimiser stopped short, …).
+    "local" (default): a product midpoint grid in u with the refined layout's node count per
+    axis, laid over [m − 4 s, m + 4 s] ∩ the coarse grid's range (m, s: posterior mean and SD
+    in u), re-laid 4 times on its own posterior moments (one batched pass each, from the
+    optimiser's end point and 1/√(−∂²log p/∂u_i²)): the posterior truncated by the support,
+    resolved by its cells, so its mean and SD approximate the quadrature's instead of
+    collapsing onto one coarse node (`RefinedHypothesis.local_grid` is True, the code still
+    says why the Laplace region was refused). It is cut to the coarse grid's range, not the
+    prior's support where that is wider; a hypothesis with an angle covariance axis keeps its
+    coarse grid. "coarse": the coarse grid is kept. A `multimodal` result always keeps the
+    coarse grid (a local grid would drop the other modes).
+
     Returns (hypotheses, Refinement). Hypotheses that cannot be refined at all (only mean
     axes, no prior density) are returned unchanged, without an entry in the Refinement.
     Raises ValueError for bad options (as `refine`).
     """
+    if fallback not in ("local", "coarse"):
+        raise ValueError(f"fallback must be 'local' or 'coarse', got {fallback!r}")
     hyps = [hypotheses] if isinstance(hypotheses, Hypothesis) else list(hypotheses)
     priors = [None] * len(hyps) if priors is None else list(priors)
     if len(priors) != len(hyps):
@@ -1553,7 +1662,7 @@ def refine_in_jit(
             h, spec, num_nodes=num_nodes, width=width, rule=rule, rotate=rotate, solver=solver,
             max_steps=max_steps, newton_tol=newton_tol, mode_threshold=mode_threshold,
             max_starts=max_starts, exact_hessian=exact_hessian, fallback=None,
-            outer_nodes=outer_nodes,
+            outer_nodes=outer_nodes, local_fallback=fallback == "local",
         )  # fmt: skip
         new, entry = _refine_traced(spec, ys, ts, coarse[k], opts)
         out.append(new)
@@ -2117,7 +2226,7 @@ def _run_bank_refined(hypotheses, ys, ts, opts: dict, bank_kwargs: dict) -> Bank
     refine_at = opts.pop("refine_at", None)
     priors = opts.pop("priors", None)
     opts.setdefault("structure", bank_kwargs.get("structure", "auto"))
-    if refine_at is not None or opts.get("fallback") is not None:
+    if refine_at is not None or opts.get("fallback") not in (None, "local", "coarse"):
         res, reports = run_refined(
             hypotheses, ys, ts, refine_at=refine_at, priors=priors, refine_kwargs=opts,
             **bank_kwargs,
