@@ -1349,13 +1349,13 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
 
 
 _LOCAL_PASSES = 4  # batched passes of the local grid: each re-lays it on the last one's moments
-_LOCAL_WIDTH = 4.0  # the local grid spans ±this many posterior SDs, cut to the coarse range
+_LOCAL_WIDTH = 5.0
 
 
 def _local_grid_traced(problem, spec: _Spec, c0, s0, counts, ys, ts):
     """The honest fallback where no Laplace region exists (traceable, static shapes): a product
     midpoint grid in u of `counts[i]` cells per covariance axis over
-    [m_i − 4 s_i, m_i + 4 s_i] ∩ [lo_i, hi_i] (the coarse grid's outer cell edges), re-laid
+    [m_i − 5 s_i, m_i + 5 s_i] ∩ [lo_i, hi_i] (the coarse grid's outer cell edges), re-laid
     `_LOCAL_PASSES` times on the posterior mean m and SD s in u of the previous pass (one
     batched bank pass each; the first from c0, s0). A posterior pressed against the edge of
     the support is truncated there and resolved by the cells, never collapsed onto one node.
@@ -1618,7 +1618,7 @@ def refine_in_jit(
     `multimodal` (one optimum, but no Laplace region: a mode on or near the edge of the
     prior's support, −∇² log p not positive definite, the optimiser stopped short, …).
     "local" (default): a product midpoint grid in u with the refined layout's node count per
-    axis, laid over [m − 4 s, m + 4 s] ∩ the coarse grid's range (m, s: posterior mean and SD
+    axis, laid over [m − 5 s, m + 5 s] ∩ the coarse grid's range (m, s: posterior mean and SD
     in u), re-laid 4 times on its own posterior moments (one batched pass each, from the
     optimiser's end point and 1/√(−∂²log p/∂u_i²)): the posterior truncated by the support,
     resolved by its cells, so its mean and SD approximate the quadrature's instead of

@@ -523,8 +523,8 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
     """run_bank(refine=...) under jax.jit(jax.vmap(...)) over three records — two that refine,
     one without data (flat posterior: Hessian not positive definite) — against the host path
     record by record and the exact quadrature; the failed record runs on the coarse grid
-    without disturbing the others; the hypothesis' own (callable) prior is used by default;
-    new data do not recompile."""
+    (fallback="coarse") without disturbing the others; the hypothesis' own (callable) prior
+    is used by default; new data do not recompile."""
     model, ys, ts, exact = problem_1d
     T = len(ts)
     # the coarse grid and options of the 1-D test above: the host path's compilation is shared
@@ -535,7 +535,7 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
     @jax.jit
     def run(Y):
         def one(y):
-            r = aj.run_bank([h], y, ts, save_every=T, refine={"num_nodes": 5})
+            r = aj.run_bank([h], y, ts, save_every=T, refine={"num_nodes": 5, "fallback": "coarse"})
             o = r.refinement[0][0]
             return dict(
                 code=o.result._value,
@@ -583,7 +583,7 @@ def test_padded_product_layout_and_fallback_with_a_mean_axis(harmonic_problem):
     Y = jnp.stack([jnp.asarray(ys), jnp.full(len(ts), jnp.nan)])
 
     def one(y):
-        hyps, oc = refine_in_jit([coarse], y, ts, num_nodes=7)
+        hyps, oc = refine_in_jit([coarse], y, ts, num_nodes=7, fallback="coarse")
         assert hyps[0].shape == (36, 7)  # static: the padded layout
         r = aj.run_bank(hyps, y, ts, save_every=len(ts))
         return oc["h0"].result._value, r.log_evidence[-1, 0], r.theta_mean[0], r.theta_sd[0]
@@ -637,6 +637,109 @@ def test_traced_refinement_in_float32(problem_1d):
     assert int(code) == result_codes()["successful"]
     m0, s0 = exact[1]["sigma"]
     assert abs(float(m) - m0) < 0.02 * s0 and float(s) == pytest.approx(s0, rel=0.02)
+
+
+# --------------------------------------------------------------------------------------------
+# No Laplace region: the local-grid fallback against brute-force quadrature
+
+# The Monte Carlo notebook's Gauss–Markov problem: (s, τ) log-uniform on [0.1, 3] × [1, 30],
+# a 7 × 7 grid of log-midpoints, T = 1000. Records 9 and 17 of its draws (key 7) put the
+# posterior against the support's edge (τ → 30 with s → 0.1; τ → 1 with s → 0.1): the
+# refinement reports at_boundary, and the coarse grid collapses onto one node there.
+GM_RANGES = {"s": (0.1, 3.0), "tau": (1.0, 30.0)}
+GM_T = 1000
+
+
+def gm_prior(th):
+    lp, ok = 0.0, True
+    for k, (lo, hi) in GM_RANGES.items():
+        lp = lp - jnp.log(th[k]) - math.log(math.log(hi / lo))
+        ok = ok & (th[k] >= lo) & (th[k] <= hi)
+    return jnp.where(ok, lp, -jnp.inf)
+
+
+def gm_hypothesis(n):
+    model = aj.GaussMarkov(P("s"), P("tau")) + aj.WhiteNoise(0.3)
+    axes = {k: ref.log_midpoints(lo, hi, n) for k, (lo, hi) in GM_RANGES.items()}
+    return aj.Hypothesis(model, axes, prior=gm_prior, name="GM")
+
+
+def gm_record(i):
+    key = jax.random.split(jax.random.PRNGKey(7), 24)[i]
+    ks, kt, kx = jax.random.split(key, 3)
+    th = {
+        k: jnp.exp(jax.random.uniform(kk, (), minval=math.log(lo), maxval=math.log(hi)))
+        for kk, (k, (lo, hi)) in zip((ks, kt), GM_RANGES.items(), strict=True)
+    }
+    ts = jnp.arange(1, GM_T + 1, dtype=float)
+    _, y = aj.simulate(gm_hypothesis(7).model, th, kx, ts)
+    return np.asarray(y[:, 0]), np.asarray(ts)
+
+
+@pytest.fixture(scope="module")
+def edge_records():
+    recs = [gm_record(i) for i in (9, 17)]
+    Y = np.stack([r[0] for r in recs])
+    ts = recs[0][1]
+    dense = gm_hypothesis(100)  # brute force: 100 × 100 log-midpoint cells (7 × 7: 14 × finer)
+    exact = [bank_moments([dense], y, ts, ["s", "tau"]) for y in Y]
+    return Y, ts, exact
+
+
+def test_edge_posteriors_fall_back_to_a_local_grid_that_matches_quadrature(edge_records):
+    """Two records whose posterior lies against the prior's edge, under jit(vmap(run_bank(
+    refine=True))): the refinement fails (at_boundary: the lattice steps keep leaving the
+    support), the codes are counted, and the fallback — the local grid re-laid on its own
+    posterior moments — matches the 100 × 100 quadrature: log-evidence within 0.03 nats, the
+    mean of s and τ within 0.05 posterior SDs, their SDs within 12 % (7 cells per axis over
+    ±5 SDs cut at the edge: the tolerance is the midpoint rule's on a skewed, truncated
+    posterior). The coarse 7 × 7 grid it replaces (the old fallback) has collapsed: SD of s
+    below 5 % of the quadrature's."""
+    Y, ts, exact = edge_records
+    h = gm_hypothesis(7)
+
+    @jax.jit
+    @jax.vmap
+    def run(y):
+        r = aj.run_bank([h], y, ts, save_every=len(ts), refine=True)
+        o = r.refinement[0][0]
+        mom = {k: (r.theta_mean[0][k][-1], r.theta_sd[0][k][-1]) for k in ("s", "tau")}
+        return o.result._value, o.local_grid, r.log_evidence[-1, 0], mom
+
+    code, local, z, mom = jax.device_get(run(jnp.asarray(Y)))
+    codes = result_codes()
+    counts = {n: int(np.sum(code == c)) for n, c in codes.items() if np.any(code == c)}
+    assert counts == {"at_boundary": 2}, counts
+    assert local.tolist() == [True, True]
+    for i, (z0, mom0) in enumerate(exact):
+        assert abs(z[i] - z0) < 0.03, (i, z[i], z0)
+        for k, (m0, s0) in mom0.items():
+            assert abs(mom[k][0][i] - m0) < 0.05 * s0, (i, k, mom[k][0][i], m0, s0)
+            assert mom[k][1][i] == pytest.approx(s0, rel=0.12), (i, k)
+        _, crs = bank_moments([h], Y[i], ts, ["s"])
+        assert crs["s"][1] < 0.05 * mom0["s"][1], (i, crs, mom0)
+
+
+@pytest.mark.slow  # two more compilations (~20 s on 2 cores); the float64 test above is default
+def test_local_grid_fallback_in_float32(edge_records):
+    """The local-grid fallback on a float32 record (record 9), refinement alone: float32
+    throughout, at_boundary again, and the local grid's posterior mean and SD in u equal the
+    float64 run's (checked against quadrature above) to float32-sized tolerances (the lattice
+    runs at ±0.5 SD in float32, so its end point, the grid's first centre, differs)."""
+    Y, ts, _ = edge_records
+    h = gm_hypothesis(7)
+
+    def one(y, ts):
+        _, oc = refine_in_jit([h], y, ts)
+        return oc[0].result._value, oc[0].local_grid, oc[0].local_mean_u, oc[0].local_sd_u
+
+    f32 = jax.device_get(jax.jit(one)(jnp.asarray(Y[0], jnp.float32), jnp.asarray(ts, jnp.float32)))
+    f64 = jax.device_get(jax.jit(one)(jnp.asarray(Y[0]), jnp.asarray(ts)))
+    assert f32[2].dtype == np.float32 and f32[3].dtype == np.float32
+    assert int(f32[0]) == int(f64[0]) == result_codes()["at_boundary"]
+    assert bool(f32[1]) and bool(f64[1])
+    np.testing.assert_allclose(f32[2], f64[2], atol=0.05 * float(np.min(f64[3])))
+    np.testing.assert_allclose(f32[3], f64[3], rtol=0.05)
 
 
 # --------------------------------------------------------------------------------------------
