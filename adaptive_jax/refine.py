@@ -32,7 +32,8 @@ One computation, traceable. Steps 1-4 are `refine_in_jit`: static shapes (a fixe
 refined nodes per covariance axis, at most `max_steps` optimiser steps inside optimistix' own
 loop, a fixed number of optimiser starts), every failure a `RefineResult` code in the returned
 pytree, and the fallback an array computation — refined and coarse nodes share one padded
-layout and `jnp.where` selects the coarse grid where the code is not `successful`. It runs
+layout and `jnp.where` selects, where the code is not `successful`, a local midpoint grid
+re-laid on the posterior's own moments (`fallback="local"`, the default) or the coarse grid. It runs
 under `jax.jit`, `jax.vmap` over records and inside `monte_carlo`; new data never recompile.
 `refine` is a host-side wrapper over the same compiled function: it reads the codes into a
 `RefineReport`, returns the input hypothesis where the refinement failed, and adds the
@@ -40,12 +41,15 @@ host-only `fallback="grid"` and `refine_schedule`.
 
 No Laplace region. Where the mode lies on the edge of the prior's support (a grid-implied
 prior's outer cell edge, a τ at the end of its range), where −∇² log p is not positive definite,
-or where the optimiser stops short, there is no Gaussian to lay nodes on, and by default the
-coarse grid is kept (with the reason). `fallback="grid"` follows the posterior instead on a
-local product midpoint grid in u along its principal axes (from the Hessian, or the conditional
-SDs), cut to the bounding box of the prior's support, and moved to that grid's posterior mean
-and covariance until they settle (a few batched passes): the truncated posterior, with the
-resolution of its cells (a posterior pressed against an edge: SDs 5-12 % low on 5 cells).
+or where the optimiser stops short, there is no Gaussian to lay nodes on. `refine_in_jit` (and
+`run_bank(refine=...)`) then fall back by default to a local product midpoint grid in u, cut
+to the coarse grid's range and re-laid on its own posterior mean and SD (`_local_grid_traced`),
+and the host-side `refine` keeps the coarse grid (with the reason). Its `fallback="grid"`
+follows the posterior instead on a local product midpoint grid in u along its principal axes
+(from the Hessian, or the conditional SDs), cut to the bounding box of the prior's support,
+and moved to that grid's posterior mean and covariance until they settle (a few batched
+passes): the truncated posterior, with the resolution of its cells (a posterior pressed against
+an edge: SDs 5-12 % low on 5 cells).
 
 Mean axes. Parameters that enter only χ and x0 (e.g. a heading K in a `Harmonic`) are not
 refined: their axes are kept node for node. The objective for θ_c is the log of the marginal
