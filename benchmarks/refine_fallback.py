@@ -91,14 +91,16 @@ def main():
         print(f"fallback={fallback!r}: {args.runs} runs, {dt:.1f} s (with compilation)")
         print(f"  GM refinement codes: {dict(codes)}; local grid used in {int(res['local'].sum())}")
         print(f"  collapsed (final SD of s < 1e-3): {int(np.sum(res['s_sd'] < 1e-3))}")
-        for k in RANGES:
-            e, s = res[k + "_err"], res[k + "_sd"]
-            rmse, rms = np.sqrt(np.mean(e**2)), np.sqrt(np.mean(s**2))
-            nees = np.mean(e**2 / np.maximum(s, 1e-300) ** 2)
-            print(
-                f"  {k:>3}: RMSE {rmse:.4f}  RMS SD {rms:.4f}  RMSE/SD {rmse / rms:.3f}  "
-                f"mean NEES {nees:.3g}  (over all {args.runs} runs)"
-            )
+        failed = res["code"] != result_codes()["successful"]
+        for label, sel in (("all", np.ones_like(failed)), ("failed", failed)):
+            for k in RANGES:
+                e, s = res[k + "_err"][sel], res[k + "_sd"][sel]
+                rmse, rms = np.sqrt(np.mean(e**2)), np.sqrt(np.mean(s**2))
+                nees = np.mean(e**2 / np.maximum(s, 1e-300) ** 2)
+                print(
+                    f"  {k:>3}: RMSE {rmse:.4f}  RMS SD {rms:.4f}  RMSE/SD {rmse / rms:.3f}  "
+                    f"mean NEES {nees:.3g}  (over the {int(sel.sum())} {label} runs)"
+                )
 
 
 if __name__ == "__main__":
