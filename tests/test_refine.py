@@ -509,6 +509,8 @@ def test_bad_arguments_raise_value_error(problem_1d):
         refine([h], ys, ts, fallback="laplace")
     with pytest.raises(ValueError, match="fallback_nodes"):
         refine([h], ys, ts, fallback="grid", fallback_nodes=1)
+    with pytest.raises(ValueError, match="fallback must be 'local' or 'coarse', got 'grid'"):
+        refine_in_jit([h], ys, ts, fallback="grid")
     with pytest.raises(ValueError, match="outer_nodes needs rule='regular'"):
         refine([h], ys, ts, outer_nodes=2)
     with pytest.raises(ValueError, match="outer_nodes must be integers >= 0"):
