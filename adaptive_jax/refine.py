@@ -1303,8 +1303,15 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         s0 = jnp.where(jnp.isfinite(Hd) & (Hd > 0), 1.0 / jnp.sqrt(jnp.abs(Hd)), spec.spacing)
         s0 = jnp.clip(s0, 0.25 * spec.spacing, spec.u_edges[:, 1] - spec.u_edges[:, 0])
         counts = tuple(opts.counts)
-        axes_l, lv_l, loc_m, loc_s, fin_l = _local_grid_traced(
-            problem, spec, c0, s0, counts, ys, ts
+        need = ~ok & ~(result == R.multimodal)
+
+        def grid(_):
+            return _local_grid_traced(problem, spec, c0, s0, counts, ys, ts)
+
+        # skipped where refined (under vmap both branches run: the grid costs 4 batched passes)
+        shapes = jax.eval_shape(grid, None)
+        axes_l, lv_l, loc_m, loc_s, fin_l = jax.lax.cond(
+            need, grid, lambda _: jax.tree.map(lambda x: jnp.ones(x.shape, x.dtype), shapes), None
         )
         U_l = jnp.stack([g.reshape(-1) for g in jnp.meshgrid(*axes_l, indexing="ij")], -1)
         lq_l = sum(g.reshape(-1) for g in jnp.meshgrid(*lv_l, indexing="ij"))
