@@ -594,7 +594,9 @@ class LatticeNewton(optx.AbstractMinimiser):
     SDs, where the fit is a finite-difference gradient and Hessian with O(fine²) error in the
     Hessian. It stops when a fit on the finest lattice asks for a step below `atol` SDs (the
     Newton decrement √(gᵀQ⁻¹g)). A fit whose Q is not positive definite moves to the lattice's
-    best point and doubles h (divides it by 4 when fewer points than coefficients are finite);
+    best point and doubles h (divides it by 4 when fewer points than coefficients are finite,
+    or when the centre is already the best point: a minimum sharper than the lattice, whose
+    rise over many SDs is not quadratic);
     after `max_bad_fits` such fits in a row the solver stops with `pd` False (a flat or
     non-convex objective). A step onto a non-finite point (outside the objective's support)
     is taken back (to the best finite lattice point around it, or to the last finite centre)
@@ -699,7 +701,10 @@ class LatticeNewton(optx.AbstractMinimiser):
             pd, jax.scipy.linalg.solve_triangular(Lq, state.A.T, lower=True).T, state.A
         )
         # no curvature: widen (flat or concave here), or narrow when too few points are finite
-        h_new = jnp.where(pd, jnp.clip(dec / 2.0, fine, 1.0), jnp.where(enough, 2.0 * h, h / 4))
+        # or when the centre is the lattice's best point (a sharp minimum spanned by a lattice
+        # of many SDs: its rise is not quadratic there, e.g. a first lattice at the coarse step)
+        narrow = ~enough | (best == centre)
+        h_new = jnp.where(pd, jnp.clip(dec / 2.0, fine, 1.0), jnp.where(narrow, h / 4, 2.0 * h))
         h_new = jnp.where(retreat, h / 2, h_new)
         bad_fits = jnp.where(pd, 0, state.bad_fits + 1)
         retreats = state.retreats + retreat.astype(state.retreats.dtype)
