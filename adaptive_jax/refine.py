@@ -893,7 +893,8 @@ class RefinedHypothesis(eqx.Module):
     mode_weight: Float[Array, " Q"]  # their weight relative to the top
     distinct_optima: Bool[Array, ""]  # the extra starts reached other optima
     all_in_support: Bool[Array, ""]  # every refined node has a finite prior density
-    local_grid: Bool[Array, ""]  # the failed refinement fell back to the local grid
+    local_grid: Bool[Array, ""]  # the nodes are the local grid (a failure, or a cut block)
+    laplace_mass_outside: Float[Array, ""]  # Laplace mass on refined nodes outside the support
     local_mean_u: Float[Array, " d"]  # that grid's posterior mean in u (its last pass)
     local_sd_u: Float[Array, " d"]  # and its posterior SDs in u
     node_values: tuple  # refined covariance node values per cov name, before the fallback
@@ -1301,6 +1302,7 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
 
     # 3b. no Laplace region (but one optimum): the local grid over the posterior's support
     local = jnp.asarray(False)
+    lost = jnp.asarray(jnp.nan, dtype)
     loc_m = loc_s = jnp.full((d,), jnp.nan, dtype)
     if opts.local:
         c0 = jnp.where(jnp.all(jnp.isfinite(u)), u, start)
@@ -1308,7 +1310,16 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         s0 = jnp.where(jnp.isfinite(Hd) & (Hd > 0), 1.0 / jnp.sqrt(jnp.abs(Hd)), spec.spacing)
         s0 = jnp.clip(s0, 0.25 * spec.spacing, spec.u_edges[:, 1] - spec.u_edges[:, 0])
         counts = tuple(opts.counts)
-        need = ~ok & ~(result == R.multimodal)
+        # also where the support's edge cuts off more than 1e-3 of the Laplace Gaussian's mass
+        # on the refined nodes: the posterior is truncated there, not Gaussian
+        du = U - u[None, :]
+        lg = logq - 0.5 * jnp.einsum("ni,ij,nj->n", du, H_safe, du)
+        lg = jnp.where(jnp.isfinite(lg), lg, -jnp.inf)
+        out = ~jnp.all(jnp.isfinite(lp), axis=1)
+        top = jnp.max(jnp.where(jnp.isfinite(lg), lg, 0.0))
+        mass = jnp.exp(lg - top)
+        lost = jnp.sum(jnp.where(out, mass, 0.0)) / jnp.maximum(jnp.sum(mass), 1e-300)
+        need = (~ok & ~(result == R.multimodal)) | (ok & (lost > 1e-3))
 
         def grid(_):
             return _local_grid_traced(problem, spec, c0, s0, counts, ys, ts)
@@ -1325,7 +1336,7 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
             n: _from_u(k, U_l[:, i]) for i, (n, k) in enumerate(zip(cov_names, kinds, strict=True))
         }
         lp_l = jax.vmap(pdf_at)(th_l) + (lq_l + lj_l)[:, None] + spec.mean_logvol[None, :]
-        local = ~ok & ~(result == R.multimodal) & fin_l & jnp.any(jnp.isfinite(lp_l))
+        local = need & fin_l & jnp.any(jnp.isfinite(lp_l))
         th_c = {n: jnp.where(local, th_l[n], th_c[n]) for n in cov_names}
         lp = jnp.where(local, lp_l, lp)
         if axes_u is not None:
@@ -1353,6 +1364,7 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         distinct_optima=distinct,
         all_in_support=all_in,
         local_grid=local,
+        laplace_mass_outside=lost,
         local_mean_u=loc_m,
         local_sd_u=loc_s,
         node_values=node_values,
@@ -1641,8 +1653,11 @@ def refine_in_jit(
     collapsing onto one coarse node (`RefinedHypothesis.local_grid` is True, the code still
     says why the Laplace region was refused). It is cut to the coarse grid's range, not the
     prior's support where that is wider; a hypothesis with an angle covariance axis keeps its
-    coarse grid. "coarse": the coarse grid is kept. A `multimodal` result always keeps the
-    coarse grid (a local grid would drop the other modes).
+    coarse grid. A `successful` refinement whose Laplace Gaussian has more than 1e-3 of its
+    mass (on the refined nodes) outside the prior's support gets the local grid too (the
+    posterior is cut by the edge there: `laplace_mass_outside`). "coarse": the coarse grid is
+    kept, the Laplace nodes used as they are. A `multimodal` result always keeps the coarse
+    grid (a local grid would drop the other modes).
 
     Returns (hypotheses, Refinement). Hypotheses that cannot be refined at all (only mean
     axes, no prior density) are returned unchanged, without an entry in the Refinement.
