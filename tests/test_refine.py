@@ -645,9 +645,12 @@ def test_traced_refinement_in_float32(problem_1d):
 # No Laplace region: the local-grid fallback against brute-force quadrature
 
 # The Monte Carlo notebook's Gauss–Markov problem: (s, τ) log-uniform on [0.1, 3] × [1, 30],
-# a 7 × 7 grid of log-midpoints, T = 1000. Records 9 and 17 of its draws (key 7) put the
+# a 7 × 7 grid of log-midpoints, T = 1000. Records 9 and 17 of 24 draws (key 7) put the
 # posterior against the support's edge (τ → 30 with s → 0.1; τ → 1 with s → 0.1): the
-# refinement reports at_boundary, and the coarse grid collapses onto one node there.
+# refinement reports at_boundary, and the coarse grid collapses onto one node there. Record 31
+# of 48 (key 2024: s = 2.9, τ = 5.2) used to fail with hessian_not_pd (a sharp minimum under
+# the first lattice at the coarse step, which then widened) and now refines; its posterior
+# (s = 2.76 ± 0.12) is cut by the edge s = 3.
 GM_RANGES = {"s": (0.1, 3.0), "tau": (1.0, 30.0)}
 GM_T = 1000
 
@@ -666,8 +669,8 @@ def gm_hypothesis(n):
     return aj.Hypothesis(model, axes, prior=gm_prior, name="GM")
 
 
-def gm_record(i):
-    key = jax.random.split(jax.random.PRNGKey(7), 24)[i]
+def gm_record(seed, n, i):
+    key = jax.random.split(jax.random.PRNGKey(seed), n)[i]
     ks, kt, kx = jax.random.split(key, 3)
     th = {
         k: jnp.exp(jax.random.uniform(kk, (), minval=math.log(lo), maxval=math.log(hi)))
@@ -680,7 +683,7 @@ def gm_record(i):
 
 @pytest.fixture(scope="module")
 def edge_records():
-    recs = [gm_record(i) for i in (9, 17)]
+    recs = [gm_record(7, 24, 9), gm_record(7, 24, 17), gm_record(2024, 48, 31)]
     Y = np.stack([r[0] for r in recs])
     ts = recs[0][1]
     dense = gm_hypothesis(100)  # brute force: 100 × 100 log-midpoint cells (7 × 7: 14 × finer)
@@ -689,10 +692,12 @@ def edge_records():
 
 
 def test_edge_posteriors_fall_back_to_a_local_grid_that_matches_quadrature(edge_records):
-    """Two records whose posterior lies against the prior's edge, under jit(vmap(run_bank(
-    refine=True))): the refinement fails (at_boundary: the lattice steps keep leaving the
-    support), the codes are counted, and the fallback — the local grid re-laid on its own
-    posterior moments — matches the 100 × 100 quadrature: log-evidence within 0.03 nats, the
+    """Two records whose posterior lies against the prior's edge and one that used to fail
+    (hessian_not_pd), under jit(vmap(run_bank(refine=True))): the first two fail (at_boundary:
+    the lattice steps keep leaving the support), the codes are counted, and the fallback — the
+    local grid re-laid on its own posterior moments — matches the 100 × 100 quadrature; the
+    third refines now, but the edge s = 3 cuts off more than 1e-3 of its Laplace Gaussian, so
+    it gets the local grid too. Against the quadrature: log-evidence within 0.03 nats, the
     mean of s and τ within 0.05 posterior SDs, their SDs within 12 % (7 cells per axis over
     ±5 SDs cut at the edge: the tolerance is the midpoint rule's on a skewed, truncated
     posterior). The coarse 7 × 7 grid it replaces (the old fallback) has collapsed: SD of s
@@ -711,8 +716,9 @@ def test_edge_posteriors_fall_back_to_a_local_grid_that_matches_quadrature(edge_
     code, local, z, mom = jax.device_get(run(jnp.asarray(Y)))
     codes = result_codes()
     counts = {n: int(np.sum(code == c)) for n, c in codes.items() if np.any(code == c)}
-    assert counts == {"at_boundary": 2}, counts
-    assert local.tolist() == [True, True]
+    assert counts == {"at_boundary": 2, "successful": 1}, counts
+    assert code[2] == codes["successful"]
+    assert local.tolist() == [True, True, True]  # the third: its Laplace block is cut at s = 3
     for i, (z0, mom0) in enumerate(exact):
         assert abs(z[i] - z0) < 0.03, (i, z[i], z0)
         for k, (m0, s0) in mom0.items():
