@@ -818,7 +818,10 @@ def _counts(num_nodes, cov_names):
 
 
 class RefineResult(eqx.Enumeration):
-    """Outcome of refining one hypothesis (`RefinedHypothesis.result`)."""
+    """Outcome of refining one hypothesis (`RefinedHypothesis.result`). "coarse grid kept" in
+    the messages below is `refine` and `refine_in_jit(..., fallback="coarse")`; by default
+    `refine_in_jit` gives every failure but `multimodal` the local grid instead
+    (`RefinedHypothesis.local_grid`)."""
 
     successful = "refined: nodes on the Laplace region of the posterior"
     multimodal = (
