@@ -6,6 +6,7 @@ import sys
 
 import matplotlib
 import numpy as np
+from matplotlib.ticker import LogFormatterSciNotation
 
 from .montecarlo import chi2_quantile
 
@@ -91,6 +92,8 @@ def north_finding_figure(
     ax.set(xlabel="t, s", ylabel="heading RMSE / SD, deg", title=f"over {summary['runs']} runs")
     ax.set_ylim(bottom=max(0.3 * np.nanmin(summary["bound_deg"]), 1e-3))
     ax.legend(loc="upper right", fontsize=7, ncol=2)
+    for ax in axes:
+        _log_labels(ax)
     panel_letters(axes)
     if title:
         fig.suptitle(title)
@@ -146,71 +149,163 @@ def _arr(x):
     return np.array([np.nan if v is None else v for v in x], dtype=float) if x is not None else None
 
 
-def montecarlo_figure(path, summary: dict, title: str = ""):
-    """Accuracy curves of a Monte Carlo study from `MonteCarloResult.summary()`: per unit, RMSE
-    (solid) and RMS computed SD (dashed) of every estimator over time with the stored bounds;
-    calibration RMSE / RMS SD with its Monte Carlo interval; mean hypothesis probabilities
-    (solid) and the fraction of runs decided for each hypothesis (dashed)."""
+def montecarlo_figure(path, summary: dict, title: str = "", *, caption_text: str | None = None):
+    """The accuracy figure of a Monte Carlo study from `MonteCarloResult.summary()`, in
+    lettered panels with a caption line of the study's settings; saved to `path` (None: the
+    figure is returned instead).
+
+    Per unit, one panel of accuracy over time: RMSE over the runs (solid), the RMS of the
+    computed SD (dashed), the stored bounds (`extra["bounds"]`, black) and the exact RMSE of
+    the linear estimators (`extra["exact_rmse"]`, dotted) where the study has them. Then the
+    calibration RMSE / RMS SD with its 95 % Monte Carlo interval, the mean NEES with its
+    χ² interval (runs·NEES ~ χ²(runs), each quantity being scalar), and the mean hypothesis
+    probabilities P(h_k | Y_i) (solid) with the fraction of runs decided for each hypothesis
+    (dashed). `caption_text` replaces the settings line (None: built from the summary)."""
     plt = _pyplot()
     t = _arr(summary["time"])
+    runs = int(summary["runs"])
     quantities = summary["quantities"]
     units = summary["metrics"]["quantities"]
     groups: dict[str, list] = {}
     for name in quantities:
         groups.setdefault(units[name].get("unit", ""), []).append(name)
     calibrated = [n for n in quantities if "ratio" in quantities[n]]
-    hyps = summary.get("hypotheses") or []
+    with_nees = [n for n in quantities if "nees" in quantities[n]]
+    hyps = list(summary.get("hypotheses") or [])
     has_h = summary.get("probability_mean") is not None and bool(hyps)
-    npanel = len(groups) + bool(calibrated) + has_h
+    kinds = [("accuracy", u) for u in groups] + [("calibration", None)] * bool(calibrated)
+    kinds += [("nees", None)] * bool(with_nees) + [("hypotheses", None)] * has_h
+    n = max(len(kinds), 1)
+    ncol = min(n, 3)
+    nrow = -(-n // ncol)
     fig, axes = plt.subplots(
-        1, max(npanel, 1), figsize=(5.2 * max(npanel, 1), 4.6), constrained_layout=True
+        nrow, ncol, figsize=(5.6 * ncol, 4.9 * nrow), constrained_layout=True, squeeze=False
     )
-    axes = np.atleast_1d(axes)
-    bounds = (summary.get("extra") or {}).get("bounds", {})
-    blabel = (summary.get("extra") or {}).get("bound_label", "bound")
-    colors = {n: f"C{i}" for i, n in enumerate(quantities)}
-    xl = "t, s" if summary["metrics"].get("dt") is not None else "saved step"
-    a = 0
-    for unit, names in groups.items():
-        ax = axes[a]
-        a += 1
-        for n in names:
-            s = quantities[n]
-            ax.semilogy(t, _arr(s["rmse"]), color=colors[n], label=f"{n} RMSE")
-            if "rms_sd" in s:
-                ax.semilogy(t, _arr(s["rms_sd"]), "--", color=colors[n], label=f"{n} RMS SD")
-            if n in bounds:
-                ax.semilogy(t, _arr(bounds[n]), color="k", lw=1, label=f"{blabel} ({n})")
-        ax.set(xlabel=xl, ylabel=unit, title=f"accuracy over {summary['runs']} runs")
-        ax.legend(fontsize=7, loc="upper right")
-    if calibrated:
-        ax = axes[a]
-        a += 1
-        for n in calibrated:
-            s = quantities[n]
-            ax.plot(t, _arr(s["ratio"]), color=colors[n], label=n)
-            ax.fill_between(t, _arr(s["ratio_lo"]), _arr(s["ratio_hi"]), color=colors[n], alpha=0.2)
-        ax.axhline(1.0, color="k", lw=0.7)
-        ax.set_ylim(0, 3)
-        ax.set(xlabel=xl, ylabel="RMSE / RMS SD", title="calibration (95 % MC interval)")
-        ax.legend(fontsize=7, loc="upper right")
-    if has_h:
-        ax = axes[a]
-        pm = np.array(summary["probability_mean"], dtype=float)
-        dec = summary.get("decided_fraction")
-        for k, h in enumerate(hyps):
-            ax.plot(t, pm[:, k], color=f"C{k}", label=f"P({h}) mean")
+    axes = list(axes.ravel())
+    for ax in axes[n:]:
+        ax.set_axis_off()
+    extra = summary.get("extra") or {}
+    bounds = extra.get("bounds", {})
+    blabel = extra.get("bound_label", "bound")
+    exact = extra.get("exact_rmse", {})
+    if len(quantities) <= 10:
+        colors = {q: f"C{i}" for i, q in enumerate(quantities)}
+    else:  # more curves than the default cycle: no two quantities may share a colour
+        cmap = plt.get_cmap("tab20")
+        colors = {q: matplotlib.colors.to_hex(cmap(i % 20)) for i, q in enumerate(quantities)}
+    styles = {q: "-" if i < 20 else "-." for i, q in enumerate(quantities)}
+    dt = summary["metrics"].get("dt")
+    xl = "t, s" if dt is not None else "saved step"
+    for ax, (kind, unit) in zip(axes[: len(kinds)], kinds, strict=True):
+        if kind == "accuracy":
+            names = groups[unit]
+            handles = []
+            for q in names:
+                s = quantities[q]
+                plot_accuracy(
+                    ax, t, _arr(s["rmse"]), _arr(s["rms_sd"]) if "rms_sd" in s else None,
+                    label=q, unit=f"RMSE / RMS SD, {unit}" if unit else "RMSE / RMS SD",
+                    color=colors[q], xlabel=xl,
+                )  # fmt: skip
+                ax.get_lines()[-1 - ("rms_sd" in s)].set_linestyle(styles[q])
+                handles.append((ax.get_lines()[-1 - ("rms_sd" in s)], q))
+                if q in bounds:
+                    (h,) = ax.semilogy(t, _arr(bounds[q]), color="k", lw=1.0)
+                    if all(lab != blabel for _, lab in handles):
+                        handles.append((h, blabel))
+                if f"{q}_rmse_deg" in exact and unit == "deg":
+                    (h,) = ax.semilogy(t, _arr(exact[f"{q}_rmse_deg"]), ":", color=colors[q],
+                                       lw=1.6)  # fmt: skip
+                    handles.append((h, f"{q} exact RMSE"))
+            ax.set_title(f"accuracy over {runs} runs: RMSE (solid), RMS SD (dashed)")
+            _outside_legend(ax, handles)
+        elif kind == "calibration":
+            for i, q in enumerate(calibrated):
+                s = quantities[q]
+                plot_calibration(
+                    ax, t, _arr(s["ratio"]), _arr(s["ratio_lo"]), _arr(s["ratio_hi"]), label=q,
+                    color=colors[q], xlabel=xl,
+                    interval_label="95 % Monte Carlo interval" if i == 0 else None,
+                )  # fmt: skip
+            ax.set_title("calibration: RMSE / RMS computed SD")
+            _outside_legend(ax, list(zip(*ax.get_legend_handles_labels(), strict=True)))
+        elif kind == "nees":
+            counts = [_arr(quantities[q]["nees_count"]) for q in with_nees]
+            # the interval of the fewest runs any NEES point rests on: the widest, so no
+            # point is called inconsistent on the strength of runs it did not have
+            fewest = int(max(np.nanmin(np.concatenate(counts)), 1))
+            vals = np.concatenate([_arr(quantities[q]["nees"]) for q in with_nees])
+            vals = vals[np.isfinite(vals) & (vals > 0)]
+            logy = bool(vals.size) and np.max(vals) > 20 * max(np.min(vals), 1e-12)
+            for i, q in enumerate(with_nees):
+                plot_nees(ax, t, _arr(quantities[q]["nees"]), dof=1, runs=fewest, xlabel=xl,
+                          color=colors[q], label=q, interval=i == 0, logy=logy)  # fmt: skip
+            ax.set_title("mean NEES" + (" (log scale)" if logy else ""))
+            _outside_legend(ax, list(zip(*ax.get_legend_handles_labels(), strict=True)))
+        else:
+            pm = np.array(summary["probability_mean"], dtype=float)
+            plot_probabilities(ax, t, pm, hyps, xlabel=xl)
+            handles = [(h, f"P({k} | Y) mean") for h, k in zip(ax.get_lines(), hyps, strict=True)]
+            dec = summary.get("decided_fraction")
             if dec is not None:
-                ax.plot(
-                    t, np.array(dec, dtype=float)[:, k], "--", color=f"C{k}", label=f"decided {h}"
-                )
-        ax.set_ylim(-0.02, 1.02)
-        ax.set(xlabel=xl, ylabel="probability / fraction of runs", title="hypotheses")
-        ax.legend(fontsize=7, loc="center right")
+                d = np.array(dec, dtype=float)
+                for k, h in enumerate(hyps):
+                    (line,) = ax.plot(t, d[:, k], "--", color=f"C{k}", lw=1.1)
+                    handles.append((line, f"decided {h}"))
+            ax.set(ylabel="probability / fraction of runs")
+            ax.set_title("hypotheses: mean probability, runs decided")
+            _outside_legend(ax, handles)
+        _log_labels(ax)
+    panel_letters(axes[: len(kinds)])
     if title:
         fig.suptitle(title)
+    if caption_text is None:
+        caption_text = _settings_caption(summary, width=int(45 * ncol))
+    caption(fig, caption_text)
+    if path is None:
+        return fig
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return None
+
+
+def _outside_legend(ax, handles):
+    """A legend under the axis (constrained layout makes room), so no curve is covered."""
+    if ax.get_legend() is not None:
+        ax.get_legend().remove()
+    if handles:
+        h, lab = zip(*handles, strict=True)
+        ax.legend(h, lab, fontsize=7, ncol=2, loc="upper center",
+                  bbox_to_anchor=(0.5, -0.14))  # fmt: skip
+
+
+def _settings_caption(summary: dict, width: int = 130) -> str:
+    """The caption line(s): runs, the settings' scalar entries (nested dicts flattened) and
+    the settings hash, wrapped to `width` characters."""
+    import textwrap
+
+    items = []
+
+    def walk(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            elif isinstance(v, (list, tuple)):
+                if len(v) <= 4:
+                    items.append(f"{prefix}{k} = {list(v)}")
+            elif v is not None:
+                items.append(f"{prefix}{k} = {v:g}" if isinstance(v, float) else
+                             f"{prefix}{k} = {v}")  # fmt: skip
+
+    settings = dict(summary.get("settings") or {})
+    inner = settings.pop("config", None)  # a problem's configuration: its fields by name
+    walk(settings)
+    if isinstance(inner, dict):
+        walk(inner)
+    head = f"{summary['runs']} runs"
+    if summary.get("hash"):
+        head += f", settings hash {str(summary['hash'])[:12]}"
+    return "\n".join(textwrap.wrap("; ".join([head, *items]), width=width))
 
 
 def combination_band(mean, cov, weights):
@@ -240,6 +335,58 @@ def state_band(ax, t, mean, cov, weights, *, truth=None, label="", color="C0"):
     if truth is not None:
         ax.plot(t, np.asarray(truth, dtype=float), color="k", lw=0.7, label="truth")
     return v, sd
+
+
+class _LogLabels(LogFormatterSciNotation):
+    """Log-axis tick labels: a×10ⁿ over a wide range, as matplotlib does; on a narrow axis
+    (under two decades, where matplotlib labels the minor ticks or falls back to linear
+    ticks and its one-digit coefficients can repeat a label, e.g. "2×10⁻¹" twice) plain
+    numbers with the fewest significant digits that tell every pair of visible ticks apart."""
+
+    def __init__(self, *, minor: bool):
+        super().__init__(labelOnlyBase=False)
+        self._minor = minor
+        self._digits = None
+        self._wide = False
+
+    def set_locs(self, locs=None):
+        super().set_locs(locs)
+        self._digits = None
+        vmin, vmax = sorted(self.axis.get_view_interval())
+        if not (vmin > 0 and np.isfinite(vmax)) or np.log10(vmax / vmin) >= 2.0:
+            return
+        self._wide = np.log10(vmax / vmin) >= 0.7
+        # the other kind's ticks share the axis: labels must differ across both
+        other = self.axis.get_majorticklocs() if self._minor else self.axis.get_minorticklocs()
+        ticks = np.concatenate([np.asarray(locs if locs is not None else [], dtype=float),
+                                np.asarray(other, dtype=float)])  # fmt: skip
+        ticks = np.unique(ticks[(ticks >= vmin * (1 - 1e-9)) & (ticks <= vmax * (1 + 1e-9))])
+        for d in range(1, 8):
+            if len({f"{v:.{d}g}" for v in ticks}) == ticks.size:
+                break
+        self._digits = d
+
+    def __call__(self, x, pos=None):
+        if self._digits is None:
+            return super().__call__(x, pos)
+        vmin, vmax = sorted(self.axis.get_view_interval())
+        if not vmin * (1 - 1e-9) <= x <= vmax * (1 + 1e-9):
+            return ""
+        if self._minor and self._wide:
+            m = x / 10.0 ** np.floor(np.log10(x) + 1e-12)
+            if not any(abs(m - k) < 1e-6 for k in (2.0, 3.0, 5.0)):
+                return ""  # over most of a decade: the 2, 3, 5 ticks only (no crowding)
+        return f"{x:.{self._digits}g}"
+
+
+def _log_labels(ax):
+    """Install `_LogLabels` on every log-scaled axis of `ax` (called by the helpers after
+    they set their scales; a later `set_xscale`/`set_yscale` restores matplotlib's own)."""
+    for axis, scale in ((ax.xaxis, ax.get_xscale()), (ax.yaxis, ax.get_yscale())):
+        if scale == "log":
+            axis.set_major_formatter(_LogLabels(minor=False))
+            axis.set_minor_formatter(_LogLabels(minor=True))
+    return ax
 
 
 # ---------------------------------------------------------------------------------------
@@ -313,6 +460,7 @@ def plot_probabilities(
     ax.set_ylim(-0.03, 1.03)
     ax.set(xlabel=xlabel, ylabel="probability", title="hypothesis probabilities")
     ax.legend(fontsize=7, loc="best")
+    _log_labels(ax)
     return ax
 
 
@@ -353,6 +501,7 @@ def plot_theta(
         ax.set_xscale("log")
     ax.set(xlabel=xlabel, ylabel=f"{label}, {unit}" if unit else label)
     ax.legend(fontsize=7, loc="best")
+    _log_labels(ax)
     return ax
 
 
@@ -395,6 +544,7 @@ def plot_grid_weights(
         ax.set_yscale("log")
     ax.set(xlabel=xlabel, ylabel=ylabel)
     ax.figure.colorbar(im, ax=ax, label="log10(weight / max weight)")
+    _log_labels(ax)
     return im
 
 
@@ -436,6 +586,7 @@ def plot_accuracy(
         ax.set_xscale("log")
     ax.set(xlabel=xlabel, ylabel=unit or "error")
     ax.legend(fontsize=7, loc="best")
+    _log_labels(ax)
     return ax
 
 
@@ -455,6 +606,7 @@ def plot_calibration(ax, t, ratio, lo=None, hi=None, *, label: str = "", color: 
     ax.set_ylim(0, max(2.0, min(1.15 * top, 5.0)) if np.isfinite(top) else 2.0)
     ax.set(xlabel=xlabel, ylabel=ylabel)
     ax.legend(fontsize=7, loc="best")
+    _log_labels(ax)
     return ax
 
 
@@ -474,4 +626,5 @@ def plot_nees(ax, t, nees, dof: int, runs: int, *, xlabel: str = "t, s", color: 
         ax.set_yscale("log")
     ax.set(xlabel=xlabel, ylabel=f"NEES (dimension {dof})")
     ax.legend(fontsize=7, loc="best")
+    _log_labels(ax)
     return ax

@@ -82,3 +82,81 @@ def test_north_finding_figure_has_four_lettered_panels(tmp_path):
     plt.close(fig)
     pl.north_finding_figure(tmp_path / "nf.png", real, summary)
     assert (tmp_path / "nf.png").stat().st_size > 10_000
+
+
+def _fake_summary(runs=50, S=20):
+    """The shape of `MonteCarloResult.summary()` for two units, one bound, hypotheses."""
+    t = list(np.arange(1, S + 1) * 0.5)
+    one = [1.0] * S
+
+    def q(r):
+        return {"count": [runs] * S, "rmse": list(r / np.sqrt(t)), "sd_count": [runs] * S,
+                "rms_sd": list(1.1 * r / np.sqrt(t)), "ratio": [0.9] * S, "ratio_lo": [0.75] * S,
+                "ratio_hi": [1.1] * S, "nees_count": [runs] * S, "nees": one,
+                "excluded": {"error_nonfinite": [0] * S}}  # fmt: skip
+
+    p = np.stack([1 - 0.4 / np.asarray(t), 0.4 / np.asarray(t)], 1)
+    return {
+        "runs": runs, "hash": "0123456789abcdef",
+        "settings": {"problem": "toy", "seed": 3, "config": {"duration_s": 10.0, "n": 7}},
+        "metrics": {"dt": 0.5, "quantities": {"K": {"unit": "deg"}, "s": {"unit": "deg/s"},
+                                              "lsq": {"unit": "deg"}}},
+        "time": t, "quantities": {"K": q(2.0), "s": q(0.01), "lsq": q(3.0)},
+        "hypotheses": ["wiener", "markov"], "probability_mean": p.tolist(),
+        "decided_fraction": (p > 0.9).astype(float).tolist(),
+        "extra": {"bounds": {"K": list(1.5 / np.sqrt(t))}, "bound_label": "Cramér–Rao bound",
+                  "exact_rmse": {"lsq_rmse_deg": list(3.0 / np.sqrt(t))}},
+    }  # fmt: skip
+
+
+def test_montecarlo_figure_panels(tmp_path):
+    """The report figure: a lettered accuracy panel per unit (RMSE, RMS SD, the bound, the
+    exact RMSE), calibration with its interval, NEES with the χ² interval, hypotheses, and
+    the settings in the caption."""
+    from scipy.stats import chi2
+
+    fig = pl.montecarlo_figure(None, _fake_summary())
+    axes = [a for a in fig.axes if a.get_visible() and a.axison]
+    titles = [a.get_title(loc="left") for a in axes]
+    assert [s[:3] for s in titles] == [f"({c})" for c in "abcde"], titles
+    assert "calibration" in titles[2] and "NEES" in titles[3] and "hypotheses" in titles[4]
+    assert axes[0].get_ylabel() == "RMSE / RMS SD, deg"
+    assert axes[1].get_ylabel() == "RMSE / RMS SD, deg/s"
+    for a in axes:
+        assert a.get_xlabel() == "t, s" and a.get_ylabel()
+    # (a): K and lsq RMSE + RMS SD, K's bound, lsq's exact RMSE
+    assert len(axes[0].get_lines()) == 6
+    leg = [t.get_text() for t in axes[0].get_legend().get_texts()]
+    assert "Cramér–Rao bound" in leg and "lsq exact RMSE" in leg
+    # (c) the MC interval is shaded; (d) the NEES interval is χ²(50) / 50
+    assert len(axes[2].collections) == 3
+    span = axes[3].patches[0]
+    assert span.get_y() == pytest.approx(chi2.ppf(0.025, 50) / 50)
+    assert span.get_y() + span.get_height() == pytest.approx(chi2.ppf(0.975, 50) / 50)
+    # (e) mean probabilities and decided fractions of both hypotheses
+    assert len(axes[4].get_lines()) == 4
+    cap = fig._supxlabel.get_text()
+    assert cap.startswith("50 runs, settings hash 0123456789ab") and "duration_s = 10" in cap
+    plt.close(fig)
+    pl.montecarlo_figure(tmp_path / "mc.png", _fake_summary())
+    assert (tmp_path / "mc.png").stat().st_size > 20_000
+
+
+@pytest.mark.parametrize("lo, hi", [(0.2, 0.25), (0.199, 0.2005), (0.04, 0.25)])
+def test_narrow_log_axis_has_distinct_plain_labels(lo, hi):
+    """A log axis spanning under two decades is labelled with plain numbers, none twice
+    (matplotlib's own labels repeat "2×10⁻¹" on such axes)."""
+    t = np.arange(1, 21.0)
+    fig, ax = plt.subplots()
+    pl.plot_accuracy(ax, t, np.linspace(lo, hi, 20), label="x")
+    fig.canvas.draw()
+    labels, values = [], []
+    for tick in ax.yaxis.get_major_ticks() + ax.yaxis.get_minor_ticks():
+        text = tick.label1.get_text()
+        if text and tick.label1.get_visible():
+            labels.append(text)
+            values.append(tick.get_loc())
+    assert len(labels) >= 2 and len(set(labels)) == len(labels), labels
+    for text, v in zip(labels, values, strict=True):  # plain, and the value it names
+        assert "times" not in text and float(text) == pytest.approx(v, rel=5e-3)
+    plt.close(fig)
