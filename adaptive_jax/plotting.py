@@ -162,9 +162,12 @@ def montecarlo_figure(path, summary: dict, title: str = "", *, caption_text: str
     probabilities P(h_k | Y_i) (solid) with the fraction of runs decided for each hypothesis
     (dashed). `caption_text` replaces the settings line (None: built from the summary)."""
     plt = _pyplot()
-    t = _arr(summary["time"])
     runs = int(summary["runs"])
     quantities = summary["quantities"]
+    t = _arr(summary.get("time"))
+    if t is None:  # no saved steps declared: every step was saved
+        size = len(next(iter(quantities.values()))["rmse"]) if quantities else 0
+        t = np.arange(1.0, size + 1.0)
     units = summary["metrics"]["quantities"]
     groups: dict[str, list] = {}
     for name in quantities:

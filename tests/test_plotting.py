@@ -160,3 +160,15 @@ def test_narrow_log_axis_has_distinct_plain_labels(lo, hi):
     for text, v in zip(labels, values, strict=True):  # plain, and the value it names
         assert "times" not in text and float(text) == pytest.approx(v, rel=5e-3)
     plt.close(fig)
+
+
+def test_montecarlo_figure_minimal_study():
+    """One quantity without a computed SD, no hypotheses, no saved times: one panel."""
+    e = {"count": [5] * 4, "rmse": [1.0, 0.5, 0.4, 0.3]}
+    summary = {"runs": 5, "settings": {}, "metrics": {"dt": None, "quantities": {"e": {}}},
+               "time": None, "quantities": {"e": e}}  # fmt: skip
+    fig = pl.montecarlo_figure(None, summary)
+    axes = [a for a in fig.axes if a.axison]
+    assert len(axes) == 1 and axes[0].get_xlabel() == "saved step"
+    assert axes[0].get_ylabel() == "RMSE / RMS SD" and fig._supxlabel.get_text() == "5 runs"
+    plt.close(fig)
