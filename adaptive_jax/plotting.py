@@ -382,9 +382,16 @@ class _LogLabels(LogFormatterSciNotation):
         return f"{x:.{self._digits}g}"
 
 
+def log_labels(ax):
+    """Label the log-scaled axes of `ax` readably: a×10ⁿ over two decades or more, plain
+    distinct numbers on a narrower axis (the helpers call it; call it yourself after your
+    own `loglog`/`semilogy`). Returns `ax`."""
+    return _log_labels(ax)
+
+
 def _log_labels(ax):
     """Install `_LogLabels` on every log-scaled axis of `ax` (called by the helpers after
-    they set their scales; a later `set_xscale`/`set_yscale` restores matplotlib's own)."""
+    they set their scales; the formatters stay through later `set_xscale`/`set_yscale`)."""
     for axis, scale in ((ax.xaxis, ax.get_xscale()), (ax.yaxis, ax.get_yscale())):
         if scale == "log":
             axis.set_major_formatter(_LogLabels(minor=False))

@@ -172,3 +172,19 @@ def test_montecarlo_figure_minimal_study():
     assert len(axes) == 1 and axes[0].get_xlabel() == "saved step"
     assert axes[0].get_ylabel() == "RMSE / RMS SD" and fig._supxlabel.get_text() == "5 runs"
     plt.close(fig)
+
+
+def test_log_labels_on_a_users_loglog():
+    """`log_labels` on a user's own loglog axes: distinct plain labels on both narrow axes."""
+    fig, ax = plt.subplots()
+    x = np.array([125.0, 250, 500, 1000, 2000])
+    ax.loglog(x, 0.28 * np.sqrt(125 / x))
+    pl.log_labels(ax)
+    fig.canvas.draw()
+    for axis in (ax.xaxis, ax.yaxis):
+        lo, hi = sorted(axis.get_view_interval())
+        labels = [t.label1.get_text() for t in axis.get_major_ticks() + axis.get_minor_ticks()
+                  if t.label1.get_text() and lo <= t.get_loc() <= hi]  # fmt: skip
+        assert len(labels) >= 2 and len(set(labels)) == len(labels), labels
+        assert not any("times" in t for t in labels), labels
+    plt.close(fig)
