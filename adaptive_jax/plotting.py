@@ -365,7 +365,7 @@ class _LogLabels(LogFormatterSciNotation):
                                 np.asarray(other, dtype=float)])  # fmt: skip
         ticks = np.unique(ticks[(ticks >= vmin * (1 - 1e-9)) & (ticks <= vmax * (1 + 1e-9))])
         for d in range(1, 8):
-            if len({f"{v:.{d}g}" for v in ticks}) == ticks.size:
+            if len({float(f"{v:.{d}g}") for v in ticks}) == ticks.size:
                 break
         self._digits = d
 
@@ -379,7 +379,10 @@ class _LogLabels(LogFormatterSciNotation):
             m = x / 10.0 ** np.floor(np.log10(x) + 1e-12)
             if not any(abs(m - k) < 1e-6 for k in (2.0, 3.0, 5.0)):
                 return ""  # over most of a decade: the 2, 3, 5 ticks only (no crowding)
-        return f"{x:.{self._digits}g}"
+        text = f"{x:.{self._digits}g}"
+        if "e" in text and 1e-6 <= abs(x) < 1e6:  # 200 and 0.00002, not 2e+02, 2e-05
+            text = f"{x:.{max(0, self._digits - 1 - int(np.floor(np.log10(abs(x)))))}f}"
+        return text
 
 
 def log_labels(ax):

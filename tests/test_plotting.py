@@ -186,5 +186,5 @@ def test_log_labels_on_a_users_loglog():
         labels = [t.label1.get_text() for t in axis.get_major_ticks() + axis.get_minor_ticks()
                   if t.label1.get_text() and lo <= t.get_loc() <= hi]  # fmt: skip
         assert len(labels) >= 2 and len(set(labels)) == len(labels), labels
-        assert not any("times" in t for t in labels), labels
+        assert not any("times" in t or "e" in t for t in labels), labels
     plt.close(fig)
