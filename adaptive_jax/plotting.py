@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import textwrap
 
 import matplotlib
 import numpy as np
@@ -285,8 +286,6 @@ def _outside_legend(ax, handles):
 def _settings_caption(summary: dict, width: int = 130) -> str:
     """The caption line(s): runs, the settings' scalar entries (nested dicts flattened) and
     the settings hash, wrapped to `width` characters."""
-    import textwrap
-
     items = []
 
     def walk(d, prefix=""):
