@@ -122,13 +122,7 @@ def run_fn(cfg: nf.NorthFinding):
 
     def one(key):
         K, _, ys = nf.simulate_run(cfg, key)
-        out = nf.estimate_run(cfg, K, ys, observed=True)
-        if cfg.drift == "wiener":
-            out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
-        elif cfg.hypotheses == "both":
-            out["markov_sigma_error"] = out["markov_sigma_mean"] - cfg.markov_sigma
-            out["markov_tau_error"] = out["markov_tau_mean"] - cfg.markov_tau_s
-        return out
+        return nfm.with_parameter_errors(cfg, nf.estimate_run(cfg, K, ys, observed=True))
 
     return one
 

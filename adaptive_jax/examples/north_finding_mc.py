@@ -49,14 +49,21 @@ def run_fn(cfg: nf.NorthFinding, observed=True, baselines: bool = False):
         K, _, ys = nf.simulate_run(cfg, key)
         out = estimate(cfg, K, ys, observed=observed)
         out["heading_true"] = K
-        if cfg.drift == "wiener":
-            out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
-        elif cfg.hypotheses == "both":
-            out["markov_sigma_error"] = out["markov_sigma_mean"] - cfg.markov_sigma
-            out["markov_tau_error"] = out["markov_tau_mean"] - cfg.markov_tau_s
-        return out
+        return with_parameter_errors(cfg, out)
 
     return one
+
+
+def with_parameter_errors(cfg: nf.NorthFinding, out: dict) -> dict:
+    """`out` (the job's per-run outputs) with the true hypothesis' drift-parameter errors:
+    sigma_w_error under a Wiener truth, markov_sigma_error and markov_tau_error under a
+    Gauss–Markov truth when its hypothesis is in the bank."""
+    if cfg.drift == "wiener":
+        out["sigma_w_error"] = out["sigma_w_mean"] - cfg.sigma_w
+    elif cfg.hypotheses == "both":
+        out["markov_sigma_error"] = out["markov_sigma_mean"] - cfg.markov_sigma
+        out["markov_tau_error"] = out["markov_tau_mean"] - cfg.markov_tau_s
+    return out
 
 
 def saved_steps(cfg: nf.NorthFinding) -> np.ndarray:
