@@ -38,8 +38,8 @@ results
 
 Least squares and the Cramér–Rao bounds of the north-finding example are in
 `adaptive_jax.baselines`; the example itself (and its Monte Carlo study) in
-`adaptive_jax.examples`; figures in `adaptive_jax.plotting`; the command line is
-`adaptive-jax` (`python -m adaptive_jax --help`).
+`adaptive_jax.apps` (`north_finding`, `north_finding_mc`), with the figures (`apps.plotting`)
+and the command line, `adaptive-jax` (`python -m adaptive_jax --help`; `apps.cli`).
 """
 
 from ._version import __version__ as __version__

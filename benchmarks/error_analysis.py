@@ -139,8 +139,8 @@ def north_finding_linear(runs: int, chunk: int = 50):
     """Exact heading RMSE of the linear north-finding estimators (both LSQ variants, the KF
     tuned to σ_w × 0.1 and × 10) against their Monte Carlo RMSE and 95 % interval at 60 s and
     300 s, both drift truths, default settings; the bank is not run (it is not linear)."""
+    from adaptive_jax.apps import north_finding as nf
     from adaptive_jax.baselines import running_lsq
-    from adaptive_jax.examples import north_finding as nf
 
     for drift in ("wiener", "markov"):
         cfg = nf.NorthFinding(drift=drift)

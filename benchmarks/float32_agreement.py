@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from adaptive_jax import run_bank  # noqa: E402
-from adaptive_jax.examples import north_finding as nf  # noqa: E402
+from adaptive_jax.apps import north_finding as nf  # noqa: E402
 
 
 def main():

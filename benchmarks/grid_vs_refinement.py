@@ -1,6 +1,6 @@
 """Fixed against refined grids at Monte Carlo scale, on the same simulated runs.
 
-The north-finding job (`examples.north_finding`, default 300 s, Wiener truth, both drift
+The north-finding job (`apps.north_finding`, default 300 s, Wiener truth, both drift
 hypotheses unless --hypotheses wiener): every run r (key fold_in(PRNGKey(seed), r)) goes
 through the fixed-grid bank and through the refined bank (`NorthFinding(refine=True)`: each run
 refines its σ_w and (σ_m, τ) grids on its own record inside the compiled batch,
@@ -52,8 +52,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from adaptive_jax._bank import run_bank  # noqa: E402
-from adaptive_jax.examples import north_finding as nf  # noqa: E402
-from adaptive_jax.examples import north_finding_mc as nfm  # noqa: E402
+from adaptive_jax.apps import north_finding as nf  # noqa: E402
+from adaptive_jax.apps import north_finding_mc as nfm  # noqa: E402
 from adaptive_jax.montecarlo import chi2_quantile, ratio_interval  # noqa: E402
 
 
@@ -324,7 +324,7 @@ def main():
             "max_abs": np.max(np.abs(dz), 0),
         }
         if cfgs[name].refine:
-            est["refine_result_counts"] = nf._code_counts(d, base.hypothesis_names)
+            est["refine_result_counts"] = nf.code_counts(d, base.hypothesis_names)
         # mean posterior probability of each hypothesis per saved step: the model average's
         # mixture, which widens its SD while the wrong structure still has weight
         est["mean_probability"] = dict(

@@ -379,7 +379,8 @@ def long_record(
     import io
     import os
 
-    from adaptive_jax import _bank, cli
+    from adaptive_jax import _bank
+    from adaptive_jax.apps import cli
 
     folder = idn.data_folder()
     if folder is None:

@@ -38,8 +38,8 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from adaptive_jax.examples import north_finding as nf  # noqa: E402
-from adaptive_jax.examples import north_finding_mc as nfm  # noqa: E402
+from adaptive_jax.apps import north_finding as nf  # noqa: E402
+from adaptive_jax.apps import north_finding_mc as nfm  # noqa: E402
 
 
 def _timed(fn, arg, cpu=None):

@@ -32,13 +32,14 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from adaptive_jax._progress import Progress  # noqa: E402
-from adaptive_jax.examples import north_finding as nf  # noqa: E402
+from adaptive_jax.apps import north_finding as nf  # noqa: E402
+from adaptive_jax.apps import north_finding_mc as nfm  # noqa: E402
 
 
 def study(drift: str, runs: int, seed: int):
     cfg = nf.NorthFinding(drift=drift)
     t0 = time.perf_counter()
-    res = nf.run_study(cfg, runs, seed, batch=8, progress=Progress(f"{drift} runs"))
+    res = nfm.run_study(cfg, runs, seed, batch=8, progress=Progress(f"{drift} runs"))
     wall = time.perf_counter() - t0
     exact = nf.exact_accuracy(cfg)
     s = nf.summarise(cfg, res, exact=exact)

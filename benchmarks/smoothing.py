@@ -1,7 +1,7 @@
 """Smoothing cost and memory: `smooth_bank` against `run_bank` on the paper's bank, and against
 dynamax's `lgssm_smoother` vmapped over the same nodes.
 
-Workload: the north-finding bank (adaptive_jax.examples.north_finding defaults: T = 3·10⁴ steps
+Workload: the north-finding bank (adaptive_jax.apps.north_finding defaults: T = 3·10⁴ steps
 of 0.01 s; h1 Wiener drift 180 headings × 24 σ_w, h2 Gauss–Markov drift 180 × 11 σ_m × 11 τ:
 26 100 nodes, 145 covariance nodes, regression path), one simulated record, float64.
 
@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 def record(T: int):
     import jax
 
-    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.apps import north_finding as nf
 
     cfg = nf.NorthFinding(duration_s=T * 0.01)
     _, xs, ys = nf.simulate_run(cfg, jax.random.PRNGKey(0))

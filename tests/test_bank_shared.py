@@ -207,8 +207,8 @@ def test_running_lsq_steps_float32():
 def test_north_finding_run_fn_outputs_match_its_metrics():
     # the default study only (traced, not compiled); `--baselines` runs in test_montecarlo
     baselines = False
-    from adaptive_jax.examples import north_finding as nf
-    from adaptive_jax.examples import north_finding_mc as nfm
+    from adaptive_jax.apps import north_finding as nf
+    from adaptive_jax.apps import north_finding_mc as nfm
 
     cfg = nf.NorthFinding(duration_s=2.0, n_heading=8, n_sigma_w=2, n_markov_sigma=2)
     cfg = dataclasses.replace(cfg, n_markov_tau=2)

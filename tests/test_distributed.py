@@ -150,7 +150,7 @@ def test_processes_that_disagree_fail_together(tmp_path):
 def test_cli_distributed_arguments_checked(capsys):
     import jax
 
-    from adaptive_jax import cli
+    from adaptive_jax.apps import cli
 
     jax.devices()  # JAX has started here (else the last call below would start a real job)
     args = ["montecarlo", "north-finding", "--runs", "3", "--out", "unused", "--quiet"]

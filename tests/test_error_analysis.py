@@ -452,7 +452,7 @@ def test_bad_input_names_both_shapes():
     ],
 )
 def test_north_finding_exact_rmse_matches_monte_carlo(runs, duration, drift):
-    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.apps import north_finding as nf
 
     cfg = nf.NorthFinding(duration_s=duration, save_every_s=2.0, drift=drift)
     exact = nf.exact_accuracy(cfg)
@@ -483,7 +483,7 @@ def test_north_finding_exact_rmse_matches_monte_carlo(runs, duration, drift):
 
 
 def test_sensor_from_identify_inverts_the_decimation():
-    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.apps import north_finding as nf
     from adaptive_jax.identify import decimated_theta
 
     raw = {"sigma_wn": 0.4, "sigma_rw": 2e-5, "sigma_gm": 0.01, "tau_gm": 60.0}

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import adaptive_jax as aj
-from adaptive_jax import cli
 from adaptive_jax import identify as idn
+from adaptive_jax.apps import cli
 
 
 def test_unit_conversions():

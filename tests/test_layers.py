@@ -33,7 +33,7 @@ LAYERS = (
         "analysis",
         ("_smooth", "error_analysis", "adaptive_kf", "baselines", "montecarlo", "identify"),
     ),
-    ("applications", ("plotting", "examples", "cli", "__main__")),
+    ("applications", ("apps", "__main__")),
     ("package", ("__init__",)),
 )
 
@@ -55,16 +55,8 @@ ALLOWED = {
     ("private", "_smooth", "_bank._saved_indices"),
     ("private", "_smooth", "_bank._step_one"),
     ("private", "_smooth", "_bank._to_grid_order"),
-    # identification's figure draws with the figure module's pyplot handle; it moves to the
-    # applications with the figure module
-    ("upward", "identify.figure", "plotting"),
-    ("private", "identify.figure", "plotting._pyplot"),
-    # the example and its study import each other (the study is the example's engine)
-    ("inside_function", "examples.north_finding", "examples.north_finding_mc"),
-    ("cycle", "examples.north_finding", "examples.north_finding_mc"),
-    ("inside_function", "examples.north_finding_mc", "jax"),
     # pyplot is imported when a figure is drawn, after the backend has been chosen
-    ("inside_function", "plotting", "matplotlib.pyplot"),
+    ("inside_function", "apps.plotting", "matplotlib.pyplot"),
 }
 
 
@@ -123,7 +115,7 @@ def _scan():
                 target = _resolve(mod, is_package, node)
                 names = tuple(a.name for a in node.names)
                 if target == "" or not target.startswith("!"):
-                    # `from . import x` / `from .examples import north_finding`: modules
+                    # `from . import x` / `from .apps import north_finding`: modules
                     for a in node.names:
                         sub = f"{target}.{a.name}".lstrip(".")
                         if (PACKAGE / sub.replace(".", "/")).with_suffix(".py").exists() or (
@@ -226,13 +218,15 @@ def test_the_check_sees_violations():
     """The scan is not vacuous: it finds the allowed violations that stand today, and an
     upward import, a function-level import and a private name in a synthetic module."""
     assert ("private", "_smooth", "_bank._step_one") in VIOLATIONS
-    assert ("inside_function", "plotting", "matplotlib.pyplot") in VIOLATIONS
-    src = "import os\n\ndef f():\n    from .cli import main\n    from ._bank import _step_one\n"
+    assert ("inside_function", "apps.plotting", "matplotlib.pyplot") in VIOLATIONS
+    src = (
+        "import os\n\ndef f():\n    from .apps.cli import main\n    from ._bank import _step_one\n"
+    )
     tree = ast.parse(src)
     funcs = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)]
     inner = [n for n in ast.walk(funcs[0]) if isinstance(n, ast.ImportFrom)]
-    assert [_resolve("_models", False, n) for n in inner] == ["cli", "_bank"]
-    assert _layer("cli") > _layer("_models") and _layer("_bank") > _layer("_models")
+    assert [_resolve("_models", False, n) for n in inner] == ["apps.cli", "_bank"]
+    assert _layer("apps.cli") > _layer("_models") and _layer("_bank") > _layer("_models")
 
 
 def test_help_lists_the_public_api():

@@ -250,7 +250,7 @@ def test_bad_input_refused(tmp_path):
 
 
 def test_cli_north_finding_study_and_report(tmp_path, capsys):
-    from adaptive_jax import cli
+    from adaptive_jax.apps import cli
 
     out = tmp_path / "nf"
     args = ["montecarlo", "north-finding", "--runs", "3", "--out", str(out), "--duration", "2"]
@@ -358,7 +358,7 @@ def test_sd_zero_runs_stay_in_rmse_and_nan_probabilities_are_no_argmax(tmp_path)
 
 
 def test_report_shows_run_counts(tmp_path, capsys):
-    from adaptive_jax import cli
+    from adaptive_jax.apps import cli
 
     out = tmp_path / "c"
     monte_carlo(collapsing_run_fn, 20, KEY, metrics=COLLAPSE, chunk=6, out=out, progress=False)

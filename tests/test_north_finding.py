@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from adaptive_jax import baselines
-from adaptive_jax.examples import north_finding as nf
+from adaptive_jax.apps import north_finding as nf
+from adaptive_jax.apps import north_finding_mc as nfm
 
 R = 32
 SE = 1 / math.sqrt(2 * R)
@@ -24,7 +25,7 @@ SMALL = dict(duration_s=60.0, n_heading=90, n_sigma_w=8, n_markov_sigma=6, n_mar
 @pytest.fixture(scope="module")
 def wiener_study():
     cfg = nf.NorthFinding(**SMALL)
-    return cfg, nf.run_study(cfg, R, seed=3, batch=16)
+    return cfg, nfm.run_study(cfg, R, seed=3, batch=16)
 
 
 def test_exact_bound_equals_independent_wiener_bound():
@@ -69,7 +70,7 @@ def test_wiener_structure_identified(wiener_study):
 
 def test_markov_structure_identified_and_lsq_nearly_efficient():
     cfg = nf.NorthFinding(drift="markov", **SMALL)
-    runs = nf.run_study(cfg, 16, seed=5, batch=16)
+    runs = nfm.run_study(cfg, 16, seed=5, batch=16)
     s = nf.summarise(cfg, runs)
     assert s["decided_true_fraction"][-1] >= 0.9
     # stationary drift: LSQ is nearly as good as the adaptive estimate
@@ -90,7 +91,7 @@ def test_headings_near_the_wrap_point(heading_deg):
 
 
 def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
-    from adaptive_jax.cli import main
+    from adaptive_jax.apps.cli import main
 
     plot = tmp_path / "nf.png"
     js = tmp_path / "nf.json"

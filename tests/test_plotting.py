@@ -8,7 +8,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from adaptive_jax import plotting as pl  # noqa: E402
+from adaptive_jax.apps import plotting as pl  # noqa: E402
 
 
 def test_axis_helpers_label_their_axes():

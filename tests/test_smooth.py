@@ -350,7 +350,7 @@ def test_bad_smoothing_input_raises_value_error_naming_it():
 def drift_calibration(cfg, runs, seed, times):
     """Normalised errors z = (d + ξ − est) / SD of the smoothed drift at `times` (steps), over
     `runs` Monte Carlo records; returns z (runs, len(times))."""
-    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.apps import north_finding as nf
 
     hyps = cfg.hypotheses_list()
     ts = cfg.times()
@@ -382,7 +382,7 @@ def check_calibrated(z):
 
 
 def test_smoothed_drift_sd_is_calibrated_small():
-    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.apps import north_finding as nf
 
     cfg = nf.NorthFinding(
         duration_s=20.0, hypotheses="wiener", n_heading=36, n_sigma_w=6, save_every_s=20.0
@@ -394,7 +394,7 @@ def test_smoothed_drift_sd_is_calibrated_small():
 
 @pytest.mark.slow
 def test_smoothed_drift_sd_is_calibrated_paper_bank():
-    from adaptive_jax.examples import north_finding as nf
+    from adaptive_jax.apps import north_finding as nf
 
     cfg = nf.NorthFinding()  # the paper's bank, both hypotheses, T = 3e4
     T = cfg.num_steps

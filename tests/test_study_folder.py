@@ -63,7 +63,7 @@ def _wait_for(path, proc, timeout=120):
 def test_second_writer_refused_while_a_study_runs(tmp_path, ref14, capsys):
     """Two processes on one folder: the second (another study, the same study resumed, a CLI
     study) is refused with the first's pid while the first runs; the first is undisturbed."""
-    from adaptive_jax import cli
+    from adaptive_jax.apps import cli
 
     out, started, go = tmp_path / "s", tmp_path / "started", tmp_path / "go"
     code = f"""

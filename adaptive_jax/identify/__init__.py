@@ -132,16 +132,14 @@ note. Node priors are uniform on these (log-)grids, structures equally probable 
 
 Modules (each imports only those above it): `units`, `components`, `records`, `spec`,
 `allan`, `decimation`, `files`, `spectra`, `priors`, `grids`, `evidence`, `result`, `core`
-(`identify`), `figure`, `cli` (`adaptive-jax identify`).
+(`identify`). Its figure and the `adaptive-jax identify` command live with the applications
+(`adaptive_jax.apps.identify_figure`, `adaptive_jax.apps.identify_cli`).
 """
 
 from .allan import _gm_avar as _gm_avar
 from .allan import allan_deviation as allan_deviation
 from .allan import default_taus as default_taus
 from .allan import theoretical_adev as theoretical_adev
-from .cli import add_identify_parser as add_identify_parser
-from .cli import identify_command as identify_command
-from .cli import main as main
 from .components import COMPONENT_TYPES as COMPONENT_TYPES
 from .components import COMPONENTS as COMPONENTS
 from .components import Bias as Bias
@@ -166,7 +164,6 @@ from .decimation import choose_decimation as choose_decimation
 from .evidence import ParameterRefinement as ParameterRefinement
 from .evidence import refine_parameters as refine_parameters
 from .evidence import refined_log_evidence as refined_log_evidence
-from .figure import identification_figure as identification_figure
 from .files import data_folder as data_folder
 from .files import load_record as load_record
 from .grids import CANDIDATES as CANDIDATES

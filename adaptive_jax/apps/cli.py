@@ -15,15 +15,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._devices import init_distributed, use_all_cpu_cores
-from ._filter import kalman_filter, simulate
-from ._jsonio import write_json
-from ._models import Harmonic, Param, RandomConstant, RandomWalk, WhiteNoise
-from ._progress import Progress
-from .examples import north_finding as nf
-from .examples import north_finding_mc as nfm
-from .identify import add_identify_parser
-from .montecarlo import load_study
+from .._devices import init_distributed, use_all_cpu_cores
+from .._filter import kalman_filter, simulate
+from .._jsonio import write_json
+from .._models import Harmonic, Param, RandomConstant, RandomWalk, WhiteNoise
+from .._progress import Progress
+from ..montecarlo import load_study
+from . import north_finding as nf
+from . import north_finding_mc as nfm
+from .identify_cli import add_identify_parser
 from .plotting import montecarlo_figure, north_finding_figure
 
 
@@ -157,7 +157,7 @@ def north_finding(args) -> int:
         raise SystemExit("error: --runs must be >= 1")
     cfg = _north_finding_config(args)
     t0 = time.perf_counter()
-    runs = nf.run_study(
+    runs = nfm.run_study(
         cfg, args.runs, args.seed, batch=min(8, args.runs), progress=Progress(quiet=args.quiet)
     )
     exact = nf.exact_accuracy(cfg)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from ..montecarlo import Metrics, Quantity, monte_carlo
@@ -120,7 +121,7 @@ def refine_counts(result, cfg: nf.NorthFinding) -> dict:
     final values), or {} for a fixed-grid study."""
     if not cfg.refine:
         return {}
-    return nf._code_counts(result.final, cfg.hypothesis_names)
+    return nf.code_counts(result.final, cfg.hypothesis_names)
 
 
 def exact_extra(cfg: nf.NorthFinding) -> dict:
@@ -140,8 +141,6 @@ def study(
     """`monte_carlo` of the north-finding problem; kwargs go to `monte_carlo` (chunk, out,
     resume, progress, devices, keep_runs, on_chunk). Run r uses fold_in(PRNGKey(seed), r).
     `baselines`: also the adaptive-KF baselines and the mistuned KFs in every run."""
-    import jax
-
     return monte_carlo(
         run_fn(cfg, baselines=baselines),
         runs,
@@ -151,3 +150,37 @@ def study(
         extra=(lambda: {**bound_extra(cfg), **exact_extra(cfg)}) if bound else None,
         **kwargs,
     )
+
+
+def run_study(
+    cfg: nf.NorthFinding,
+    runs: int,
+    seed: int = 0,
+    *,
+    batch: int = 8,
+    progress=None,
+    baselines: bool = True,
+):
+    """Monte Carlo over `runs` realisations (run r uses fold_in(PRNGKey(seed), r)).
+
+    The job's study: with `baselines` (the default) every run also carries the adaptive-KF
+    baselines and the Kalman filters tuned to σ_w × 0.1 and × 10, so that the job's table and
+    figure show every estimator side by side (the large study, `study`, leaves
+    them out unless asked, for speed).
+
+    Returns a dict of numpy arrays with a leading run axis. `progress(done, total)` is called
+    after each batch of runs. Runs through `adaptive_jax.monte_carlo` (batches of `batch` runs
+    sharded over the local devices); for large studies use `study` with an
+    output folder instead, which keeps only per-run final values in memory.
+    """
+    res = study(
+        cfg,
+        runs,
+        seed,
+        bound=False,
+        chunk=batch,
+        progress=progress if progress is not None else False,
+        keep_runs=True,
+        baselines=baselines,
+    )
+    return res.per_run

@@ -9,7 +9,7 @@ import matplotlib
 import numpy as np
 from matplotlib.ticker import LogFormatterSciNotation
 
-from .montecarlo import chi2_quantile
+from ..montecarlo import chi2_quantile
 
 
 def _pyplot():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from pathlib import Path
@@ -12,13 +11,13 @@ import numpy as np
 
 from .._jsonio import write_json
 from .._progress import Progress
-from .allan import allan_deviation
-from .core import identify
-from .figure import identification_figure
-from .files import load_record
-from .grids import CANDIDATES, FLICKER
-from .result import model_adev
-from .units import SQRT_S_PER_SQRT_H
+from ..identify.allan import allan_deviation
+from ..identify.core import identify
+from ..identify.files import load_record
+from ..identify.grids import CANDIDATES, FLICKER
+from ..identify.result import model_adev
+from ..identify.units import SQRT_S_PER_SQRT_H
+from .identify_figure import identification_figure
 
 
 def add_identify_parser(subparsers):
@@ -164,11 +163,3 @@ def identify_command(args) -> int:
         identification_figure(args.plot, ident, taus, adev, title=f"{Path(args.data).name}")
         print(f"figure written to {args.plot}")
     return 0
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="adaptive-jax")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_identify_parser(sub)
-    args = parser.parse_args(argv)
-    return args.handler(args)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..plotting import _pyplot
-from .allan import theoretical_adev
-from .components import Bias, Structure, parse_structure
-from .result import Identification, model_adev, raw_theta
+from ..identify.allan import theoretical_adev
+from ..identify.components import Bias, Structure, parse_structure
+from ..identify.result import Identification, model_adev, raw_theta
+from .plotting import _pyplot
 
 
 def identification_figure(path, ident: Identification, taus, adev, title: str = ""):

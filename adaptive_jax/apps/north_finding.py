@@ -57,7 +57,6 @@ __all__ = [
     "NorthFinding",
     "heading_bound",
     "refine_options",
-    "run_study",
     "simulate",
     "summarise",
 ]
@@ -360,43 +359,7 @@ def one_realisation(cfg: NorthFinding, key):
     )
 
 
-def run_study(
-    cfg: NorthFinding,
-    runs: int,
-    seed: int = 0,
-    *,
-    batch: int = 8,
-    progress=None,
-    baselines: bool = True,
-):
-    """Monte Carlo over `runs` realisations (run r uses fold_in(PRNGKey(seed), r)).
-
-    The job's study: with `baselines` (the default) every run also carries the adaptive-KF
-    baselines and the Kalman filters tuned to σ_w × 0.1 and × 10, so that the job's table and
-    figure show every estimator side by side (the large study, `north_finding_mc.study`, leaves
-    them out unless asked, for speed).
-
-    Returns a dict of numpy arrays with a leading run axis. `progress(done, total)` is called
-    after each batch of runs. Runs through `adaptive_jax.monte_carlo` (batches of `batch` runs
-    sharded over the local devices); for large studies use `north_finding_mc.study` with an
-    output folder instead, which keeps only per-run final values in memory.
-    """
-    from .north_finding_mc import study  # the Monte Carlo engine, in memory
-
-    res = study(
-        cfg,
-        runs,
-        seed,
-        bound=False,
-        chunk=batch,
-        progress=progress if progress is not None else False,
-        keep_runs=True,
-        baselines=baselines,
-    )
-    return res.per_run
-
-
-def _code_counts(runs: dict, names) -> dict:
+def code_counts(runs: dict, names) -> dict:
     """{hypothesis: {RefineResult name: number of runs}} from the per-run codes
     `refine_result_<hypothesis>` (R,)."""
     by_code = {v: k for k, v in result_codes().items()}
@@ -452,7 +415,7 @@ def summarise(cfg: NorthFinding, runs: dict, bound_rad=None, exact: dict | None 
         out["sigma_w_rmse"] = rms(err)
         out["sigma_w_rms_sd"] = rms(runs["sigma_w_sd"])
     if cfg.refine:
-        out["refine_result_counts"] = _code_counts(runs, cfg.hypothesis_names)
+        out["refine_result_counts"] = code_counts(runs, cfg.hypothesis_names)
     k = cfg.true_index
     if k is not None:
         out["true_hypothesis_probability_mean"] = np.mean(runs["probabilities"][:, :, k], 0)
