@@ -76,17 +76,17 @@ from ._grid import linear_axis as linear_axis
 from ._grid import log_axis as log_axis
 
 # the bank (eqs (5)-(8)): batch and streaming
-from ._bank import BankResult as BankResult
-from ._bank import BankState as BankState
-from ._bank import BankSummary as BankSummary
-from ._bank import HypothesisSummary as HypothesisSummary
-from ._bank import bank_init as bank_init
-from ._bank import bank_summary as bank_summary
-from ._bank import bank_update as bank_update
-from ._bank import continue_bank as continue_bank
-from ._bank import run_bank as run_bank
-from ._bank import SharedEstimates as SharedEstimates
-from ._bank import shared_estimates as shared_estimates
+from .bank import BankResult as BankResult
+from .bank import BankState as BankState
+from .bank import BankSummary as BankSummary
+from .bank import HypothesisSummary as HypothesisSummary
+from .bank import bank_init as bank_init
+from .bank import bank_summary as bank_summary
+from .bank import bank_update as bank_update
+from .bank import continue_bank as continue_bank
+from .bank import run_bank as run_bank
+from .bank import SharedEstimates as SharedEstimates
+from .bank import shared_estimates as shared_estimates
 
 # Monte Carlo studies
 from .montecarlo import Metrics as Metrics
@@ -147,10 +147,10 @@ from .adaptive_kf import sage_husa as sage_husa
 from .adaptive_kf import vb_akf as vb_akf
 
 # smoothing: fixed-interval (RTS) over a record, fixed-lag in the streaming API
-from ._smooth import LagState as LagState
-from ._smooth import SmoothResult as SmoothResult
-from ._smooth import lag_init as lag_init
-from ._smooth import lag_smooth as lag_smooth
-from ._smooth import lag_update as lag_update
-from ._smooth import smooth_bank as smooth_bank
+from .bank import LagState as LagState
+from .bank import SmoothResult as SmoothResult
+from .bank import lag_init as lag_init
+from .bank import lag_smooth as lag_smooth
+from .bank import lag_update as lag_update
+from .bank import smooth_bank as smooth_bank
 # isort: on

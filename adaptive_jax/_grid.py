@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -261,6 +262,27 @@ class Hypothesis(eqx.Module):
         nodes = self.nodes()
         return ", ".join(f"{k}={float(nodes[k][j]):.6g}" for k in self.names)
 
+    def layout(self, cov_names: frozenset | set) -> NodeLayout:
+        """How the bank lays this grid's nodes out as an (Mc, Mm) array, given the parameters
+        `cov_names` that enter the covariance side (Φ, Γ, H, Ψ, P0).
+
+        A product grid has one node axis per parameter: its covariance axes lead, its mean
+        axes follow, Mc and Mm are the products of their sizes. An explicit list is one node
+        axis that carries every parameter: on the covariance side (Mc, Mm) = (M, 1) when any
+        of them enters the covariance, else (1, M). This is the one place where the two grid
+        kinds differ for the bank (`NodeLayout` does the rest).
+        """
+        names = self.names
+        if self.product:
+            cov = tuple(i for i, k in enumerate(names) if k in cov_names)
+            mean = tuple(i for i, k in enumerate(names) if k not in cov_names)
+            return NodeLayout(cov, mean, self.shape, cov + mean, len(cov), names)
+        on_cov = bool(set(names) & set(cov_names))
+        every = tuple(range(len(names)))
+        return NodeLayout(
+            every if on_cov else (), () if on_cov else every, self.shape, (0,), int(on_cov), ()
+        )
+
     def nodes(self) -> dict[str, jax.Array]:
         """All nodes as {name: (M,)} in C order of the axes."""
         if not self.product:
@@ -325,6 +347,60 @@ class Hypothesis(eqx.Module):
                     f"prior log-weights must normalise (logsumexp = 0), got logsumexp = {total:.3g}"
                 )
         return lp
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeLayout:
+    """The (Mc, Mm) layout of a grid's nodes in the bank (static, hashable; `Hypothesis.layout`).
+
+    `cov_axes` / `mean_axes`: indices (into the hypothesis' `names`) of the parameters that vary
+    along the covariance side (rows, one Riccati recursion each) and the mean side (columns).
+    The node array of the grid, shaped `node_shape` (the grid's shape), is transposed to
+    `node_order` and reshaped: its first `n_cov` axes (in that order) make the rows, the rest
+    the columns. `marginal_names`: the parameters with one node axis each (product grids),
+    in the grid's axis order, for which marginal weights exist.
+    """
+
+    cov_axes: tuple
+    mean_axes: tuple
+    node_shape: tuple
+    node_order: tuple
+    n_cov: int
+    marginal_names: tuple
+
+    @property
+    def _ordered_shape(self) -> tuple:
+        return tuple(self.node_shape[a] for a in self.node_order)
+
+    @property
+    def Mc(self) -> int:
+        return math.prod(self._ordered_shape[: self.n_cov])
+
+    @property
+    def Mm(self) -> int:
+        return math.prod(self._ordered_shape[self.n_cov :])
+
+    def to_layout(self, a):
+        """An array over the nodes in grid (C) order, (M,) or `node_shape`, as (Mc, Mm)."""
+        full = jnp.reshape(a, self.node_shape)
+        return jnp.transpose(full, self.node_order).reshape(self.Mc, self.Mm)
+
+    def to_grid_order(self, a):
+        """An (Mc, Mm) node array back in grid (C) order, flattened to (M,)."""
+        full = jnp.reshape(a, self._ordered_shape)
+        return jnp.transpose(full, np.argsort(self.node_order)).reshape(-1)
+
+    def marginals(self, mu) -> dict:
+        """{name: (M_axis,)} marginal sums of (Mc, Mm) weights μ along each parameter's own
+        axis, in layout order (empty for an explicit list: its parameters share one axis)."""
+        if not self.marginal_names:
+            return {}
+        full = jnp.reshape(mu, self._ordered_shape)
+        axes = range(len(self.node_order))
+        return {
+            self.marginal_names[axis]: jnp.sum(full, axis=tuple(j for j in axes if j != pos))
+            for pos, axis in enumerate(self.node_order)
+        }
 
 
 # A normalised pdf puts ≤ 1 on the cells, plus the end cells' quadrature error (up to ≈ 2.5 for

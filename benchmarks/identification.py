@@ -379,7 +379,7 @@ def long_record(
     import io
     import os
 
-    from adaptive_jax import _bank
+    from adaptive_jax.bank import run as _bank
     from adaptive_jax.apps import cli
 
     folder = idn.data_folder()

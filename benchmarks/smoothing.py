@@ -60,10 +60,10 @@ def dynamax_call(cfg, ys, ts, save_every: int, batch: int = 512):
         ParamsLGSSMInitial,
     )
 
-    from adaptive_jax._bank import _saved_indices
+    from adaptive_jax.bank import saved_indices
 
     T = ys.shape[0]
-    saved = jnp.asarray(_saved_indices(T, save_every))
+    saved = jnp.asarray(saved_indices(T, save_every))
     dt = float(ts[1] - ts[0])
     emissions = jnp.asarray(ys)[:, None]
     out = []

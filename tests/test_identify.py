@@ -564,7 +564,7 @@ def test_refined_evidence_matches_dense_quadrature():
     """WN+B (σ_wn alone) on a white record: the refined log-evidence against the midpoint rule
     in log σ (20000 cells) over the exact Gaussian likelihood of y ~ N(0, σ² I + s_b² 11ᵀ)
     under the same log-uniform prior."""
-    from adaptive_jax._bank import run_bank
+    from adaptive_jax.bank import run_bank
 
     n = 2000
     y = _white_record(n, seed=11) + 0.3
@@ -592,7 +592,7 @@ def test_identify_evidence_modes_and_nested_truth():
     """The "auto" mode keeps a grid decision and refines an undecided record; with the look-alike
     factor the refined evidences still decide a nested RW truth, without it the bigger
     structure's look-alikes take probability from it (the reason for the factor)."""
-    from adaptive_jax._bank import run_bank
+    from adaptive_jax.bank import run_bank
 
     y = _white_record(3000, seed=5, sd=0.1)
     both = ["WN+B", "WN+B+RW"]

@@ -27,11 +27,11 @@ LAYERS = (
     ("models", ("_models",)),
     ("kalman", ("_kalman", "_filter")),
     ("grids", ("_grid",)),
-    ("bank", ("_bank",)),
+    ("bank", ("bank", "_bank")),
     ("refine", ("refine", "refinement")),
     (
         "analysis",
-        ("_smooth", "error_analysis", "adaptive_kf", "baselines", "montecarlo", "identify"),
+        ("error_analysis", "adaptive_kf", "baselines", "montecarlo", "identify"),
     ),
     ("applications", ("apps", "__main__")),
     ("package", ("__init__",)),
@@ -39,22 +39,10 @@ LAYERS = (
 
 # (kind, importer, imported name or module): the violations that stand today, with why
 ALLOWED = {
-    # the bank's `run_bank(refine=...)` calls the refinement above it; the refine layer's
-    # owner moves the glue up (refine calls the bank, never the reverse)
-    ("upward", "_bank", "refine"),
-    ("inside_function", "_bank", "refine"),
-    ("cycle", "_bank", "refine"),
-    ("private", "_bank", "refine._run_bank_refined"),
-    # refinement re-plans the bank's nodes: these bank helpers want public names in _bank
+    # refinement re-plans the bank's nodes through the transitional `_bank` module; the
+    # public names are `adaptive_jax.bank.make_plans` and `record_dtype`
     ("private", "refine", "_bank._make_plans"),
     ("private", "refine", "_bank._record_dtype"),
-    # smoothing runs the bank's own steps backwards; the bank's owner gives them public names
-    ("private", "_smooth", "_bank._cov_matrices"),
-    ("private", "_smooth", "_bank._node_loglik"),
-    ("private", "_smooth", "_bank._record_dtype"),
-    ("private", "_smooth", "_bank._saved_indices"),
-    ("private", "_smooth", "_bank._step_one"),
-    ("private", "_smooth", "_bank._to_grid_order"),
     # pyplot is imported when a figure is drawn, after the backend has been chosen
     ("inside_function", "apps.plotting", "matplotlib.pyplot"),
 }
@@ -217,16 +205,16 @@ def test_every_module_has_a_layer():
 def test_the_check_sees_violations():
     """The scan is not vacuous: it finds the allowed violations that stand today, and an
     upward import, a function-level import and a private name in a synthetic module."""
-    assert ("private", "_smooth", "_bank._step_one") in VIOLATIONS
+    assert ("private", "refine", "_bank._make_plans") in VIOLATIONS
     assert ("inside_function", "apps.plotting", "matplotlib.pyplot") in VIOLATIONS
     src = (
-        "import os\n\ndef f():\n    from .apps.cli import main\n    from ._bank import _step_one\n"
+        "import os\n\ndef f():\n    from .apps.cli import main\n    from .bank.step import _kadd\n"
     )
     tree = ast.parse(src)
     funcs = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)]
     inner = [n for n in ast.walk(funcs[0]) if isinstance(n, ast.ImportFrom)]
-    assert [_resolve("_models", False, n) for n in inner] == ["apps.cli", "_bank"]
-    assert _layer("apps.cli") > _layer("_models") and _layer("_bank") > _layer("_models")
+    assert [_resolve("_models", False, n) for n in inner] == ["apps.cli", "bank.step"]
+    assert _layer("apps.cli") > _layer("_models") and _layer("bank.step") > _layer("_models")
 
 
 def test_help_lists_the_public_api():

@@ -13,7 +13,7 @@ import pytest
 import reference as ref
 
 import adaptive_jax as aj
-from adaptive_jax._smooth import _psd_ginv
+from adaptive_jax.bank.smooth import _psd_ginv
 
 P = aj.Param
 RTOL = 1e-9

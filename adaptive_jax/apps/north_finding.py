@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _models as md
-from .._bank import run_bank, shared_estimates
+from ..bank import run_bank, shared_estimates
 from .._filter import kalman_filter, simulate
 
 __all__ = [
@@ -297,7 +297,7 @@ def estimate_run(cfg: NorthFinding, K, ys, observed=True):
         hyps = cfg.hypotheses_list()
     res = run_bank(
         hyps, ys, ts, save_every=cfg.save_stride, observed=observed,
-        refine=refine_options(cfg) if cfg.refine else None,
+        **({"refine": refine_options(cfg)} if cfg.refine else {}),
     )  # fmt: skip
     idx = res.saved_steps
     k = cfg.true_index if cfg.true_index is not None else 0

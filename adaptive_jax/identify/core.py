@@ -9,7 +9,7 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from .._bank import run_bank
+from ..bank import run_bank
 from .._grid import Hypothesis
 from .components import Bias, parse_structure, structure_params, to_physical
 from .decimation import choose_decimation

@@ -9,7 +9,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from .._bank import run_bank
+from ..bank import run_bank
 from .._grid import Hypothesis
 from ..refine import REFINED_STATUSES, refine
 from .components import Bias, parse_structure, structure_params

@@ -38,22 +38,22 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from . import _kalman as kf
-from ._bank import (
-    BankState,
-    _cov_matrices,
-    _node_loglik,
-    _record_dtype,
-    _saved_indices,
-    _step_one,
-    _to_grid_order,
-    bank_init,
-    bank_update,
+from .. import _kalman as kf
+from .._filter import as_records, time_steps
+from .._grid import Hypothesis
+from .._numerics import logsumexp, normalise_log_weights
+from .._result import Result, hypothesis_index
+from .plans import Structure, to_grid_order
+from .run import record_dtype, saved_indices
+from .step import (
+    mean_columns,
+    node_loglik,
+    node_states,
+    predicted_cov,
+    step_one,
+    step_with_prediction,
 )
-from ._filter import as_records, time_steps
-from ._grid import Hypothesis
-from ._numerics import logsumexp, normalise_log_weights
-from ._result import Result, hypothesis_index
+from .stream import BankState, bank_init, bank_update
 
 # --------------------------------------------------------------------------------------------
 # Array kernels
@@ -133,32 +133,21 @@ def _rts_step(entry, nxt):
 # The forward side: what one step stores for the backward pass
 
 
-def _columns(plan, carry):
-    """Filtered mean columns (n, Mc, J): every node's mean (shared), or the data column and the
-    p regressor columns (regression: x̂(g) = column 0 − Σ_k g_k column k)."""
-    if plan.kind == "regression":
-        return jnp.concatenate([carry.xd[:, :, None], jnp.moveaxis(carry.X, 1, 2)], axis=2)
-    return carry.x
-
-
 def _forward(plan, arrs, carry, y, t, dt, *, likelihood: bool):
     """One bank step of one hypothesis and its entry (x̂_i columns, P_i, Φ_i, P_{i|i−1}).
 
     With likelihood=False the log-likelihood sums are passed through unchanged, so XLA drops
     their arithmetic (the backward pass re-filters chunks only for the moments).
     """
-    dtype = arrs.log_prior.dtype
-    Phi, Gamma, _, _ = (a.astype(dtype) for a in _cov_matrices(arrs, t, dt))
-    Pp = kf.predict_cov(carry.P, Phi, Gamma)
-    new = _step_one(plan, arrs, carry, y, t, dt)
+    new, Phi, Pp = step_with_prediction(plan, arrs, carry, y, t, dt)
     if not likelihood:
-        if plan.kind == "regression":
+        if plan.regression:
             new = eqx.tree_at(
                 lambda c: (c.s00, c.s0, c.S, c.c), new, (carry.s00, carry.s0, carry.S, carry.c)
             )
         else:
             new = eqx.tree_at(lambda c: (c.ll, c.scale), new, (carry.ll, carry.scale))
-    return new, (_columns(plan, new), new.P, Phi, Pp)
+    return new, (mean_columns(plan, new), new.P, Phi, Pp)
 
 
 # --------------------------------------------------------------------------------------------
@@ -176,7 +165,7 @@ class _Weights(eqx.Module):
 
 
 def _weights(plan, arrs, carry) -> _Weights:
-    logw = arrs.log_prior + _node_loglik(plan, arrs, carry)
+    logw = arrs.log_prior + node_loglik(plan, arrs, carry)
     mu, logZ = normalise_log_weights(logw, fill=0.0)
     mu_c = jnp.sum(mu, 1)
     safe = jnp.where(mu_c > 0, mu_c, 1.0)
@@ -194,21 +183,11 @@ def _weights(plan, arrs, carry) -> _Weights:
     return _Weights(mu, mu_c, g_mean, g_cov, logZ)
 
 
-def _node_states(plan, arrs, xs):
-    """Smoothed mean of every node (n, Mc, Mm) from the smoothed columns."""
-    if plan.kind == "regression":
-        out = xs[:, :, 0][..., None]
-        for k in range(plan.p):
-            out = out - xs[:, :, 1 + k][..., None] * arrs.G[k][None]
-        return out
-    return xs
-
-
 def _mixture(plan, arrs, w: _Weights, xs, Ps, save_nodes: bool):
     """Mixture mean (n,) and covariance (n, n) over the nodes of one hypothesis (eq. (8) with
     μ_T), and, when asked, every node's smoothed moments in grid order (M, n), (M, n, n)."""
     n = plan.n
-    if plan.kind == "regression":
+    if plan.regression:
         # per covariance node: mean at the mean-node average of g, spread X Cov(g) Xᵀ
         X = xs[:, :, 1:]  # (n, Mc, p)
         m = xs[:, :, 0] - jnp.sum(X * kf.mT(w.g_mean)[None], 2)  # (n, Mc)
@@ -238,11 +217,11 @@ def _mixture(plan, arrs, w: _Weights, xs, Ps, save_nodes: bool):
     x_cov = kf.symmetrize(x_cov)
     if not save_nodes:
         return x_mean, x_cov, None, None
-    nodes = _node_states(plan, arrs, xs)
-    node_mean = jnp.stack([_to_grid_order(plan, nodes[i]) for i in range(n)], -1)
+    nodes = node_states(plan, arrs, xs)
+    node_mean = jnp.stack([to_grid_order(plan, nodes[i]) for i in range(n)], -1)
     Pn = jnp.broadcast_to(Ps[..., None], (n, n, plan.Mc, plan.Mm))
     node_cov = jnp.stack(
-        [jnp.stack([_to_grid_order(plan, Pn[i, j]) for j in range(n)], -1) for i in range(n)], -2
+        [jnp.stack([to_grid_order(plan, Pn[i, j]) for j in range(n)], -1) for i in range(n)], -2
     )
     return x_mean, x_cov, node_mean, node_cov
 
@@ -393,7 +372,7 @@ def _plain_chunk(plans, arrs_all, carries, inp):
     def step(cs, yi):
         y, t, dt, real = yi
         new = tuple(
-            _step_one(p, a, c, y, t, dt) for p, a, c in zip(plans, arrs_all, cs, strict=True)
+            step_one(p, a, c, y, t, dt) for p, a, c in zip(plans, arrs_all, cs, strict=True)
         )
         return _held(real, new, cs), None
 
@@ -436,12 +415,14 @@ def _smooth_jit(state: BankState, ys, ts, dts, save_every: int, chunk: int, save
         _, entries = _forward_chunk(plans, arrs_all, cp, xi)
         return _backward_chunk(plans, arrs_all, weights, save_nodes, save_every, nxt, entries)
 
-    nxt = tuple(_dummy((_columns(p, c), c.P, c.P, c.P)) for p, c in zip(plans, final, strict=True))
+    nxt = tuple(
+        _dummy((mean_columns(p, c), c.P, c.P, c.P)) for p, c in zip(plans, final, strict=True)
+    )
     _, outs = jax.lax.scan(chunk_back, nxt, (checkpoints, inp), reverse=True)
     outs = _tmap(lambda a: a.reshape((-1,) + a.shape[2:])[: T // save_every], outs)
     if T % save_every:
         last = tuple(
-            _mixture(p, a, w, _columns(p, c), c.P, save_nodes)
+            _mixture(p, a, w, mean_columns(p, c), c.P, save_nodes)
             for p, a, w, c in zip(plans, arrs_all, weights, final, strict=True)
         )
         outs = _tmap(lambda a, b: jnp.concatenate([a, b[None]]), outs, last)
@@ -461,7 +442,7 @@ def smooth_bank(
     *,
     save_every: int = 1,
     prior_probs=None,
-    structure: str = "auto",
+    structure: Structure | str = "auto",
     save_nodes: bool = False,
     chunk_size: int | None = None,
 ) -> SmoothResult:
@@ -491,7 +472,7 @@ def smooth_bank(
         hypotheses,
         prior_probs=prior_probs,
         structure=structure,
-        dtype=_record_dtype(ys),
+        dtype=record_dtype(ys),
     )
     ys, ts = as_records(ys, ts, state.plans[0].m)
     dtype = state.log_prior_h.dtype
@@ -503,7 +484,7 @@ def smooth_bank(
         raise ValueError(f"chunk_size must be a positive multiple of save_every, got {chunk_size}")
     dts = time_steps(ts)
     weights, outs = _smooth_jit(state, ys, ts, dts, int(save_every), int(chunk_size), save_nodes)
-    return _assemble(state, weights, outs, jnp.asarray(_saved_indices(T, save_every)))
+    return _assemble(state, weights, outs, jnp.asarray(saved_indices(T, save_every)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -560,8 +541,7 @@ def lag_update(lstate: LagState, y, t, dt=None) -> LagState:
     for plan, arrs, carry, new, ring in zip(
         bank.plans, bank.arrays, bank.carries, new_bank.carries, lstate.entries, strict=True
     ):
-        Phi, Gamma, _, _ = (a.astype(dtype) for a in _cov_matrices(arrs, t_, dt_))
-        e = (_columns(plan, new), new.P, Phi, kf.predict_cov(carry.P, Phi, Gamma))
+        e = (mean_columns(plan, new), new.P, *predicted_cov(arrs, carry.P, t_, dt_))
         entries.append(_tmap(lambda r, v: r.at[pos].set(v), ring, e))
     return LagState(new_bank, tuple(entries), lstate.filled + 1, lstate.lag)
 
