@@ -8,6 +8,7 @@ lazily (functools.cache) and shared by many tests with the same shapes.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -716,6 +717,36 @@ def test_bad_bank_input_raises_value_error_naming_it():
     state = aj.bank_init(hyps)
     with pytest.raises(ValueError, match="y must have shape"):
         aj.bank_update(state, np.zeros(2), 1.0)
+
+
+def test_run_bank_refuses_refine_naming_the_refine_layer():
+    """Refinement sits above the bank: `run_bank(refine=...)` is refused, whatever the value,
+    with the replacement named; any other unknown keyword is refused by its name."""
+    hyps = simple_problem()
+    ys, ts = simple_data()
+    for value in (True, {"num_nodes": 8}, None):
+        with pytest.raises(TypeError, match=r"refine=.*adaptive_jax\.run_refined"):
+            aj.run_bank(hyps, ys, ts, refine=value)
+    with pytest.raises(TypeError, match="save_evry"):
+        aj.run_bank(hyps, ys, ts, save_evry=2)
+    assert "refinement" not in {f.name for f in dataclasses.fields(aj.BankResult)}
+
+
+def test_structure_enum_and_its_strings_give_the_same_plans():
+    """`structure` takes a `Structure` or its value; the plan's kind is a `BankPath`."""
+    from adaptive_jax.bank import BankPath, Structure
+
+    hyps = simple_problem()
+    for s in Structure:
+        a = aj.bank_init(hyps, structure=s).plans
+        b = aj.bank_init(hyps, structure=s.value).plans
+        assert [(p.kind, p.Mc, p.Mm) for p in a] == [(p.kind, p.Mc, p.Mm) for p in b]
+        assert all(isinstance(p.kind, BankPath) for p in a)
+    kinds = [p.kind for p in aj.bank_init(hyps, structure=Structure.AUTO).plans]
+    assert kinds == [BankPath.REGRESSION, BankPath.SHARED]
+    assert [p.Mc for p in aj.bank_init(hyps, structure=Structure.GENERAL).plans] == [12, 3]
+    with pytest.raises(ValueError, match="structure must be"):
+        aj.bank_init(hyps, structure=3)
 
 
 def test_generic_model_with_callables_on_a_grid():

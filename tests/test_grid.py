@@ -44,6 +44,47 @@ def test_product_nodes_in_c_order_and_explicit_nodes():
         aj.Nodes({"sw": [0.1, 0.2], "sv": [1.0]})
 
 
+def test_node_layout_against_an_index_loop():
+    """`Hypothesis.layout`: covariance-side parameters index the rows, mean-side ones the
+    columns (each side in C order of its axes); back to grid order is the inverse; marginals
+    are sums over every other axis. Checked entry by entry against loops over grid indices."""
+    model = aj.RandomConstant(P("c")) + aj.RandomWalk(P("sw")) + aj.WhiteNoise(P("sv"))
+    axes = {"c": [0.5, 2.0], "sw": [0.1, 0.2, 0.3], "sv": [1.0, 2.0, 3.0, 4.0]}
+    h = aj.Hypothesis(model, axes)
+    lay = h.layout({"c", "sv"})
+    assert (lay.cov_axes, lay.mean_axes, lay.Mc, lay.Mm) == ((0, 2), (1,), 8, 3)
+    flat = np.arange(24.0)  # value = grid (C-order) index
+    want = np.zeros((8, 3))
+    for ic in range(2):
+        for isw in range(3):
+            for iv in range(4):
+                want[ic * 4 + iv, isw] = ic * 12 + isw * 4 + iv
+    got = np.asarray(lay.to_layout(jnp.asarray(flat)))
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(lay.to_grid_order(jnp.asarray(got)), flat)
+    np.testing.assert_array_equal(lay.to_layout(h.nodes()["sv"])[:, 0], np.tile(axes["sv"], 2))
+    mu = np.random.default_rng(0).random((8, 3))
+    marg = {k: np.zeros(len(v)) for k, v in axes.items()}
+    for ic in range(2):
+        for isw in range(3):
+            for iv in range(4):
+                w = mu[ic * 4 + iv, isw]
+                marg["c"][ic] += w
+                marg["sw"][isw] += w
+                marg["sv"][iv] += w
+    got = lay.marginals(jnp.asarray(mu))
+    assert list(got) == ["c", "sv", "sw"]  # layout order: covariance side first
+    for k in axes:
+        np.testing.assert_allclose(got[k], marg[k], rtol=1e-14)
+    # an explicit list is one node axis: a column when any parameter is on the covariance side
+    e = aj.Hypothesis(rw_model(), aj.Nodes({"sw": [0.1, 0.2, 0.4], "sv": [1.0, 3.0, 2.0]}))
+    assert (e.layout({"sv"}).Mc, e.layout({"sv"}).Mm) == (3, 1)
+    assert (e.layout(set()).Mc, e.layout(set()).Mm) == (1, 3)
+    assert e.layout({"sv"}).cov_axes == (0, 1) and e.layout(set()).mean_axes == (0, 1)
+    assert e.layout(set()).marginals(jnp.ones((1, 3))) == {}
+    np.testing.assert_array_equal(e.layout(set()).to_grid_order(jnp.arange(3.0)[None]), [0, 1, 2])
+
+
 def test_callable_log_uniform_prior_on_log_axis_gives_equal_weights():
     lo, hi, M = 0.01, 1.0, 7
     h = aj.Hypothesis(
