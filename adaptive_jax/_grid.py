@@ -226,9 +226,12 @@ class Hypothesis(eqx.Module):
     @property
     def shape(self) -> tuple[int, ...]:
         """Grid shape: one entry per axis (product) or (M,) (explicit list)."""
-        if self.product:
-            return tuple(v.shape[0] for v in self.axis_values)
-        return (self.axis_values[0].shape[0],)
+        return self._kind.shape(self)
+
+    @property
+    def _kind(self) -> _ProductAxes | _NodeList:
+        """What this kind of grid does differently (the only branch on `product`)."""
+        return _PRODUCT_AXES if self.product else _NODE_LIST
 
     @property
     def num_nodes(self) -> int:
@@ -269,26 +272,14 @@ class Hypothesis(eqx.Module):
         A product grid has one node axis per parameter: its covariance axes lead, its mean
         axes follow, Mc and Mm are the products of their sizes. An explicit list is one node
         axis that carries every parameter: on the covariance side (Mc, Mm) = (M, 1) when any
-        of them enters the covariance, else (1, M). This is the one place where the two grid
-        kinds differ for the bank (`NodeLayout` does the rest).
+        of them enters the covariance, else (1, M). The bank reads the grid through the
+        returned `NodeLayout` only, never through `product`.
         """
-        names = self.names
-        if self.product:
-            cov = tuple(i for i, k in enumerate(names) if k in cov_names)
-            mean = tuple(i for i, k in enumerate(names) if k not in cov_names)
-            return NodeLayout(cov, mean, self.shape, cov + mean, len(cov), names)
-        on_cov = bool(set(names) & set(cov_names))
-        every = tuple(range(len(names)))
-        return NodeLayout(
-            every if on_cov else (), () if on_cov else every, self.shape, (0,), int(on_cov), ()
-        )
+        return self._kind.layout(self, cov_names)
 
     def nodes(self) -> dict[str, jax.Array]:
         """All nodes as {name: (M,)} in C order of the axes."""
-        if not self.product:
-            return dict(zip(self.names, self.axis_values, strict=True))
-        mesh = jnp.meshgrid(*self.axis_values, indexing="ij")
-        return {k: g.reshape(-1) for k, g in zip(self.names, mesh, strict=True)}
+        return self._kind.nodes(self)
 
     def _prior(self, prior):
         M = self.num_nodes
@@ -306,23 +297,11 @@ class Hypothesis(eqx.Module):
                 )
             if not isinstance(logpdf, jax.core.Tracer):
                 self._check_logpdf(np.asarray(logpdf))
-            vols = [
-                log_cell_volume(np.asarray(v), p)
-                for v, p in zip(self.axis_values, self.periods, strict=True)
-            ]
-            if self.product:
-                logvol = sum(
-                    np.reshape(lv, [-1 if i == a else 1 for i in range(len(vols))])
-                    for a, lv in enumerate(vols)
-                ).reshape(-1)
-            else:
-                logvol = np.zeros(M)  # explicit lists: no cells; the pdf values are used as given
-            out = logpdf + jnp.asarray(logvol)
+            out = logpdf + jnp.asarray(self._kind.log_cell_volume(self))
             # Σ pdf × cell volume is a quadrature of the pdf over the cells: ≤ 1 for a
             # normalised pdf up to the end cells' error. Only a product grid of axes with ≥ 2
             # nodes has cells; elsewhere the weights are pdf values and carry its units.
-            cells = self.product and min(self.shape) >= 2
-            if cells and not isinstance(out, jax.core.Tracer):
+            if self._kind.has_cells(self) and not isinstance(out, jax.core.Tracer):
                 mass = float(np.exp(jax.scipy.special.logsumexp(np.asarray(out, dtype=float))))
                 if not mass <= _MAX_PRIOR_MASS:
                     raise ValueError(
@@ -435,7 +414,38 @@ def _check_duplicates(h: "Hypothesis"):
         isinstance(v, jax.core.Tracer) for v in h.axis_values
     ):
         return
-    if h.product:
+    h._kind.check_duplicates(h, np.asarray(lp))
+
+
+class _ProductAxes:
+    """A product grid: one node axis per parameter, nodes in C order of the axes."""
+
+    @staticmethod
+    def shape(h: Hypothesis) -> tuple[int, ...]:
+        return tuple(v.shape[0] for v in h.axis_values)
+
+    @staticmethod
+    def nodes(h: Hypothesis) -> dict[str, jax.Array]:
+        mesh = jnp.meshgrid(*h.axis_values, indexing="ij")
+        return {k: g.reshape(-1) for k, g in zip(h.names, mesh, strict=True)}
+
+    @staticmethod
+    def log_cell_volume(h: Hypothesis) -> np.ndarray:
+        """(M,) log volume of each node's cell: the sum of its axes' log cell widths."""
+        vols = [
+            log_cell_volume(np.asarray(v), p) for v, p in zip(h.axis_values, h.periods, strict=True)
+        ]
+        return sum(
+            np.reshape(lv, [-1 if i == a else 1 for i in range(len(vols))])
+            for a, lv in enumerate(vols)
+        ).reshape(-1)
+
+    @staticmethod
+    def has_cells(h: Hypothesis) -> bool:
+        return min(h.shape) >= 2
+
+    @staticmethod
+    def check_duplicates(h: Hypothesis, lp: np.ndarray):
         for name, vals, period in zip(h.names, h.axis_values, h.periods, strict=True):
             x = np.asarray(vals, dtype=float)
             key = x if period is None else np.mod(x, period)
@@ -445,32 +455,73 @@ def _check_duplicates(h: "Hypothesis"):
                 i, j = sorted((int(order[s]), int(order[s + 1])))
                 # a repeated axis value doubles a slice of nodes: refuse where a θ of the
                 # slice has prior weight at both copies
-                w = np.moveaxis(np.asarray(lp).reshape(h.shape), h.names.index(name), 0)
+                w = np.moveaxis(lp.reshape(h.shape), h.names.index(name), 0)
                 if np.any(np.isfinite(w[i]) & np.isfinite(w[j])):
                     kind = f" (equal modulo the period {period:g})" if period is not None else ""
                     raise ValueError(
                         f"grid axis {name!r} repeats a node{kind}: {x[i]:.6g} at indices {i} and "
                         f"{j}; each θ must appear once (or the copy with prior weight 0)"
                     )
-        return
-    rows = np.stack(
-        [
-            np.asarray(v, dtype=float) if p is None else np.mod(np.asarray(v, dtype=float), p)
-            for v, p in zip(h.axis_values, h.periods, strict=True)
-        ],
-        1,
-    )
-    live = np.flatnonzero(np.isfinite(np.asarray(lp)))
-    _, first, counts = np.unique(rows[live], axis=0, return_index=True, return_counts=True)
-    if np.any(counts > 1):
-        u = int(np.flatnonzero(counts > 1)[0])
-        j = int(live[first[u]])
-        copies = live[np.all(rows[live] == rows[j], axis=1)]
-        raise ValueError(
-            f"grid (an explicit Nodes list) repeats node {h._describe_node(j)} at indices "
-            f"{[int(c) for c in copies]}; each θ must appear once (or the copies with prior "
-            "weight 0)"
+
+    @staticmethod
+    def layout(h: Hypothesis, cov_names) -> NodeLayout:
+        # covariance axes lead, mean axes follow; Mc, Mm are the products of their sizes
+        cov = tuple(i for i, k in enumerate(h.names) if k in cov_names)
+        mean = tuple(i for i, k in enumerate(h.names) if k not in cov_names)
+        return NodeLayout(cov, mean, h.shape, cov + mean, len(cov), h.names)
+
+
+class _NodeList:
+    """An explicit node list: one node axis that carries every parameter."""
+
+    @staticmethod
+    def shape(h: Hypothesis) -> tuple[int, ...]:
+        return (h.axis_values[0].shape[0],)
+
+    @staticmethod
+    def nodes(h: Hypothesis) -> dict[str, jax.Array]:
+        return dict(zip(h.names, h.axis_values, strict=True))
+
+    @staticmethod
+    def log_cell_volume(h: Hypothesis) -> np.ndarray:
+        return np.zeros(h.num_nodes)  # no cells: the pdf values are used as given
+
+    @staticmethod
+    def has_cells(h: Hypothesis) -> bool:
+        return False
+
+    @staticmethod
+    def check_duplicates(h: Hypothesis, lp: np.ndarray):
+        rows = np.stack(
+            [
+                np.asarray(v, dtype=float) if p is None else np.mod(np.asarray(v, dtype=float), p)
+                for v, p in zip(h.axis_values, h.periods, strict=True)
+            ],
+            1,
         )
+        live = np.flatnonzero(np.isfinite(lp))
+        _, first, counts = np.unique(rows[live], axis=0, return_index=True, return_counts=True)
+        if np.any(counts > 1):
+            u = int(np.flatnonzero(counts > 1)[0])
+            j = int(live[first[u]])
+            copies = live[np.all(rows[live] == rows[j], axis=1)]
+            raise ValueError(
+                f"grid (an explicit Nodes list) repeats node {h._describe_node(j)} at indices "
+                f"{[int(c) for c in copies]}; each θ must appear once (or the copies with prior "
+                "weight 0)"
+            )
+
+    @staticmethod
+    def layout(h: Hypothesis, cov_names) -> NodeLayout:
+        # (M, 1) when any of its parameters enters the covariance side, else (1, M)
+        on_cov = bool(set(h.names) & set(cov_names))
+        every = tuple(range(len(h.names)))
+        return NodeLayout(
+            every if on_cov else (), () if on_cov else every, h.shape, (0,), int(on_cov), ()
+        )
+
+
+_PRODUCT_AXES, _NODE_LIST = _ProductAxes(), _NodeList()
 
 
 def _used_by_model(model: AbstractModel, names, fixed) -> set[str]:
