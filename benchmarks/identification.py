@@ -379,8 +379,8 @@ def long_record(
     import io
     import os
 
-    from adaptive_jax.bank import run as _bank
     from adaptive_jax.apps import cli
+    from adaptive_jax.bank import run as _bank
 
     folder = idn.data_folder()
     if folder is None:

@@ -50,8 +50,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _models as md
-from ..bank import run_bank, shared_estimates
 from .._filter import kalman_filter, simulate
+from ..bank import run_bank, shared_estimates
 
 __all__ = [
     "NorthFinding",

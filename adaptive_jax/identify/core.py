@@ -9,8 +9,8 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from ..bank import run_bank
 from .._grid import Hypothesis
+from ..bank import run_bank
 from .components import Bias, parse_structure, structure_params, to_physical
 from .decimation import choose_decimation
 from .evidence import refine_parameters, refined_log_evidence

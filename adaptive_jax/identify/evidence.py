@@ -9,8 +9,8 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from ..bank import run_bank
 from .._grid import Hypothesis
+from ..bank import run_bank
 from ..refine import REFINED_STATUSES, refine
 from .components import Bias, parse_structure, structure_params
 from .priors import LookalikeDensity, grid_prior
