@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -225,9 +226,12 @@ class Hypothesis(eqx.Module):
     @property
     def shape(self) -> tuple[int, ...]:
         """Grid shape: one entry per axis (product) or (M,) (explicit list)."""
-        if self.product:
-            return tuple(v.shape[0] for v in self.axis_values)
-        return (self.axis_values[0].shape[0],)
+        return self._kind.shape(self)
+
+    @property
+    def _kind(self) -> _ProductAxes | _NodeList:
+        """What this kind of grid does differently (the only branch on `product`)."""
+        return _PRODUCT_AXES if self.product else _NODE_LIST
 
     @property
     def num_nodes(self) -> int:
@@ -261,12 +265,21 @@ class Hypothesis(eqx.Module):
         nodes = self.nodes()
         return ", ".join(f"{k}={float(nodes[k][j]):.6g}" for k in self.names)
 
+    def layout(self, cov_names: frozenset | set) -> NodeLayout:
+        """How the bank lays this grid's nodes out as an (Mc, Mm) array, given the parameters
+        `cov_names` that enter the covariance side (Φ, Γ, H, Ψ, P0).
+
+        A product grid has one node axis per parameter: its covariance axes lead, its mean
+        axes follow, Mc and Mm are the products of their sizes. An explicit list is one node
+        axis that carries every parameter: on the covariance side (Mc, Mm) = (M, 1) when any
+        of them enters the covariance, else (1, M). The bank reads the grid through the
+        returned `NodeLayout` only, never through `product`.
+        """
+        return self._kind.layout(self, cov_names)
+
     def nodes(self) -> dict[str, jax.Array]:
         """All nodes as {name: (M,)} in C order of the axes."""
-        if not self.product:
-            return dict(zip(self.names, self.axis_values, strict=True))
-        mesh = jnp.meshgrid(*self.axis_values, indexing="ij")
-        return {k: g.reshape(-1) for k, g in zip(self.names, mesh, strict=True)}
+        return self._kind.nodes(self)
 
     def _prior(self, prior):
         M = self.num_nodes
@@ -284,23 +297,11 @@ class Hypothesis(eqx.Module):
                 )
             if not isinstance(logpdf, jax.core.Tracer):
                 self._check_logpdf(np.asarray(logpdf))
-            vols = [
-                log_cell_volume(np.asarray(v), p)
-                for v, p in zip(self.axis_values, self.periods, strict=True)
-            ]
-            if self.product:
-                logvol = sum(
-                    np.reshape(lv, [-1 if i == a else 1 for i in range(len(vols))])
-                    for a, lv in enumerate(vols)
-                ).reshape(-1)
-            else:
-                logvol = np.zeros(M)  # explicit lists: no cells; the pdf values are used as given
-            out = logpdf + jnp.asarray(logvol)
+            out = logpdf + jnp.asarray(self._kind.log_cell_volume(self))
             # Σ pdf × cell volume is a quadrature of the pdf over the cells: ≤ 1 for a
             # normalised pdf up to the end cells' error. Only a product grid of axes with ≥ 2
             # nodes has cells; elsewhere the weights are pdf values and carry its units.
-            cells = self.product and min(self.shape) >= 2
-            if cells and not isinstance(out, jax.core.Tracer):
+            if self._kind.has_cells(self) and not isinstance(out, jax.core.Tracer):
                 mass = float(np.exp(jax.scipy.special.logsumexp(np.asarray(out, dtype=float))))
                 if not mass <= _MAX_PRIOR_MASS:
                     raise ValueError(
@@ -325,6 +326,60 @@ class Hypothesis(eqx.Module):
                     f"prior log-weights must normalise (logsumexp = 0), got logsumexp = {total:.3g}"
                 )
         return lp
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeLayout:
+    """The (Mc, Mm) layout of a grid's nodes in the bank (static, hashable; `Hypothesis.layout`).
+
+    `cov_axes` / `mean_axes`: indices (into the hypothesis' `names`) of the parameters that vary
+    along the covariance side (rows, one Riccati recursion each) and the mean side (columns).
+    The node array of the grid, shaped `node_shape` (the grid's shape), is transposed to
+    `node_order` and reshaped: its first `n_cov` axes (in that order) make the rows, the rest
+    the columns. `marginal_names`: the parameters with one node axis each (product grids),
+    in the grid's axis order, for which marginal weights exist.
+    """
+
+    cov_axes: tuple
+    mean_axes: tuple
+    node_shape: tuple
+    node_order: tuple
+    n_cov: int
+    marginal_names: tuple
+
+    @property
+    def _ordered_shape(self) -> tuple:
+        return tuple(self.node_shape[a] for a in self.node_order)
+
+    @property
+    def Mc(self) -> int:
+        return math.prod(self._ordered_shape[: self.n_cov])
+
+    @property
+    def Mm(self) -> int:
+        return math.prod(self._ordered_shape[self.n_cov :])
+
+    def to_layout(self, a):
+        """An array over the nodes in grid (C) order, (M,) or `node_shape`, as (Mc, Mm)."""
+        full = jnp.reshape(a, self.node_shape)
+        return jnp.transpose(full, self.node_order).reshape(self.Mc, self.Mm)
+
+    def to_grid_order(self, a):
+        """An (Mc, Mm) node array back in grid (C) order, flattened to (M,)."""
+        full = jnp.reshape(a, self._ordered_shape)
+        return jnp.transpose(full, np.argsort(self.node_order)).reshape(-1)
+
+    def marginals(self, mu) -> dict:
+        """{name: (M_axis,)} marginal sums of (Mc, Mm) weights μ along each parameter's own
+        axis, in layout order (empty for an explicit list: its parameters share one axis)."""
+        if not self.marginal_names:
+            return {}
+        full = jnp.reshape(mu, self._ordered_shape)
+        axes = range(len(self.node_order))
+        return {
+            self.marginal_names[axis]: jnp.sum(full, axis=tuple(j for j in axes if j != pos))
+            for pos, axis in enumerate(self.node_order)
+        }
 
 
 # A normalised pdf puts ≤ 1 on the cells, plus the end cells' quadrature error (up to ≈ 2.5 for
@@ -359,7 +414,38 @@ def _check_duplicates(h: "Hypothesis"):
         isinstance(v, jax.core.Tracer) for v in h.axis_values
     ):
         return
-    if h.product:
+    h._kind.check_duplicates(h, np.asarray(lp))
+
+
+class _ProductAxes:
+    """A product grid: one node axis per parameter, nodes in C order of the axes."""
+
+    @staticmethod
+    def shape(h: Hypothesis) -> tuple[int, ...]:
+        return tuple(v.shape[0] for v in h.axis_values)
+
+    @staticmethod
+    def nodes(h: Hypothesis) -> dict[str, jax.Array]:
+        mesh = jnp.meshgrid(*h.axis_values, indexing="ij")
+        return {k: g.reshape(-1) for k, g in zip(h.names, mesh, strict=True)}
+
+    @staticmethod
+    def log_cell_volume(h: Hypothesis) -> np.ndarray:
+        """(M,) log volume of each node's cell: the sum of its axes' log cell widths."""
+        vols = [
+            log_cell_volume(np.asarray(v), p) for v, p in zip(h.axis_values, h.periods, strict=True)
+        ]
+        return sum(
+            np.reshape(lv, [-1 if i == a else 1 for i in range(len(vols))])
+            for a, lv in enumerate(vols)
+        ).reshape(-1)
+
+    @staticmethod
+    def has_cells(h: Hypothesis) -> bool:
+        return min(h.shape) >= 2
+
+    @staticmethod
+    def check_duplicates(h: Hypothesis, lp: np.ndarray):
         for name, vals, period in zip(h.names, h.axis_values, h.periods, strict=True):
             x = np.asarray(vals, dtype=float)
             key = x if period is None else np.mod(x, period)
@@ -369,32 +455,73 @@ def _check_duplicates(h: "Hypothesis"):
                 i, j = sorted((int(order[s]), int(order[s + 1])))
                 # a repeated axis value doubles a slice of nodes: refuse where a θ of the
                 # slice has prior weight at both copies
-                w = np.moveaxis(np.asarray(lp).reshape(h.shape), h.names.index(name), 0)
+                w = np.moveaxis(lp.reshape(h.shape), h.names.index(name), 0)
                 if np.any(np.isfinite(w[i]) & np.isfinite(w[j])):
                     kind = f" (equal modulo the period {period:g})" if period is not None else ""
                     raise ValueError(
                         f"grid axis {name!r} repeats a node{kind}: {x[i]:.6g} at indices {i} and "
                         f"{j}; each θ must appear once (or the copy with prior weight 0)"
                     )
-        return
-    rows = np.stack(
-        [
-            np.asarray(v, dtype=float) if p is None else np.mod(np.asarray(v, dtype=float), p)
-            for v, p in zip(h.axis_values, h.periods, strict=True)
-        ],
-        1,
-    )
-    live = np.flatnonzero(np.isfinite(np.asarray(lp)))
-    _, first, counts = np.unique(rows[live], axis=0, return_index=True, return_counts=True)
-    if np.any(counts > 1):
-        u = int(np.flatnonzero(counts > 1)[0])
-        j = int(live[first[u]])
-        copies = live[np.all(rows[live] == rows[j], axis=1)]
-        raise ValueError(
-            f"grid (an explicit Nodes list) repeats node {h._describe_node(j)} at indices "
-            f"{[int(c) for c in copies]}; each θ must appear once (or the copies with prior "
-            "weight 0)"
+
+    @staticmethod
+    def layout(h: Hypothesis, cov_names) -> NodeLayout:
+        # covariance axes lead, mean axes follow; Mc, Mm are the products of their sizes
+        cov = tuple(i for i, k in enumerate(h.names) if k in cov_names)
+        mean = tuple(i for i, k in enumerate(h.names) if k not in cov_names)
+        return NodeLayout(cov, mean, h.shape, cov + mean, len(cov), h.names)
+
+
+class _NodeList:
+    """An explicit node list: one node axis that carries every parameter."""
+
+    @staticmethod
+    def shape(h: Hypothesis) -> tuple[int, ...]:
+        return (h.axis_values[0].shape[0],)
+
+    @staticmethod
+    def nodes(h: Hypothesis) -> dict[str, jax.Array]:
+        return dict(zip(h.names, h.axis_values, strict=True))
+
+    @staticmethod
+    def log_cell_volume(h: Hypothesis) -> np.ndarray:
+        return np.zeros(h.num_nodes)  # no cells: the pdf values are used as given
+
+    @staticmethod
+    def has_cells(h: Hypothesis) -> bool:
+        return False
+
+    @staticmethod
+    def check_duplicates(h: Hypothesis, lp: np.ndarray):
+        rows = np.stack(
+            [
+                np.asarray(v, dtype=float) if p is None else np.mod(np.asarray(v, dtype=float), p)
+                for v, p in zip(h.axis_values, h.periods, strict=True)
+            ],
+            1,
         )
+        live = np.flatnonzero(np.isfinite(lp))
+        _, first, counts = np.unique(rows[live], axis=0, return_index=True, return_counts=True)
+        if np.any(counts > 1):
+            u = int(np.flatnonzero(counts > 1)[0])
+            j = int(live[first[u]])
+            copies = live[np.all(rows[live] == rows[j], axis=1)]
+            raise ValueError(
+                f"grid (an explicit Nodes list) repeats node {h._describe_node(j)} at indices "
+                f"{[int(c) for c in copies]}; each θ must appear once (or the copies with prior "
+                "weight 0)"
+            )
+
+    @staticmethod
+    def layout(h: Hypothesis, cov_names) -> NodeLayout:
+        # (M, 1) when any of its parameters enters the covariance side, else (1, M)
+        on_cov = bool(set(h.names) & set(cov_names))
+        every = tuple(range(len(h.names)))
+        return NodeLayout(
+            every if on_cov else (), () if on_cov else every, h.shape, (0,), int(on_cov), ()
+        )
+
+
+_PRODUCT_AXES, _NODE_LIST = _ProductAxes(), _NodeList()
 
 
 def _used_by_model(model: AbstractModel, names, fixed) -> set[str]:
