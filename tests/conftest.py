@@ -1,9 +1,45 @@
 """Test configuration: float64 everywhere (tests that need float32 use explicit float32 arrays),
-and the order in which the two xdist workers receive the test files."""
+one compilation cache shared by every process of a run, and the order in which the two xdist
+workers receive the test files."""
+
+import os
+import shutil
+import tempfile
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+# Most of the suite's time is XLA compilation, and many tests compile the same program: the
+# two xdist workers, the CLI and Monte Carlo subprocesses, notebook kernels, and closures that
+# are new Python objects but lower to the same HLO (the in-memory jit cache misses those, the
+# persistent cache keys on the HLO). One persistent cache per run, in a fresh temporary folder
+# made by the process that starts the run and handed to every other process through the
+# environment (jax reads JAX_COMPILATION_CACHE_DIR at import), then removed: nothing survives
+# between runs, so a fresh clone takes as long as any other run.
+_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+_OWN_CACHE = []  # the folder this process made, to remove at the end
+
+
+def pytest_configure(config):
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller, or a run without xdist
+        path = tempfile.mkdtemp(prefix="adaptive_jax_test_xla_")
+        _OWN_CACHE.append(path)
+        os.environ[_CACHE_ENV] = path
+        # cache every program, however fast it compiled: most are small and many repeat
+        os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+        os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
+    if _CACHE_ENV not in os.environ:  # a worker started by something else than this controller
+        return
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def pytest_unconfigure(config):
+    while _OWN_CACHE:
+        shutil.rmtree(_OWN_CACHE.pop(), ignore_errors=True)
+
 
 # Approximate CPU seconds of each file in the default run (one process per file on a 2-core
 # CPU; most of it is XLA compilation). pyproject runs the suite as `-n 2 --dist loadfile
