@@ -36,7 +36,14 @@ def _free_port() -> int:
 
 
 def _clean_env(devices: int) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_", "JAX_"))}
+    # no scheduler or JAX settings from outside, except the run's shared compilation cache
+    keep = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+    keep += ("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES",)
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k in keep or not k.startswith(("SLURM_", "OMPI_", "JAX_"))
+    }
     env["JAX_PLATFORMS"] = "cpu"
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     return env

@@ -25,7 +25,8 @@ SMALL = dict(duration_s=60.0, n_heading=90, n_sigma_w=8, n_markov_sigma=6, n_mar
 @pytest.fixture(scope="module")
 def wiener_study():
     cfg = nf.NorthFinding(**SMALL)
-    return cfg, nfm.run_study(cfg, R, seed=3, batch=16)
+    # the adaptive-KF baselines are not looked at here (the CLI test below runs them)
+    return cfg, nfm.run_study(cfg, R, seed=3, batch=16, baselines=False)
 
 
 def test_exact_bound_equals_independent_wiener_bound():
@@ -70,7 +71,7 @@ def test_wiener_structure_identified(wiener_study):
 
 def test_markov_structure_identified_and_lsq_nearly_efficient():
     cfg = nf.NorthFinding(drift="markov", **SMALL)
-    runs = nfm.run_study(cfg, 16, seed=5, batch=16)
+    runs = nfm.run_study(cfg, 16, seed=5, batch=16, baselines=False)
     s = nf.summarise(cfg, runs)
     assert s["decided_true_fraction"][-1] >= 0.9
     # stationary drift: LSQ is nearly as good as the adaptive estimate
@@ -78,16 +79,30 @@ def test_markov_structure_identified_and_lsq_nearly_efficient():
     assert s["lsq_rmse_deg"][-1] < (1.2 + 3 * se) * s["adaptive_rmse_deg"][-1]
 
 
-@pytest.mark.parametrize("heading_deg", [-179.5, 179.5, 0.2, 359.8])
-def test_headings_near_the_wrap_point(heading_deg):
+WRAP_HEADINGS_DEG = (-179.5, 179.5, 0.2, 359.8)
+
+
+@pytest.fixture(scope="module")
+def wrap_runs():
+    """One record per heading near the wrap point (the same noise), estimated in one
+    vmapped, compiled call."""
     cfg = nf.NorthFinding(duration_s=30.0, n_heading=90, n_sigma_w=6, hypotheses="wiener")
-    K = jnp.asarray(math.radians(heading_deg))
+    Ks = jnp.radians(jnp.asarray(WRAP_HEADINGS_DEG))
     model = cfg.truth_model()
-    _, ys = nf.simulate(model, {"K": K}, jax.random.PRNGKey(12), cfg.times())
-    out = nf.estimate_run(cfg, K, ys[:, 0])
-    err = np.asarray(out["error_deg"])
+    key = jax.random.PRNGKey(12)
+
+    def one(K):
+        _, ys = nf.simulate(model, {"K": K}, key, cfg.times())
+        return nf.estimate_run(cfg, K, ys[:, 0])
+
+    return jax.jit(jax.vmap(one))(Ks)
+
+
+@pytest.mark.parametrize("i", range(len(WRAP_HEADINGS_DEG)), ids=map(str, WRAP_HEADINGS_DEG))
+def test_headings_near_the_wrap_point(wrap_runs, i):
+    err = np.asarray(wrap_runs["error_deg"][i])
     assert np.all(np.abs(err) <= 180.0)
-    assert abs(err[-1]) < 4 * float(out["sd_deg"][-1]) + 2.0
+    assert abs(err[-1]) < 4 * float(wrap_runs["sd_deg"][i, -1]) + 2.0
 
 
 def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
@@ -95,9 +110,11 @@ def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
 
     plot = tmp_path / "nf.png"
     js = tmp_path / "nf.json"
+    # the Wiener hypothesis alone: the same command (both hypotheses go through the same code,
+    # tested at a small grid above) with a fifth of the default bank to compile and run
     rc = main(
         ["north-finding", "--duration", "20", "--runs", "2", "--plot", str(plot),
-         "--json", str(js), "--quiet"]
+         "--json", str(js), "--quiet", "--hypotheses", "wiener"]
     )  # fmt: skip
     assert rc == 0
     out = capsys.readouterr().out
