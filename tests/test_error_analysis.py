@@ -9,6 +9,7 @@ uses `simulate` (the truth's law) and the estimators as run on data (`kalman_fil
 import functools
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,6 +21,12 @@ from adaptive_jax.baselines import running_lsq
 
 OMEGA = 2 * math.pi / 2.0  # one turn in 2 s
 AMP = 1.0
+
+# The analysis compiled whole, once per structure of its arguments (models and estimators of
+# one kind and shape share it across tests): op by op, every first call compiles each
+# operation apart, which costs more (the same library code runs either way; the bad-input
+# test calls `aj.error_covariance` itself, whose checks fail before anything compiles).
+error_covariance = eqx.filter_jit(aj.error_covariance)
 
 
 # --------------------------------------------------------------------------------------------
@@ -151,7 +158,7 @@ def test_kalman_estimator_equals_dense_joint_gaussian(case, method):
     compositions) against the dense joint Gaussian of the stacked sequence."""
     truth, th, design, dth = case()
     ts = jnp.arange(1, 9) * 0.5
-    res = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts, method=method)
+    res = error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts, method=method)
     mats = sample_model(truth, th, ts)
     est = numpy_kf_matrices(sample_model(design, dth, ts))
     n = mats["x0"].shape[0]
@@ -172,7 +179,7 @@ def test_lsq_estimator_equals_dense_joint_gaussian(trend, method):
     ts = jnp.arange(1, 13) * 0.25
     X = lsq_regressors(trend, 3.0)
     est = aj.LSQEstimator(X, 0.3)
-    res = aj.error_covariance(truth, th, est, ts, lsq_coefficient_error(0.7), method=method)
+    res = error_covariance(truth, th, est, ts, lsq_coefficient_error(0.7), method=method)
     mats = sample_model(truth, th, ts)
     p = 4 if trend else 3
     Xs = [np.asarray(X(jnp.asarray(t)))[None, :] for t in np.asarray(ts)]
@@ -193,7 +200,7 @@ def test_lsq_estimator_equals_dense_joint_gaussian(trend, method):
     assert bool(jnp.all(res.valid[ok]))
     assert res.result == aj.Result.successful  # determined at the end
     # a record too short to determine the coefficients is reported as such, not as a number
-    short = aj.error_covariance(truth, th, est, ts[: p - 1], lsq_coefficient_error(0.7))
+    short = error_covariance(truth, th, est, ts[: p - 1], lsq_coefficient_error(0.7))
     assert short.result == aj.Result.undetermined and not bool(jnp.any(short.valid))
     # LSQ is unbiased: both means are rounding noise, compared on the error's scale
     scale = np.sqrt(np.max(np.diagonal(cov[ok], axis1=1, axis2=2)))
@@ -218,7 +225,7 @@ def test_linear_estimator_equals_kalman_estimator_and_wrong_chi_bias():
         P=np.array(est["P"]),
         per_step=True,
     )
-    res = aj.error_covariance(truth, th, gen, ts)
+    res = error_covariance(truth, th, gen, ts)
     mats = sample_model(truth, th, ts)
     mean, cov = dense_error_moments(mats, est, lambda i: (np.eye(2), -np.eye(2), np.zeros(2)))
     assert rel_err(res.mean, mean) < 1e-9 and rel_err(res.covariance, cov) < 1e-9
@@ -226,7 +233,7 @@ def test_linear_estimator_equals_kalman_estimator_and_wrong_chi_bias():
     design_chi = aj.LinearGaussian(
         design.Phi, design.Gamma, design.H, design.Psi, design.x0, design.P0, chi=jnp.array([chi])
     )
-    res2 = aj.error_covariance(truth, th, aj.KalmanEstimator(design_chi, dth), ts)
+    res2 = error_covariance(truth, th, aj.KalmanEstimator(design_chi, dth), ts)
     assert rel_err(res2.mean, mean) < 1e-9 and rel_err(res2.covariance, cov) < 1e-9
 
 
@@ -234,7 +241,7 @@ def test_fixed_gain_estimator_equals_generic_recursion():
     truth, th, design, dth = mismatched_kf_case()
     ts = jnp.arange(1, 7) * 0.5
     K = np.array([[0.3], [0.2]])
-    res = aj.error_covariance(truth, th, aj.FixedGainEstimator(design, dth, K), ts)
+    res = error_covariance(truth, th, aj.FixedGainEstimator(design, dth, K), ts)
     d = sample_model(design, dth, ts)
     A = (np.eye(2) - K @ d["H"][0]) @ d["Phi"][0]
     mats = sample_model(truth, th, ts)
@@ -284,7 +291,7 @@ def _mc_check_angle(errors, res, saved, runs):
 def _kf_mc(case, runs, T, seed):
     truth, th, design, dth = case()
     ts = jnp.arange(1, T + 1) * 0.5
-    res = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
+    res = error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
     keys = jax.random.split(jax.random.PRNGKey(seed), runs)
 
     def one(key):
@@ -317,8 +324,8 @@ def _lsq_mc(trend, runs, T, seed, heading=0.7):
     est = aj.LSQEstimator(lsq_regressors(trend, float(ts[-1] - ts[0])), 0.3)
     # running_lsq's trend column is (t − t_1)/(t_T − t_1); the fit's coefficients a, b, d at
     # t = 0 do not depend on that scaling or shift
-    res = aj.error_covariance(truth, th, est, ts, lsq_coefficient_error(heading))
-    res_h = aj.error_covariance(truth, th, est, ts, aj.HeadingError(heading))
+    res = error_covariance(truth, th, est, ts, lsq_coefficient_error(heading))
+    res_h = error_covariance(truth, th, est, ts, aj.HeadingError(heading))
     keys = jax.random.split(jax.random.PRNGKey(seed), runs)
 
     def one(key):
@@ -376,7 +383,7 @@ def test_vmap_over_truth_theta_and_design_and_grad_sensitivity():
 
     def final_var(sw, K=K_true):
         est = aj.KalmanEstimator(design, {"sigma_w": sw})
-        r = aj.error_covariance(truth, {"K": K}, est, ts, aj.LinearError(M, N))
+        r = error_covariance(truth, {"K": K}, est, ts, aj.LinearError(M, N))
         return r.covariance[-1, 1, 1] + r.mean[-1, 1] ** 2
 
     # one vmapped batch over the design's σ_w and the truth's K together (one compile), and
@@ -402,8 +409,8 @@ def test_vmap_over_truth_theta_and_design_and_grad_sensitivity():
 def test_float32():
     truth, th, design, dth = mismatched_kf_case()
     ts = jnp.arange(1, 41, dtype=jnp.float32) * 0.5
-    r32 = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
-    r64 = aj.error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts.astype(jnp.float64))
+    r32 = error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts)
+    r64 = error_covariance(truth, th, aj.KalmanEstimator(design, dth), ts.astype(jnp.float64))
     assert r32.covariance.dtype == jnp.float32
     np.testing.assert_allclose(r32.covariance, r64.covariance, rtol=1e-4, atol=1e-6)
 
@@ -579,7 +586,7 @@ def test_angle_moments_float32_and_gradient():
     tiny = am(jnp.array([1.0, 0.0], jnp.float32), jnp.eye(2, dtype=jnp.float32) * 3e-10)
     np.testing.assert_allclose(float(tiny[1]), 3e-10, rtol=1e-3)  # SD 1e-3°: no cancellation
     # gradient against central finite differences
-    g = jax.grad(lambda s: am(m, C * s)[1])(1.0)
+    g = jax.jit(jax.grad(lambda s: am(m, C * s)[1]))(1.0)  # compiled whole, as am
     h = 1e-5
     fd = (am(m, C * (1 + h))[1] - am(m, C * (1 - h))[1]) / (2 * h)
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-6)
@@ -594,9 +601,9 @@ def test_heading_error_exact_and_linearised():
     ts = jnp.arange(1, 201) * 0.05
     est = aj.LSQEstimator(lsq_regressors(False, float(ts[-1] - ts[0])), 0.3)
     lin_ab = aj.LinearError(jnp.zeros((2, 2)), -jnp.eye(3)[:2])  # e = [â, b̂]
-    ab = aj.error_covariance(truth, th, est, ts, lin_ab)
-    ex = aj.error_covariance(truth, th, est, ts, aj.HeadingError(heading))
-    li = aj.error_covariance(truth, th, est, ts, aj.HeadingError(heading, exact=False))
+    ab = error_covariance(truth, th, est, ts, lin_ab)
+    ex = error_covariance(truth, th, est, ts, aj.HeadingError(heading))
+    li = error_covariance(truth, th, est, ts, aj.HeadingError(heading, exact=False))
     c, s = math.cos(heading), math.sin(heading)
     R = jnp.array([[c, s], [-s, c]]) @ jnp.diag(jnp.array([1.0, -1.0]))  # u = R [â, b̂]
     for i in (5, 60, 199):
