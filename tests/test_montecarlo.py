@@ -253,7 +253,6 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
     from adaptive_jax.apps import cli
 
     out = tmp_path / "nf"
-    # (test_north_finding's CLI job has these settings too: one compilation for both)
     args = ["montecarlo", "north-finding", "--runs", "3", "--out", str(out), "--duration", "2"]
     args += ["--chunk", "2", "--sigma-w", "3e-3", "--quiet", "--baselines"]
     assert cli.main(args) == 0

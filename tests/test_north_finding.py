@@ -110,12 +110,11 @@ def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
 
     plot = tmp_path / "nf.png"
     js = tmp_path / "nf.json"
-    # the settings of test_montecarlo's CLI study (2 s, σ_w 3e-3, 2 runs a batch, baselines):
-    # the same compiled programs, which the run's compilation cache holds for whichever of
-    # the two tests runs second
+    # the Wiener hypothesis alone: the same command (both hypotheses go through the same code,
+    # tested at a small grid above) with a fifth of the default bank to compile and run
     rc = main(
-        ["north-finding", "--duration", "2", "--sigma-w", "3e-3", "--runs", "2",
-         "--plot", str(plot), "--json", str(js), "--quiet"]
+        ["north-finding", "--duration", "20", "--runs", "2", "--plot", str(plot),
+         "--json", str(js), "--quiet", "--hypotheses", "wiener"]
     )  # fmt: skip
     assert rc == 0
     out = capsys.readouterr().out
@@ -134,8 +133,8 @@ def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
         "true_hypothesis_probability_mean",
         "decided_true_fraction",
     ):
-        assert len(per[key]) == 2, key
-    assert data["settings"]["duration_s"] == 2.0
+        assert len(per[key]) == 20, key
+    assert data["settings"]["duration_s"] == 20.0
 
 
 def test_bad_settings_are_refused():
