@@ -47,25 +47,27 @@ def pytest_unconfigure(config):
 # Collecting the longest files first (the longest-processing-time rule) lets the two workers
 # finish together; by default xdist orders files by their number of tests, which put a long
 # file with few tests last and left one worker idle for minutes. A file not listed goes last;
-# a stale number only costs balance, never coverage.
+# a stale number only costs balance, never coverage. Measured per file as
+# `/usr/bin/time -f "%U %S" python -m pytest tests/<file> -q -n 0` (user + system, with the
+# run's compilation cache; subprocesses included); refresh a file's number when its cost moves.
 FILE_CPU_S = {
     "test_refine.py": 250,
     "test_notebooks_models.py": 200,
     "test_notebooks_paper.py": 200,
-    "test_north_finding.py": 170,
     "test_notebooks.py": 150,
-    "test_error_analysis.py": 105,
+    "test_north_finding.py": 113,
     "test_smooth.py": 105,
     "test_bank.py": 95,
-    "test_montecarlo.py": 90,
     "test_identify.py": 90,
+    "test_montecarlo.py": 85,
     "test_bank_shared.py": 80,
+    "test_error_analysis.py": 77,
     "test_trust_bank.py": 45,
     "test_adaptive_kf.py": 25,
     "test_baselines.py": 25,
     "test_study_folder.py": 22,
     "test_kalman.py": 20,
-    "test_distributed.py": 15,
+    "test_distributed.py": 18,
     "test_models.py": 12,
     "test_plotting.py": 8,
     "test_numerics.py": 7,
