@@ -253,8 +253,11 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
     from adaptive_jax.apps import cli
 
     out = tmp_path / "nf"
+    # the Wiener hypothesis alone (a fifth of the default bank to compile): the study with
+    # both is test_north_finding's (the same `study`), a report over two hypotheses the toy's
     args = ["montecarlo", "north-finding", "--runs", "3", "--out", str(out), "--duration", "2"]
     args += ["--chunk", "2", "--sigma-w", "3e-3", "--quiet", "--baselines"]
+    args += ["--hypotheses", "wiener"]
     assert cli.main(args) == 0
     err = capsys.readouterr().err
     assert "warning: true sigma_w 0.003 is outside the grid" in err
@@ -269,7 +272,7 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
     assert cli.main(["report", str(out), "--plot", str(png), "--json", str(js)]) == 0
     assert png.stat().st_size > 0
     rep = json.loads(js.read_text())
-    assert rep["runs"] == 3 and rep["hypotheses"] == ["wiener", "markov"]
+    assert rep["runs"] == 3 and rep["hypotheses"] == ["wiener"]
     baselines = {"sage_husa", "cov_matching", "vb_akf", "kf_x0.1", "kf_x10"}
     assert (
         set(rep["quantities"])
