@@ -51,6 +51,7 @@ def pytest_unconfigure(config):
 # `/usr/bin/time -f "%U %S" python -m pytest tests/<file> -q -n 0` (user + system, with the
 # run's compilation cache; subprocesses included); refresh a file's number when its cost moves.
 FILE_CPU_S = {
+    "test_identify.py": 480,
     "test_refine.py": 250,
     "test_notebooks_models.py": 200,
     "test_notebooks_paper.py": 200,
@@ -58,7 +59,6 @@ FILE_CPU_S = {
     "test_north_finding.py": 113,
     "test_smooth.py": 105,
     "test_bank.py": 95,
-    "test_identify.py": 90,
     "test_bank_shared.py": 80,
     "test_error_analysis.py": 77,
     "test_montecarlo.py": 74,
