@@ -253,8 +253,9 @@ def test_cli_north_finding_study_and_report(tmp_path, capsys):
     from adaptive_jax.apps import cli
 
     out = tmp_path / "nf"
-    # the Wiener hypothesis alone (a fifth of the default bank to compile): the study with
-    # both is test_north_finding's (the same `study`), a report over two hypotheses the toy's
+    # the Wiener hypothesis alone (a sixth of the default bank to compile): the study with
+    # both is test_north_finding's (the same `study`); two-hypothesis reports are the toy
+    # study's below and test_plotting's
     args = ["montecarlo", "north-finding", "--runs", "3", "--out", str(out), "--duration", "2"]
     args += ["--chunk", "2", "--sigma-w", "3e-3", "--quiet", "--baselines"]
     args += ["--hypotheses", "wiener"]

@@ -111,7 +111,7 @@ def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
     plot = tmp_path / "nf.png"
     js = tmp_path / "nf.json"
     # the Wiener hypothesis alone: the same command (both hypotheses go through the same code,
-    # tested at a small grid above) with a fifth of the default bank to compile and run
+    # tested at a small grid above) with a sixth of the default bank to compile and run
     rc = main(
         ["north-finding", "--duration", "20", "--runs", "2", "--plot", str(plot),
          "--json", str(js), "--quiet", "--hypotheses", "wiener"]
