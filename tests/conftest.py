@@ -1,9 +1,45 @@
 """Test configuration: float64 everywhere (tests that need float32 use explicit float32 arrays),
-and the order in which the two xdist workers receive the test files."""
+one compilation cache shared by every process of a run, and the order in which the two xdist
+workers receive the test files."""
+
+import os
+import shutil
+import tempfile
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+# Most of the suite's time is XLA compilation, and many tests compile the same program: the
+# two xdist workers, the CLI and Monte Carlo subprocesses, notebook kernels, and closures that
+# are new Python objects but lower to the same HLO (the in-memory jit cache misses those, the
+# persistent cache keys on the HLO). One persistent cache per run, in a fresh temporary folder
+# made by the process that starts the run and handed to every other process through the
+# environment (jax reads JAX_COMPILATION_CACHE_DIR at import), then removed: nothing survives
+# between runs, so a fresh clone takes as long as any other run.
+_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+_OWN_CACHE = []  # the folder this process made, to remove at the end
+
+
+def pytest_configure(config):
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller, or a run without xdist
+        path = tempfile.mkdtemp(prefix="adaptive_jax_test_xla_")
+        _OWN_CACHE.append(path)
+        os.environ[_CACHE_ENV] = path
+        # cache every program, however fast it compiled: most are small and many repeat
+        os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+        os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
+    if _CACHE_ENV not in os.environ:  # a worker started by something else than this controller
+        return
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def pytest_unconfigure(config):
+    while _OWN_CACHE:
+        shutil.rmtree(_OWN_CACHE.pop(), ignore_errors=True)
+
 
 # Approximate CPU seconds of each file in the default run (one process per file on a 2-core
 # CPU; most of it is XLA compilation). pyproject runs the suite as `-n 2 --dist loadfile
@@ -11,25 +47,27 @@ jax.config.update("jax_enable_x64", True)
 # Collecting the longest files first (the longest-processing-time rule) lets the two workers
 # finish together; by default xdist orders files by their number of tests, which put a long
 # file with few tests last and left one worker idle for minutes. A file not listed goes last;
-# a stale number only costs balance, never coverage.
+# a stale number only costs balance, never coverage. Measured per file as
+# `/usr/bin/time -f "%U %S" python -m pytest tests/<file> -q -n 0` (user + system, with the
+# run's compilation cache; subprocesses included); refresh a file's number when its cost moves.
 FILE_CPU_S = {
+    "test_identify.py": 480,
     "test_refine.py": 250,
     "test_notebooks_models.py": 200,
     "test_notebooks_paper.py": 200,
-    "test_north_finding.py": 170,
     "test_notebooks.py": 150,
-    "test_error_analysis.py": 105,
+    "test_north_finding.py": 113,
     "test_smooth.py": 105,
     "test_bank.py": 95,
-    "test_montecarlo.py": 90,
-    "test_identify.py": 90,
     "test_bank_shared.py": 80,
+    "test_error_analysis.py": 77,
+    "test_montecarlo.py": 74,
     "test_trust_bank.py": 45,
     "test_adaptive_kf.py": 25,
     "test_baselines.py": 25,
     "test_study_folder.py": 22,
     "test_kalman.py": 20,
-    "test_distributed.py": 15,
+    "test_distributed.py": 18,
     "test_models.py": 12,
     "test_plotting.py": 8,
     "test_numerics.py": 7,
