@@ -18,8 +18,10 @@ the bank (eqs (5)-(8))
     run_bank -> BankResult (`res["name"]` or `res[k]`: one hypothesis), continue_bank, bank_init,
     bank_update, bank_summary -> BankSummary / HypothesisSummary, BankState,
     shared_estimates -> SharedEstimates
-refinement (the module is `adaptive_jax.refinement`; `refine` here is the function)
-    refine -> RefineReport / HypothesisRefinement, refine_schedule, run_refined,
+refinement (the subpackage `adaptive_jax.refinement`; `refine` here is the function)
+    RefineOptions(rule=GaussHermite | Regular, solver=LatticeNewton | optx minimiser,
+    fallback=LocalGrid | CoarseGrid | HostGrid); refine -> RefineReport / HypothesisRefinement,
+    refine_schedule (schedule=Doubling() or lengths), run_refined -> RefinedBankResult,
     refine_in_jit -> Refinement / RefinedHypothesis, RefineResult (its codes)
 beside the bank
     smooth_bank -> SmoothResult, lag_init, lag_update, lag_smooth, LagState;
@@ -109,22 +111,31 @@ from .identify import candidate_hypotheses as candidate_hypotheses
 from .identify import theoretical_adev as theoretical_adev
 
 # gradient-based grid refinement (docs/refinement.md)
-from .refine import HypothesisRefinement as HypothesisRefinement
-from .refine import RefineReport as RefineReport
-from .refine import refine as refine
-from .refine import refine_schedule as refine_schedule
-from .refine import run_refined as run_refined
-from .refine import Refinement as Refinement
-from .refine import RefinedHypothesis as RefinedHypothesis
-from .refine import RefineResult as RefineResult
-from .refine import refine_in_jit as refine_in_jit
+from .refinement import HypothesisRefinement as HypothesisRefinement
+from .refinement import RefineReport as RefineReport
+from .refinement import refine as refine
+from .refinement import refine_schedule as refine_schedule
+from .refinement import run_refined as run_refined
+from .refinement import RefinedBankResult as RefinedBankResult
+from .refinement import RefineOptions as RefineOptions
+from .refinement import GaussHermite as GaussHermite
+from .refinement import Regular as Regular
+from .refinement import LocalGrid as LocalGrid
+from .refinement import CoarseGrid as CoarseGrid
+from .refinement import HostGrid as HostGrid
+from .refinement import Doubling as Doubling
+from .refinement import LatticeNewton as LatticeNewton
+from .refinement import Refinement as Refinement
+from .refinement import RefinedHypothesis as RefinedHypothesis
+from .refinement import RefineResult as RefineResult
+from .refinement import refine_in_jit as refine_in_jit
 # isort: on
 
 # isort: off
 # the result code shared by every result that can fail
 from ._result import Result as Result
 
-# the refine layer's public module (the function `refine` above hides `adaptive_jax.refine`)
+# the refine layer's subpackage (`refine` above is its function)
 from . import refinement as refinement
 
 # exact error analysis of linear estimators against a truth model (covariance analysis)

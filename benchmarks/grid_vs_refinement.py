@@ -4,7 +4,7 @@ The north-finding job (`apps.north_finding`, default 300 s, Wiener truth, both d
 hypotheses unless --hypotheses wiener): every run r (key fold_in(PRNGKey(seed), r)) goes
 through the fixed-grid bank and through the refined bank (`NorthFinding(refine=True)`: each run
 refines its σ_w and (σ_m, τ) grids on its own record inside the compiled batch,
-`run_bank(..., refine=...)`; the heading stays on its grid), both as `jax.jit(jax.vmap(...))`
+`run_refined`; the heading stays on its grid), both as `jax.jit(jax.vmap(...))`
 over chunks of runs. Per estimator, at every saved step, over the runs where it is finite:
 
 - σ_w under the Wiener hypothesis (Wiener truth): RMSE, RMS SD, RMSE / RMS SD with its Monte

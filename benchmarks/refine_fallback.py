@@ -1,10 +1,10 @@
 """The refinement's fallback on the Monte Carlo notebook's Gauss–Markov study: runs whose
 refinement fails (no Laplace region: a posterior against the prior's edge) on the coarse grid
-(fallback="coarse") against the local grid (fallback="local", the default).
+(`CoarseGrid()`) against the local grid (`LocalGrid()`, the default).
 
 Setup (notebooks/montecarlo_study.ipynb): truth GM (s, τ) drawn from the bank's log-uniform
 prior on [0.1, 3] × [1, 30], σ_v = 0.3, T = 1000; bank GM on a 7 × 7 grid of log-midpoints and
-RW on 7 nodes, `run_bank(refine={"fallback": ...})`. Reports per fallback: the refinement
+RW on 7 nodes, `run_refined(..., RefineOptions(fallback=...))`. Reports per fallback: the refinement
 codes of GM over the runs, how many runs used the local grid, how many have a collapsed
 posterior (final SD of s below 1e-3), and at the last step the RMSE, RMS SD, their ratio and
 the mean NEES of s and τ over all runs.
@@ -23,7 +23,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 import adaptive_jax as aj  # noqa: E402
-from adaptive_jax.refine import result_codes  # noqa: E402
+from adaptive_jax.refinement import CoarseGrid, LocalGrid, RefineOptions, result_codes, run_refined  # noqa: E402  # noqa: E402
 
 SV = 0.3
 RANGES = {"s": (0.1, 3.0), "tau": (1.0, 30.0)}
@@ -69,8 +69,8 @@ def main():
                 for kk, (k, (lo, hi)) in zip((ks, kt), RANGES.items(), strict=True)
             }
             _, y = aj.simulate(gm, th, kx, ts)
-            r = aj.run_bank(hyps, y[:, 0], ts, save_every=T, refine={"fallback": fallback})
-            o = r.refinement[0]["GM"]
+            rr = run_refined(hyps, y[:, 0], ts, RefineOptions(fallback=fallback), save_every=T)
+            o, r = rr.refinement["GM"], rr.bank
             out = {"code": o.result._value, "local": o.local_grid}
             for k in RANGES:
                 out[k + "_err"] = r.theta_mean[0][k][-1] - th[k]
@@ -79,7 +79,7 @@ def main():
 
         return run
 
-    for fallback in ("coarse", "local"):
+    for fallback in (CoarseGrid(), LocalGrid()):
         run = make(fallback)
         t0 = time.perf_counter()
         parts = [
@@ -88,7 +88,7 @@ def main():
         dt = time.perf_counter() - t0
         res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         codes = collections.Counter(names[int(c)] for c in res["code"])
-        print(f"fallback={fallback!r}: {args.runs} runs, {dt:.1f} s (with compilation)")
+        print(f"fallback={fallback}: {args.runs} runs, {dt:.1f} s (with compilation)")
         print(f"  GM refinement codes: {dict(codes)}; local grid used in {int(res['local'].sum())}")
         print(f"  collapsed (final SD of s < 1e-3): {int(np.sum(res['s_sd'] < 1e-3))}")
         failed = res["code"] != result_codes()["successful"]

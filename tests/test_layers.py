@@ -28,7 +28,7 @@ LAYERS = (
     ("kalman", ("_kalman", "_filter")),
     ("grids", ("_grid",)),
     ("bank", ("_bank",)),
-    ("refine", ("refine", "refinement")),
+    ("refine", ("refinement",)),
     (
         "analysis",
         ("_smooth", "error_analysis", "adaptive_kf", "baselines", "montecarlo", "identify"),
@@ -39,15 +39,14 @@ LAYERS = (
 
 # (kind, importer, imported name or module): the violations that stand today, with why
 ALLOWED = {
-    # the bank's `run_bank(refine=...)` calls the refinement above it; the refine layer's
-    # owner moves the glue up (refine calls the bank, never the reverse)
-    ("upward", "_bank", "refine"),
+    # the bank's `run_bank(refine=...)` still imports the old module (gone: `run_refined` of
+    # the refine layer replaces it); the bank's owner removes the argument
     ("inside_function", "_bank", "refine"),
-    ("cycle", "_bank", "refine"),
-    ("private", "_bank", "refine._run_bank_refined"),
     # refinement re-plans the bank's nodes: these bank helpers want public names in _bank
-    ("private", "refine", "_bank._make_plans"),
-    ("private", "refine", "_bank._record_dtype"),
+    ("private", "refinement.host", "_bank._make_plans"),
+    ("private", "refinement.host", "_bank._record_dtype"),
+    ("private", "refinement.traced", "_bank._make_plans"),
+    ("private", "refinement.traced", "_bank._record_dtype"),
     # smoothing runs the bank's own steps backwards; the bank's owner gives them public names
     ("private", "_smooth", "_bank._cov_matrices"),
     ("private", "_smooth", "_bank._node_loglik"),

@@ -1,4 +1,4 @@
-"""Grid refinement (adaptive_jax.refine) against brute-force quadratures of the exact posterior.
+"""Grid refinement (adaptive_jax.refinement) against brute-force quadratures of the exact posterior.
 
 References: the dense joint Gaussian likelihood of the whole record (tests/reference.py, numpy),
 integrated against a normalised prior pdf on a fine midpoint grid. Refined grids of M nodes must
@@ -15,14 +15,27 @@ import pytest
 import reference as ref
 
 import adaptive_jax as aj
-from adaptive_jax.refine import (
+from adaptive_jax.refinement import (
+    CoarseGrid,
+    Doubling,
+    GaussHermite,
+    HostGrid,
     LatticeNewton,
+    LocalGrid,
+    RefineOptions,
+    Regular,
     refine,
     refine_in_jit,
     refine_schedule,
     result_codes,
     run_refined,
 )
+
+
+def opts(num_nodes=7, rule=GaussHermite, **kw):
+    """RefineOptions with `num_nodes` nodes of `rule` (other fields as keywords)."""
+    return RefineOptions(rule=rule(num_nodes=num_nodes), **kw)
+
 
 P = aj.Param
 
@@ -73,13 +86,13 @@ def problem_1d():
     return model, ys, ts, exact
 
 
-@pytest.mark.parametrize("rule", ["gauss-hermite", "regular"])
+@pytest.mark.parametrize("rule", [GaussHermite, Regular])
 def test_1d_refined_beats_ten_times_finer_fixed_grid(problem_1d, rule):
     model, ys, ts, exact = problem_1d
-    M = 5 if rule == "gauss-hermite" else 9
+    M = 5 if rule is GaussHermite else 9
     coarse = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, M)}, prior=PRIOR1)
     fixed = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 10 * M)}, prior=PRIOR1)
-    hyps, rep = refine([coarse], ys, ts, num_nodes=M, rule=rule, priors=[PRIOR1])
+    hyps, rep = refine([coarse], ys, ts, opts(M, rule, fallback=CoarseGrid()), priors=[PRIOR1])
     e = rep[0]
     assert e.status == "refined" and e.converged and e.hessian_pd, rep
     assert hyps[0].num_nodes == M and e.steps >= 1
@@ -87,7 +100,7 @@ def test_1d_refined_beats_ten_times_finer_fixed_grid(problem_1d, rule):
     err_ref = errors(bank_moments(hyps, ys, ts, ["sigma"]), exact)
     err_fix = errors(bank_moments([fixed], ys, ts, ["sigma"]), exact)
     assert np.all(err_ref < err_fix), (err_ref, err_fix)
-    tol = 1e-3 if rule == "gauss-hermite" else 2e-2
+    tol = 1e-3 if rule is GaussHermite else 2e-2
     assert np.all(err_ref < tol), err_ref
 
 
@@ -126,10 +139,10 @@ def test_outer_cells_hold_the_early_wider_posterior(problem_1d):
     z_e, m_e, s_e = ref.white_sigma_quadrature(model, ys[:te], ts[:te], LO1, HI1, 40000)
     got = {}
     for name, kw in (
-        ("block", dict(num_nodes=29)),
-        ("outer", dict(num_nodes=13, outer_nodes=8)),
+        ("block", Regular(num_nodes=29, width=6.0)),
+        ("outer", Regular(num_nodes=13, width=6.0, outer_nodes=8)),
     ):
-        hyps, rep = refine([coarse], ys, ts, rule="regular", width=6.0, **kw)
+        hyps, rep = refine([coarse], ys, ts, RefineOptions(rule=kw, fallback=CoarseGrid()))
         assert rep[0].status == "refined" and hyps[0].num_nodes == 29, rep
         r = aj.run_bank(hyps, ys, ts, save_every=te)
         assert int(r.saved_steps[0]) == te - 1 and int(r.saved_steps[-1]) == len(ts) - 1
@@ -154,7 +167,7 @@ def test_outer_cells_hold_the_early_wider_posterior(problem_1d):
 def test_graded_cell_widths(dtype):
     """n widths h0·r^k summing to D: the first one h0, a constant ratio, r = 1 (D/n each) where
     n·h0 ≥ D; in float32 too."""
-    from adaptive_jax.refine import _graded_widths
+    from adaptive_jax.refinement.laplace import _graded_widths
 
     rtol = 1e-10 if dtype == np.float64 else 1e-5
     for h0, D, n in ((0.07, 4.3, 5), (0.5, 1.0, 4), (0.01, 100.0, 3), (0.3, 0.2, 1)):
@@ -260,7 +273,7 @@ def test_2d_refined_beats_ten_times_finer_fixed_grid(problem_2d):
     coarse = aj.Hypothesis(model, axes, prior=prior2)
     fine = {"s": ref.log_midpoints(SLO, SHI, 16), "tau": ref.log_midpoints(TLO, THI, 16)}
     fixed = aj.Hypothesis(model, fine, prior=prior2)
-    hyps, rep = refine([coarse], ys, ts, num_nodes=M, priors=[prior2])
+    hyps, rep = refine([coarse], ys, ts, opts(M, fallback=CoarseGrid()), priors=[prior2])
     e = rep[0]
     assert e.status == "refined" and e.converged, rep
     assert isinstance(hyps[0].axis_values, tuple) and not hyps[0].product  # rotated nodes
@@ -320,10 +333,11 @@ def test_lattice_newton_equals_the_autodiff_path(problem_2d):
     model, ys, ts, exact = problem_2d
     axes = {"s": ref.log_midpoints(SLO, SHI, 5), "tau": ref.log_midpoints(TLO, THI, 5)}
     coarse = aj.Hypothesis(model, axes, prior=prior2)
-    h_lat, rep_lat = refine([coarse], ys, ts, num_nodes=5, priors=[prior2])
+    cg = CoarseGrid()
+    h_lat, rep_lat = refine([coarse], ys, ts, opts(5, fallback=cg), priors=[prior2])
     bfgs = optx.BFGS(rtol=1e-5, atol=1e-5)
-    h_ad, rep_ad = refine([coarse], ys, ts, num_nodes=5, priors=[prior2], solver=bfgs)
-    _, rep_ex = refine([coarse], ys, ts, num_nodes=5, priors=[prior2], exact_hessian=True)
+    h_ad, rep_ad = refine([coarse], ys, ts, opts(5, fallback=cg, solver=bfgs), priors=[prior2])
+    _, rep_ex = refine([coarse], ys, ts, opts(5, fallback=cg, exact_hessian=True), priors=[prior2])
     a, b, x = rep_lat[0], rep_ad[0], rep_ex[0]
     assert a.status == b.status == x.status == "refined", (rep_lat, rep_ad, rep_ex)
     assert a.steps < b.steps
@@ -356,7 +370,7 @@ def test_bimodal_posterior_keeps_the_coarse_grid_and_says_so(problem_1d):
         return jnp.logaddexp(a, b) - u
 
     h = aj.Hypothesis(model, {"sigma": aj.log_axis(0.1, 10.0, 21)}, prior=bimodal)
-    hyps, rep = refine([h], ys[:2], ts[:2], num_nodes=5, priors=[bimodal])
+    hyps, rep = refine([h], ys[:2], ts[:2], opts(5, fallback=CoarseGrid()), priors=[bimodal])
     e = rep[0]
     assert e.status == "multimodal" and e.multimodal and len(e.modes) == 2, rep
     assert hyps[0] is h
@@ -368,7 +382,9 @@ def test_bimodal_posterior_keeps_the_coarse_grid_and_says_so(problem_1d):
 def test_non_convergence_and_flat_posterior_are_flagged(problem_1d):
     model, ys, ts, _ = problem_1d
     h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 5)}, prior=PRIOR1)
-    hyps, rep = refine([h], ys, ts, priors=[PRIOR1], max_steps=1)
+    hyps, rep = refine(
+        [h], ys, ts, RefineOptions(fallback=CoarseGrid(), max_steps=1), priors=[PRIOR1]
+    )
     e = rep[0]
     assert e.status == "not_converged" and not e.converged and e.result != "successful", rep
     assert hyps[0] is h
@@ -395,13 +411,13 @@ def test_mode_on_the_edge_of_the_prior_support_is_reported(problem_1d):
 def test_mode_on_the_edge_with_the_grid_fallback_gives_the_truncated_posterior(
     problem_1d, cells, tol_sd
 ):
-    """The same data and grid with fallback="grid": the posterior truncated to the support
+    """The same data and grid with the HostGrid fallback: the posterior truncated to the support
     (pressed against its edge, an exponential-like tail inward) on a local midpoint grid,
     against the dense Gaussian likelihood integrated over that support (numpy). The pressed
     posterior's SD is resolved to the grid's cells: 12 % low on 5 cells, 7 % on 9."""
     model, ys, ts, _ = problem_1d
     h = aj.Hypothesis(model, {"sigma": aj.log_axis(0.01, 0.2, 5)})
-    hyps, rep = refine([h], ys, ts, fallback="grid", fallback_nodes=cells)
+    hyps, rep = refine([h], ys, ts, RefineOptions(fallback=HostGrid(num_nodes=cells)))
     e = rep[0]
     assert e.status == "truncated" and e.refined and "support's edge" in e.message, rep
     assert hyps[0] is not h and hyps[0].num_nodes == cells
@@ -413,7 +429,7 @@ def test_mode_on_the_edge_with_the_grid_fallback_gives_the_truncated_posterior(
     assert z == pytest.approx(logZ, abs=0.1)
     # an interior mode is untouched by the fallback: the Laplace region as without it
     h2 = aj.Hypothesis(model, {"sigma": aj.log_axis(0.01, 100.0, 9)}, prior=PRIOR1)
-    (a,), ra = refine([h2], ys, ts, priors=[PRIOR1], fallback="grid")
+    (a,), ra = refine([h2], ys, ts, RefineOptions(fallback=HostGrid()), priors=[PRIOR1])
     (b,), rb = refine([h2], ys, ts, priors=[PRIOR1])
     assert ra[0].status == rb[0].status == "refined"
     np.testing.assert_allclose(a.nodes()["sigma"], b.nodes()["sigma"], rtol=1e-12)
@@ -440,7 +456,7 @@ def test_mean_axis_is_left_untouched_and_marginalised_exactly(harmonic_problem):
     K = aj.circular_axis(36)
     coarse = aj.Hypothesis(model, {"K": K, "sigma": aj.log_axis(0.01, 10.0, 6)})
     assert aj.bank_init([coarse]).plans[0].kind == "regression"
-    hyps, rep = refine([coarse], ys, ts, num_nodes=7)
+    hyps, rep = refine([coarse], ys, ts)
     e = rep[0]
     assert e.status == "refined" and e.cov_names == ("sigma",) and e.mean_names == ("K",), rep
     new = hyps[0]
@@ -472,49 +488,70 @@ def test_schedule_and_one_call_mode(harmonic_problem):
     coarse = aj.Hypothesis(
         model, {"K": aj.circular_axis(36), "sigma": aj.log_axis(0.01, 10.0, 6)}, name="h"
     )
-    hyps, reps = refine_schedule([coarse], ys, ts, refine_at=[75, 150, 300], num_nodes=7)
+    hyps, reps = refine_schedule([coarse], ys, ts, schedule=[75, 150, 300])
     assert [r.record_length for r in reps] == [75, 150, 300]
     assert all(r.all_refined for r in reps), [str(r) for r in reps]
     sd = [r["h"].laplace_sd["sigma"] for r in reps]
     assert sd[0] > sd[1] > sd[2]  # the posterior narrows as the record grows
-    res, reps2 = run_refined(
-        [coarse], ys, ts, refine_at=[75, 150, 300], refine_kwargs={"num_nodes": 7}
+    res = run_refined(
+        [coarse], ys, ts, RefineOptions(fallback=CoarseGrid()), schedule=[75, 150, 300]
     )
     direct = aj.run_bank(hyps, ys, ts)
-    np.testing.assert_allclose(res.log_evidence, direct.log_evidence, rtol=1e-12)
-    assert res.names == ("h",) and len(reps2) == 3
-    # the same through run_bank(..., refine=...)
-    res3 = aj.run_bank([coarse], ys, ts, refine={"refine_at": [75, 150, 300], "num_nodes": 7})
-    np.testing.assert_allclose(res3.log_evidence, direct.log_evidence, rtol=1e-12)
-    assert len(res3.refinement) == 3 and bool(res3.refinement[-1]["h"].refined)
-    assert aj.run_bank([coarse], ys, ts).refinement is None
-    with pytest.raises(ValueError, match="refine"):
-        aj.run_bank([coarse], ys, ts, refine="yes")
+    np.testing.assert_allclose(res.bank.log_evidence, direct.log_evidence, rtol=1e-12)
+    assert res.names == ("h",) and len(res.reports) == len(res.refinements) == 3
+    assert bool(res.refinement["h"].refined) and bool(res["h"]["refinement"].refined)
+    np.testing.assert_allclose(res["h"]["log_evidence"], direct["h"]["log_evidence"], rtol=1e-12)
+    # a doubling schedule: T/16 … T (here 300 → 18, 37, 75, 150, 300)
+    assert Doubling().lengths(300) == [18, 37, 75, 150, 300]
+    assert Doubling(min_length=100).lengths(300) == [150, 300]
+    with pytest.raises(ValueError, match="LocalGrid"):
+        run_refined([coarse], ys, ts, schedule=[150, 300])
 
 
 def test_bad_arguments_raise_value_error(problem_1d):
+    """Bad options fail when built, naming the field; the old keywords and strings fail
+    naming their replacement."""
     model, ys, ts, _ = problem_1d
     h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 5)})
-    with pytest.raises(ValueError, match="rule"):
-        refine([h], ys, ts, rule="simpson")
+    with pytest.raises(ValueError, match="rule=GaussHermite"):
+        RefineOptions(rule="gauss-hermite")
     with pytest.raises(ValueError, match="priors"):
         refine([h], ys, ts, priors=[None, None])
-    with pytest.raises(ValueError, match="width"):
-        refine([h], ys, ts, width=0.0)
+    with pytest.raises(ValueError, match=r"Regular.width must be a finite number > 0, got 0.0"):
+        Regular(width=0.0)
+    with pytest.raises(ValueError, match="GaussHermite.num_nodes must be an integer >= 1"):
+        GaussHermite(num_nodes={"sigma": 0})
     with pytest.raises(ValueError, match="one entry per hypothesis"):
         refine([h], ys, ts, coarse=[None, None])
     with pytest.raises(ValueError, match="shape"):
         refine([h], ys, ts, coarse=[np.zeros(3)])
-    with pytest.raises(ValueError, match="fallback must be"):
-        refine([h], ys, ts, fallback="laplace")
-    with pytest.raises(ValueError, match="fallback_nodes"):
-        refine([h], ys, ts, fallback="grid", fallback_nodes=1)
-    with pytest.raises(ValueError, match="fallback must be 'local' or 'coarse', got 'grid'"):
-        refine_in_jit([h], ys, ts, fallback="grid")
-    with pytest.raises(ValueError, match="outer_nodes needs rule='regular'"):
-        refine([h], ys, ts, outer_nodes=2)
-    with pytest.raises(ValueError, match="outer_nodes must be integers >= 0"):
-        refine([h], ys, ts, rule="regular", outer_nodes=-1)
+    with pytest.raises(ValueError, match="'grid' HostGrid"):
+        RefineOptions(fallback="grid")
+    with pytest.raises(ValueError, match="HostGrid.num_nodes must be an integer >= 2, got 1"):
+        HostGrid(num_nodes=1)
+    with pytest.raises(ValueError, match="got HostGrid"):
+        refine_in_jit([h], ys, ts, RefineOptions(fallback=HostGrid()))
+    with pytest.raises(ValueError, match="got LocalGrid"):
+        refine([h], ys, ts, RefineOptions(fallback=LocalGrid()))
+    with pytest.raises(ValueError, match="Regular.outer_nodes must be an integer >= 0"):
+        Regular(outer_nodes=-1)
+    with pytest.raises(ValueError, match="RefineOptions.max_steps"):
+        RefineOptions(max_steps=0)
+    with pytest.raises(ValueError, match="optimistix minimiser"):
+        RefineOptions(solver="bfgs")
+    # the old interface names the new one
+    with pytest.raises(TypeError, match=r"num_nodes=: use RefineOptions\(rule=GaussHermite"):
+        refine([h], ys, ts, num_nodes=5)
+    with pytest.raises(TypeError, match=r"fallback_nodes=: use .*HostGrid\(num_nodes"):
+        refine_in_jit([h], ys, ts, fallback_nodes=5)
+    with pytest.raises(TypeError, match="schedule=Doubling"):
+        refine_schedule([h], ys, ts, refine_at="doubling")
+    with pytest.raises(ValueError, match="is now schedule=Doubling"):
+        refine_schedule([h], ys, ts, schedule="doubling")
+    with pytest.raises(TypeError, match="options argument"):
+        run_refined([h], ys, ts, refine_kwargs={"num_nodes": 5})
+    with pytest.raises(ValueError, match="a dict of keywords is now RefineOptions"):
+        run_refined([h], ys, ts, {"num_nodes": 5})
 
 
 # --------------------------------------------------------------------------------------------
@@ -522,10 +559,10 @@ def test_bad_arguments_raise_value_error(problem_1d):
 
 
 def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
-    """run_bank(refine=...) under jax.jit(jax.vmap(...)) over three records — two that refine,
+    """run_refined under jax.jit(jax.vmap(...)) over three records — two that refine,
     one without data (flat posterior: Hessian not positive definite) — against the host path
     record by record and the exact quadrature; the failed record runs on the coarse grid
-    (fallback="coarse") without disturbing the others; the hypothesis' own (callable) prior
+    (`CoarseGrid()`) without disturbing the others; the hypothesis' own (callable) prior
     is used by default; new data do not recompile."""
     model, ys, ts, exact = problem_1d
     T = len(ts)
@@ -537,8 +574,8 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
     @jax.jit
     def run(Y):
         def one(y):
-            r = aj.run_bank([h], y, ts, save_every=T, refine={"num_nodes": 5, "fallback": "coarse"})
-            o = r.refinement[0][0]
+            rr = run_refined([h], y, ts, opts(5, fallback=CoarseGrid()), save_every=T)
+            o, r = rr.refinement[0], rr.bank
             return dict(
                 code=o.result._value,
                 u=o.map_u,
@@ -554,7 +591,7 @@ def test_refinement_under_jit_and_vmap_equals_the_host_path(problem_1d):
     codes = result_codes()
     assert out["code"].tolist() == [codes["successful"]] * 2 + [codes["hessian_not_pd"]]
     for i in range(2):
-        hyps, rep = refine([h], Y[i], ts, num_nodes=5, priors=[PRIOR1])
+        hyps, rep = refine([h], Y[i], ts, opts(5, fallback=CoarseGrid()), priors=[PRIOR1])
         assert rep[0].status == "refined", rep
         np.testing.assert_allclose(out["u"][i], rep[0].map_u, rtol=1e-9)
         np.testing.assert_allclose(out["C"][i], rep[0].laplace_cov_u, rtol=1e-7)
@@ -585,7 +622,7 @@ def test_padded_product_layout_and_fallback_with_a_mean_axis(harmonic_problem):
     Y = jnp.stack([jnp.asarray(ys), jnp.full(len(ts), jnp.nan)])
 
     def one(y):
-        hyps, oc = refine_in_jit([coarse], y, ts, num_nodes=7, fallback="coarse")
+        hyps, oc = refine_in_jit([coarse], y, ts, RefineOptions(fallback=CoarseGrid()))
         assert hyps[0].shape == (36, 7)  # static: the padded layout
         r = aj.run_bank(hyps, y, ts, save_every=len(ts))
         return oc["h0"].result._value, r.log_evidence[-1, 0], r.theta_mean[0], r.theta_sd[0]
@@ -593,7 +630,7 @@ def test_padded_product_layout_and_fallback_with_a_mean_axis(harmonic_problem):
     code, z, m, s = jax.device_get(jax.jit(jax.vmap(one))(Y))
     codes = result_codes()
     assert code.tolist() == [codes["successful"], codes["hessian_not_pd"]]
-    hyps, rep = refine([coarse], ys, ts, num_nodes=7)
+    hyps, rep = refine([coarse], ys, ts)
     assert rep["h0"].status == "refined" and hyps[0].shape == (36, 7), rep
     z1, m1 = bank_moments(hyps, ys, ts, ["K", "sigma"])
     assert z[0] == pytest.approx(z1, abs=1e-9)
@@ -614,7 +651,7 @@ def test_own_callable_prior_is_used_by_default_against_quadrature(problem_2d):
     axes = {"s": ref.log_midpoints(SLO, SHI, 5), "tau": ref.log_midpoints(TLO, THI, 5)}
     coarse = aj.Hypothesis(model, axes, prior=prior2)
     assert coarse.prior_pdf is prior2
-    hyps, rep = refine([coarse], ys, ts, num_nodes=5)
+    hyps, rep = refine([coarse], ys, ts, opts(5, fallback=CoarseGrid()))
     assert rep[0].status == "refined" and rep[0].log_pdf is prior2, rep
     assert hyps[0].prior_pdf is prior2  # a later refinement uses the same density
     z, mom = bank_moments(hyps, ys, ts, ["s", "tau"])
@@ -630,8 +667,8 @@ def test_traced_refinement_in_float32(problem_1d):
     h = aj.Hypothesis(model, {"sigma": ref.log_midpoints(LO1, HI1, 5)}, prior=PRIOR1)
 
     def one(y):
-        r = aj.run_bank([h], y, ts.astype(np.float32), save_every=len(ts), refine={"num_nodes": 5})
-        o = r.refinement[0][0]
+        rr = run_refined([h], y, ts.astype(np.float32), opts(5), save_every=len(ts))
+        o, r = rr.refinement[0], rr.bank
         return o.result._value, o.map_u, r.theta_mean[0]["sigma"][-1], r.theta_sd[0]["sigma"][-1]
 
     code, u, m, s = jax.device_get(jax.jit(one)(jnp.asarray(ys, jnp.float32)))
@@ -693,7 +730,7 @@ def edge_records():
 
 def test_edge_posteriors_fall_back_to_a_local_grid_that_matches_quadrature(edge_records):
     """Two records whose posterior lies against the prior's edge and one that used to fail
-    (hessian_not_pd), under jit(vmap(run_bank(refine=True))): the first two fail (at_boundary:
+    (hessian_not_pd), under jit(vmap(run_refined(...))): the first two fail (at_boundary:
     the lattice steps keep leaving the support), the codes are counted, and the fallback — the
     local grid re-laid on its own posterior moments — matches the 100 × 100 quadrature; the
     third refines now, but the edge s = 3 cuts off more than 1e-3 of its Laplace Gaussian, so
@@ -708,8 +745,8 @@ def test_edge_posteriors_fall_back_to_a_local_grid_that_matches_quadrature(edge_
     @jax.jit
     @jax.vmap
     def run(y):
-        r = aj.run_bank([h], y, ts, save_every=len(ts), refine=True)
-        o = r.refinement[0][0]
+        rr = run_refined([h], y, ts, save_every=len(ts))
+        o, r = rr.refinement[0], rr.bank
         mom = {k: (r.theta_mean[0][k][-1], r.theta_sd[0][k][-1]) for k in ("s", "tau")}
         return o.result._value, o.local_grid, r.log_evidence[-1, 0], mom
 

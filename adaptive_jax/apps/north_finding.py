@@ -64,7 +64,7 @@ from .._grid import Hypothesis, circular_axis, log_axis
 from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
 from ..baselines import running_lsq, signal_parameter_bound
 from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
-from ..refine import result_codes
+from ..refinement import RefineOptions, Regular, result_codes, run_refined
 
 EARTH_RATE_DEG_H = 15.041
 
@@ -250,31 +250,30 @@ def cfg_dtype():
     return jnp.result_type(float)
 
 
-def refine_options(cfg: NorthFinding) -> dict:
-    """`run_bank(..., refine=...)` options of the job: per hypothesis as many refined nodes
-    per covariance axis as the coarse grid has (so the fallback onto the coarse grid needs no
-    padding and the refined bank costs what the fixed one does). Of an axis' n nodes,
-    n − 2⌊n/6⌋ lie on a regular grid over ±`refine_width` Laplace SDs of the whole record's
-    posterior (σ_w: 16 nodes, 1.07 SD spacing) and ⌊n/6⌋ cells on each side, their widths
-    growing geometrically, reach out to the coarse grid's range (`outer_nodes`): the posterior
-    at the early saved steps is much wider than the record's, and without them it would be cut
-    to the final Laplace region (σ_w SD too small, log-evidence off by tenths of a nat before
-    ~15 s). Regular rather than Gauss–Hermite: the cells of both parts tile one range. One
-    optimiser start (`max_starts=1`): extra starts would run in every record under `vmap`; the
-    number of coarse maxima is still reported."""
+def refine_options(cfg: NorthFinding) -> RefineOptions:
+    """`run_refined` options of the job: per hypothesis as many refined nodes per covariance
+    axis as the coarse grid has (so the fallback onto the coarse grid needs no padding and the
+    refined bank costs what the fixed one does). Of an axis' n nodes, n − 2⌊n/6⌋ lie on a
+    regular grid over ±`refine_width` Laplace SDs of the whole record's posterior (σ_w: 16
+    nodes, 1.07 SD spacing) and ⌊n/6⌋ cells on each side, their widths growing geometrically,
+    reach out to the coarse grid's range (`Regular.outer_nodes`): the posterior at the early
+    saved steps is much wider than the record's, and without them it would be cut to the final
+    Laplace region (σ_w SD too small, log-evidence off by tenths of a nat before ~15 s).
+    Regular rather than Gauss–Hermite: the cells of both parts tile one range. One optimiser
+    start (`max_starts=1`): extra starts would run in every record under `vmap`; the number of
+    coarse maxima is still reported."""
     counts = {
         "sigma_w": cfg.n_sigma_w,
         "markov_sigma": cfg.n_markov_sigma,
         "markov_tau": cfg.n_markov_tau,
     }
     outer = {n: c // 6 for n, c in counts.items()}
-    return dict(
+    rule = Regular(
         num_nodes={n: c - 2 * outer[n] for n, c in counts.items()},
-        outer_nodes=outer,
-        rule="regular",
         width=cfg.refine_width,
-        max_starts=1,
+        outer_nodes=outer,
     )
+    return RefineOptions(rule=rule, max_starts=1)
 
 
 def estimate_run(cfg: NorthFinding, K, ys, observed=True):
@@ -295,10 +294,13 @@ def estimate_run(cfg: NorthFinding, K, ys, observed=True):
     ts = cfg.times().astype(ys.dtype)
     with jax.ensure_compile_time_eval():  # the grids are configuration, even inside a trace
         hyps = cfg.hypotheses_list()
-    res = run_bank(
-        hyps, ys, ts, save_every=cfg.save_stride, observed=observed,
-        refine=refine_options(cfg) if cfg.refine else None,
-    )  # fmt: skip
+    if cfg.refine:
+        refined = run_refined(
+            hyps, ys, ts, refine_options(cfg), save_every=cfg.save_stride, observed=observed
+        )
+        res = refined.bank
+    else:
+        res = run_bank(hyps, ys, ts, save_every=cfg.save_stride, observed=observed)
     idx = res.saved_steps
     k = cfg.true_index if cfg.true_index is not None else 0
     shared = shared_estimates(res, params=("K",))
@@ -328,7 +330,7 @@ def estimate_run(cfg: NorthFinding, K, ys, observed=True):
             out[f"{n}_mean"] = res.theta_mean[1][n]
             out[f"{n}_sd"] = res.theta_sd[1][n]
     if cfg.refine:  # scalars per run (a study keeps them among its per-run final values)
-        ref = res.refinement[0]
+        ref = refined.refinement
         for n in cfg.hypothesis_names:
             out[f"refine_result_{n}"] = ref[n].result._value
     return out

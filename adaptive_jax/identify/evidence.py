@@ -11,7 +11,7 @@ import numpy as np
 
 from .._bank import run_bank
 from .._grid import Hypothesis
-from ..refine import REFINED_STATUSES, refine
+from ..refinement import REFINED_STATUSES, CoarseGrid, GaussHermite, HostGrid, RefineOptions, refine
 from .components import Bias, parse_structure, structure_params
 from .priors import LookalikeDensity, grid_prior
 
@@ -68,10 +68,12 @@ def refine_parameters(
     d = len(h.names)
     nn = num_nodes or (5 if d <= 4 else 3)
     prior = grid_prior(h, lookalike)
+    if fallback not in ("grid", None):
+        raise ValueError(f"fallback must be 'grid' or None, got {fallback!r}")
+    fb = HostGrid(num_nodes=5 if d <= 4 else 4) if fallback == "grid" else CoarseGrid()
     new, rep = refine(
-        [h], y, ts, priors=[prior], num_nodes=nn,
+        [h], y, ts, RefineOptions(rule=GaussHermite(num_nodes=nn), fallback=fb), priors=[prior],
         coarse=None if log_weights is None else [log_weights],
-        fallback=fallback, fallback_nodes=5 if d <= 4 else 4,
     )  # fmt: skip
     e = rep[0]
     if not e.refined:
