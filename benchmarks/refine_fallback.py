@@ -23,7 +23,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 import adaptive_jax as aj  # noqa: E402
-from adaptive_jax.refinement import CoarseGrid, LocalGrid, RefineOptions, result_codes, run_refined  # noqa: E402  # noqa: E402
+from adaptive_jax.refinement import result_codes  # noqa: E402
 
 SV = 0.3
 RANGES = {"s": (0.1, 3.0), "tau": (1.0, 30.0)}
@@ -69,7 +69,9 @@ def main():
                 for kk, (k, (lo, hi)) in zip((ks, kt), RANGES.items(), strict=True)
             }
             _, y = aj.simulate(gm, th, kx, ts)
-            rr = run_refined(hyps, y[:, 0], ts, RefineOptions(fallback=fallback), save_every=T)
+            rr = aj.run_refined(
+                hyps, y[:, 0], ts, aj.RefineOptions(fallback=fallback), save_every=T
+            )
             o, r = rr.refinement["GM"], rr.bank
             out = {"code": o.result._value, "local": o.local_grid}
             for k in RANGES:
@@ -79,7 +81,7 @@ def main():
 
         return run
 
-    for fallback in (CoarseGrid(), LocalGrid()):
+    for fallback in (aj.CoarseGrid(), aj.LocalGrid()):
         run = make(fallback)
         t0 = time.perf_counter()
         parts = [

@@ -500,6 +500,7 @@ def test_schedule_and_one_call_mode(harmonic_problem):
     np.testing.assert_allclose(res.bank.log_evidence, direct.log_evidence, rtol=1e-12)
     assert res.names == ("h",) and len(res.reports) == len(res.refinements) == 3
     assert bool(res.refinement["h"].refined) and bool(res["h"]["refinement"].refined)
+    assert int(res.codes()["h"]) == result_codes()["successful"]
     np.testing.assert_allclose(res["h"]["log_evidence"], direct["h"]["log_evidence"], rtol=1e-12)
     # a doubling schedule: T/16 … T (here 300 → 18, 37, 75, 150, 300)
     assert Doubling().lengths(300) == [18, 37, 75, 150, 300]

@@ -44,14 +44,14 @@ def per_name(value) -> int | dict:
     return dict(value) if isinstance(value, tuple) else value
 
 
-def _positive_count(owner: str, field: str, value, minimum: int = 1) -> None:
-    """An int ≥ minimum, or {name: int ≥ minimum} (as pairs)."""
-    values = [v for _, v in value] if isinstance(value, tuple) else [value]
+def _positive_count(owner: str, field: str, value, minimum: int = 1, named=False) -> None:
+    """An int ≥ minimum, or with `named` also {name: int ≥ minimum} (as pairs)."""
+    values = [v for _, v in value] if named and isinstance(value, tuple) else [value]
     for v in values:
         if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < minimum:
+            per = " (or a dict of them per parameter name)" if named else ""
             raise ValueError(
-                f"{owner}.{field} must be an integer >= {minimum} (or a dict of them per "
-                f"parameter name), got {value!r}"
+                f"{owner}.{field} must be an integer >= {minimum}{per}, got {per_name(value)!r}"
             )
 
 
@@ -93,7 +93,7 @@ class GaussHermite(AbstractNodeRule):
     rotate: bool = True
 
     def __check_init__(self):
-        _positive_count("GaussHermite", "num_nodes", self.num_nodes)
+        _positive_count("GaussHermite", "num_nodes", self.num_nodes, named=True)
         _positive_float("GaussHermite", "width", self.width)
 
     def nodes(self, num: int) -> tuple[np.ndarray, np.ndarray]:
@@ -118,9 +118,9 @@ class Regular(AbstractNodeRule):
     outer_nodes: int | tuple = eqx.field(default=0, converter=_frozen)
 
     def __check_init__(self):
-        _positive_count("Regular", "num_nodes", self.num_nodes)
+        _positive_count("Regular", "num_nodes", self.num_nodes, named=True)
         _positive_float("Regular", "width", self.width)
-        _positive_count("Regular", "outer_nodes", self.outer_nodes, minimum=0)
+        _positive_count("Regular", "outer_nodes", self.outer_nodes, minimum=0, named=True)
 
     def nodes(self, num: int) -> tuple[np.ndarray, np.ndarray]:
         if num == 1:
@@ -177,8 +177,6 @@ class HostGrid(AbstractFallback):
     max_passes: int = 6
 
     def __check_init__(self):
-        if isinstance(self.num_nodes, dict):
-            raise ValueError(f"HostGrid.num_nodes must be an integer >= 2, got {self.num_nodes}")
         _positive_count("HostGrid", "num_nodes", self.num_nodes, minimum=2)
         _positive_float("HostGrid", "width", self.width)
         _positive_count("HostGrid", "max_passes", self.max_passes)
