@@ -95,6 +95,8 @@ def main():
         print(f"  collapsed (final SD of s < 1e-3): {int(np.sum(res['s_sd'] < 1e-3))}")
         failed = res["code"] != result_codes()["successful"]
         for label, sel in (("all", np.ones_like(failed)), ("failed", failed)):
+            if not sel.any():  # no run failed: no statistics over an empty set
+                continue
             for k in RANGES:
                 e, s = res[k + "_err"][sel], res[k + "_sd"][sel]
                 rmse, rms = np.sqrt(np.mean(e**2)), np.sqrt(np.mean(s**2))
