@@ -27,8 +27,8 @@ LAYERS = (
     ("models", ("_models",)),
     ("kalman", ("_kalman", "_filter")),
     ("grids", ("_grid",)),
-    ("bank", ("bank", "_bank")),
-    ("refine", ("refine", "refinement")),
+    ("bank", ("bank",)),
+    ("refine", ("refinement",)),
     (
         "analysis",
         ("error_analysis", "adaptive_kf", "baselines", "montecarlo", "identify"),
@@ -39,10 +39,6 @@ LAYERS = (
 
 # (kind, importer, imported name or module): the violations that stand today, with why
 ALLOWED = {
-    # refinement re-plans the bank's nodes through the transitional `_bank` module; the
-    # public names are `adaptive_jax.bank.make_plans` and `record_dtype`
-    ("private", "refine", "_bank._make_plans"),
-    ("private", "refine", "_bank._record_dtype"),
     # pyplot is imported when a figure is drawn, after the backend has been chosen
     ("inside_function", "apps.plotting", "matplotlib.pyplot"),
 }
@@ -205,7 +201,6 @@ def test_every_module_has_a_layer():
 def test_the_check_sees_violations():
     """The scan is not vacuous: it finds the allowed violations that stand today, and an
     upward import, a function-level import and a private name in a synthetic module."""
-    assert ("private", "refine", "_bank._make_plans") in VIOLATIONS
     assert ("inside_function", "apps.plotting", "matplotlib.pyplot") in VIOLATIONS
     src = (
         "import os\n\ndef f():\n    from .apps.cli import main\n    from .bank.step import _kadd\n"
