@@ -254,7 +254,9 @@ def test_posterior_pressed_on_the_grid_edge_is_the_truncated_one():
     pr = idn.refine_parameters(h, y, f)
     assert pr.status == "truncated" and pr.refined, pr
     assert "cut by the prior's support" in pr.message, pr.message
-    kept = idn.refine_parameters(h, y, f, fallback=None)
+    kept = idn.refine_parameters(h, y, f, fallback=aj.CoarseGrid())
+    with pytest.raises(TypeError, match="CoarseGrid"):
+        idn.refine_parameters(h, y, f, fallback="grid")
     assert not kept.refined and kept.theta is None, kept
     prior = idn.grid_prior(h)
     nodes = {k: np.unique(np.asarray(v)) for k, v in h.nodes().items()}

@@ -94,7 +94,7 @@ sits on the nearest node and its SD is the grid's, not the record's: with simula
 halfway between nodes the errors were 1.3–2.3× the grid's SDs. Where the posterior presses
 against the edge of the grid's extents (a τ at the bottom of its range, real records'
 posteriors), there is no Laplace region inside them: the posterior is then followed on a local
-midpoint grid cut to the extents (`refine(..., fallback="grid")`, status "truncated").
+midpoint grid cut to the extents (the `HostGrid()` fallback, status "truncated").
 `identify(..., refine=False)` reports the grid's.
 
 Evidences off the grid. A coarse grid underestimates a structure's evidence where its

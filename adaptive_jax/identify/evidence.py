@@ -11,7 +11,14 @@ import numpy as np
 
 from .._grid import Hypothesis
 from ..bank import run_bank
-from ..refinement import REFINED_STATUSES, CoarseGrid, GaussHermite, HostGrid, RefineOptions, refine
+from ..refinement import (
+    REFINED_STATUSES,
+    AbstractFallback,
+    GaussHermite,
+    HostGrid,
+    RefineOptions,
+    refine,
+)
 from .components import Bias, parse_structure, structure_params
 from .priors import LookalikeDensity, grid_prior
 
@@ -47,7 +54,7 @@ def refine_parameters(
     *,
     log_weights=None,
     num_nodes: int | None = None,
-    fallback: str | None = "grid",
+    fallback: AbstractFallback | None = None,
     lookalike: LookalikeDensity | None = None,
 ) -> ParameterRefinement:
     """The posterior of a structure's parameters off its grid: `adaptive_jax.refine` lays a
@@ -56,9 +63,11 @@ def refine_parameters(
     posterior mean and SD. A grid node spacing wider than the posterior leaves the grid's
     posterior on the nearest node, with the grid's SD, not the record's; the refined one is
     the record's. Where the posterior presses against the edge of the grid's support (a τ at
-    the end of its range) there is no Laplace region: with `fallback="grid"` (default) the
-    posterior is then followed on a local midpoint grid clipped to the support (5 cells per
-    axis up to 4 parameters, 4 beyond; status "truncated"); None keeps the grid's posterior.
+    the end of its range) there is no Laplace region: by default (`fallback=None`) the
+    posterior is then followed on a local midpoint grid clipped to the support
+    (`HostGrid(num_nodes=5)` up to 4 parameters, 4 cells per axis beyond; status "truncated");
+    `fallback=CoarseGrid()` keeps the grid's posterior; any `AbstractFallback` of the refine
+    layer is taken as given.
     `log_weights`: the coarse run's final node log-weights (else evaluated). `lookalike`: the
     soft pruning's factor in the prior (`grid_prior`), as the refined evidences use it."""
     t0 = time.perf_counter()
@@ -68,9 +77,13 @@ def refine_parameters(
     d = len(h.names)
     nn = num_nodes or (5 if d <= 4 else 3)
     prior = grid_prior(h, lookalike)
-    if fallback not in ("grid", None):
-        raise ValueError(f"fallback must be 'grid' or None, got {fallback!r}")
-    fb = HostGrid(num_nodes=5 if d <= 4 else 4) if fallback == "grid" else CoarseGrid()
+    if fallback is not None and not isinstance(fallback, AbstractFallback):
+        raise TypeError(
+            "fallback must be None (the local host grid) or a refine fallback such as "
+            f"adaptive_jax.HostGrid() or adaptive_jax.CoarseGrid() (keep the grid's posterior), "
+            f"got {fallback!r}"
+        )
+    fb = HostGrid(num_nodes=5 if d <= 4 else 4) if fallback is None else fallback
     new, rep = refine(
         [h], y, ts, RefineOptions(rule=GaussHermite(num_nodes=nn), fallback=fb), priors=[prior],
         coarse=None if log_weights is None else [log_weights],
