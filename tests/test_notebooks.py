@@ -1,31 +1,78 @@
-"""The notebooks run end to end: their code cells in order, figures on the Agg backend, and
-the numbers they show agree with their own reference (the finest fixed grid)."""
+"""The notebooks run end to end as a person runs them: each in its own Jupyter kernel (one
+kernel per notebook, started in `notebooks/` with this checkout on the path), at the small
+sizes (ADAPTIVE_JAX_NOTEBOOK_SMALL), with warnings as errors; no cell may leave an error or
+stderr output. The numbers each notebook shows are then checked inside the same kernel against
+independent references (`check_*` functions of these test files, called with the notebook's
+globals).
 
-import json
+This file: the grid-refinement and smoothing notebooks, and the runner the other notebook tests
+share."""
+
+import os
 import pathlib
 
-import matplotlib
-import pytest
+import nbformat
+from nbclient import NotebookClient
 
-NOTEBOOKS = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+NOTEBOOKS = ROOT / "notebooks"
+TESTS = ROOT / "tests"
+
+# run before the notebook's first cell: warnings fail the run, as in the test suite
+_SETUP = "import warnings\nwarnings.simplefilter('error')"
 
 
-def run_notebook(name: str) -> dict:
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ns: dict = {}
-    for i, cell in enumerate(json.loads((NOTEBOOKS / name).read_text())["cells"]):
-        if cell["cell_type"] == "code":
-            exec(compile("".join(cell["source"]), f"{name}[{i}]", "exec"), ns)
-    plt.close("all")
-    return ns
+def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) -> None:
+    """Execute `notebooks/<name>` headless in a fresh kernel at the small sizes, then, when
+    `check` ("module:function", a module in tests/) is given, call that function with the
+    kernel's globals in the same kernel. Raises nbclient's CellExecutionError (with the
+    cell's traceback) on any exception, including a failed check, and AssertionError on any
+    error or stderr output of the notebook's own cells."""
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    cells = [c for c in nb.cells if c.cell_type == "code"]
+    for c in cells:
+        c.outputs = []
+    run = nbformat.v4.new_notebook(metadata=nb.metadata)
+    run.cells = [nbformat.v4.new_code_cell(_SETUP), *cells]
+    if check is not None:
+        module, fn = check.split(":")
+        run.cells.append(
+            nbformat.v4.new_code_cell(
+                f"import sys\nsys.path.insert(0, {str(TESTS)!r})\n"
+                f"import {module}\n{module}.{fn}(globals())"
+            )
+        )
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+    env = {**os.environ, "ADAPTIVE_JAX_NOTEBOOK_SMALL": "1", "PYTHONPATH": path}
+    client = NotebookClient(
+        run,
+        timeout=timeout_s,
+        startup_timeout=180,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(NOTEBOOKS)}},
+    )
+    client.execute(env=env)
+    bad = [
+        (i, o.get("text") or o.get("evalue"))
+        for i, c in enumerate(run.cells)
+        for o in c.outputs
+        if o.output_type == "error" or o.get("name") == "stderr"
+    ]
+    assert not bad, f"{name}: error or stderr outputs (cell, text): {bad}"
 
 
 def test_grid_refinement_notebook():
-    ns = run_notebook("grid_refinement.ipynb")
+    run_notebook("grid_refinement.ipynb", "test_notebooks:check_grid_refinement")
+
+
+def check_grid_refinement(ns: dict) -> None:
+    """The refined 5 × 5 grid reproduces the finest fixed grid's posterior moments and
+    log-evidence; every refinement of the schedule succeeded and the SDs shrink along it."""
+    import pytest
+
     assert ns["rep"].all_refined, ns["rep"]
-    ref, _ = ns["rows"]["fixed 150x150"]
+    names = list(ns["rows"])
+    ref, _ = ns["rows"][names[-2]]  # the finest fixed grid (the reference)
     new, _ = ns["rows"]["refined 5x5"]
     for k in ("s", "tau"):
         m0, s0 = float(ref.theta_mean[0][k][-1]), float(ref.theta_sd[0][k][-1])
@@ -36,15 +83,17 @@ def test_grid_refinement_notebook():
     assert ns["sd_t"][-1] < ns["sd_t"][0]
 
 
-def test_smoothing_notebook(monkeypatch):
-    """At its small size (ADAPTIVE_JAX_NOTEBOOK_SMALL): the smoothed drift d + ξ it plots
-    equals a loop RTS smoother over every node (numpy, pseudo-inverse gain) mixed with the
-    loop filter's full-record weights; the GM structure is identified."""
+def test_smoothing_notebook():
+    run_notebook("smoothing.ipynb", "test_notebooks:check_smoothing")
+
+
+def check_smoothing(ns: dict) -> None:
+    """The smoothed drift d + ξ it plots equals a loop RTS smoother over every node (numpy,
+    pseudo-inverse gain) mixed with the loop filter's full-record weights; the GM structure is
+    identified."""
     import numpy as np
     import reference as ref
 
-    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("smoothing.ipynb")
     h = ns["hyps"][0]
     mean, cov = ref.loop_smoothing_mixture(
         h.model,

@@ -1,7 +1,8 @@
 """The gyro-identification, own-model and potential-accuracy notebooks at their small sizes
-(ADAPTIVE_JAX_NOTEBOOK_SMALL): they run end to end, and the numbers they show agree with
-independent references (a direct Allan-deviation sum, the Allan variance of the identified
-model from its covariance matrix, loop Kalman filters, Monte Carlo)."""
+(ADAPTIVE_JAX_NOTEBOOK_SMALL), each in its own kernel (`test_notebooks.run_notebook`): they
+run end to end, and the numbers they show agree with independent references (a direct
+Allan-deviation sum, the Allan variance of the identified model from its covariance matrix,
+loop Kalman filters, Monte Carlo)."""
 
 import numpy as np
 import pytest
@@ -30,9 +31,11 @@ def _model_avar(theta, q_var, rate, m):
     return 0.5 * a @ S @ a
 
 
-def test_gyro_identification_notebook(monkeypatch):
-    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("gyro_identification.ipynb")
+def test_gyro_identification_notebook():
+    run_notebook("gyro_identification.ipynb", "test_notebooks_models:check_gyro_identification")
+
+
+def check_gyro_identification(ns: dict) -> None:
     raw, ident, best = ns["raw"], ns["ident"], ns["best"]
     # the data's Allan deviation it plots
     for k in (0, 5, len(ns["taus_raw"]) // 2):
@@ -55,14 +58,16 @@ def test_gyro_identification_notebook(monkeypatch):
     assert ns["b_sensor"][-1] > ns["b_paper"][-1]
 
 
-def test_own_model_notebook(monkeypatch):
+def test_own_model_notebook():
+    run_notebook("own_model.ipynb", "test_notebooks_models:check_own_model")
+
+
+def check_own_model(ns: dict) -> None:
     """The user-written CV and Singer models in the bank equal loop Kalman filters over every
     node; the simulation check the notebook prints agrees with the model within Monte Carlo
     error; the decision rule matches the reference probabilities."""
     import reference as ref
 
-    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("own_model.ipynb")
     hyps = [
         dict(
             model=h.model,
@@ -86,15 +91,17 @@ def test_own_model_notebook(monkeypatch):
     assert abs(ns["nis"].mean() - 1) < 4 * np.sqrt(2 / ns["nis"].size)
 
 
-def test_potential_accuracy_notebook(monkeypatch):
+def test_potential_accuracy_notebook():
+    run_notebook("potential_accuracy.ipynb", "test_notebooks_models:check_potential_accuracy")
+
+
+def check_potential_accuracy(ns: dict) -> None:
     """At the end of its small record: the Cramér–Rao bound it plots equals the dense
     Gaussian's Fisher information μ'ᵀ Σ⁻¹ μ' (Σ the stacked measurements' covariance), and
     the exact LSQ RMSE equals a Monte Carlo over the exactly Gaussian LSQ coefficients
     (β̂ = S⁻¹ Xᵀ y with y ~ N(μ, Σ)), within 4 standard errors."""
     import reference as ref
 
-    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("potential_accuracy.ipynb")
     cfg = ns["cfg"]
     t = np.asarray(ns["ts"])
     Ks = np.asarray(ns["Ks"])

@@ -1,5 +1,6 @@
 """The paper-example, streaming and Monte Carlo notebooks at their small sizes
-(ADAPTIVE_JAX_NOTEBOOK_SMALL): they run end to end, and the numbers they show agree with
+(ADAPTIVE_JAX_NOTEBOOK_SMALL), each in its own kernel (`test_notebooks.run_notebook`): they
+run end to end, and the numbers they show agree with
 independent references (a loop of numpy Kalman filters over every node, numpy least squares,
 the chi-square interval)."""
 
@@ -26,11 +27,13 @@ def _bank_reference(hyps, ys, ts):
     )
 
 
-def test_north_finding_notebook(monkeypatch):
+def test_north_finding_notebook():
+    run_notebook("north_finding.ipynb", "test_notebooks_paper:check_north_finding")
+
+
+def check_north_finding(ns: dict) -> None:
     """The bank's probabilities and heading posterior equal the loop-filter bank; the LSQ
     heading error it plots equals numpy's least squares on the same record."""
-    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("north_finding.ipynb")
     res, cfg = ns["res"], ns["cfg"]
     want = _bank_reference(ns["hyps"], ns["ys"], ns["ts"])
     steps = np.asarray(res.saved_steps)
@@ -53,11 +56,13 @@ def test_north_finding_notebook(monkeypatch):
     assert np.allclose(ns["ys_r"], np.asarray(ns["ys"]))  # the one record is run 0
 
 
-def test_streaming_notebook(monkeypatch):
+def test_streaming_notebook():
+    run_notebook("streaming.ipynb", "test_notebooks_paper:check_streaming")
+
+
+def check_streaming(ns: dict) -> None:
     """Sample by sample, the stream reaches the loop-filter bank's posterior, and its decision
     moment is the first step at which the reference's top probability passes 0.99."""
-    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("streaming.ipynb")
     want = _bank_reference(ns["hyps"], ns["ys"], ns["cfg"].times())
     final = ns["final"]
     np.testing.assert_allclose(
@@ -75,15 +80,17 @@ def test_streaming_notebook(monkeypatch):
     np.testing.assert_allclose(ns["log"]["p"].sum(-1), 1.0, atol=1e-12)
 
 
-def test_montecarlo_notebook(monkeypatch):
+def test_montecarlo_notebook():
+    run_notebook("montecarlo_study.ipynb", "test_notebooks_paper:check_montecarlo")
+
+
+def check_montecarlo(ns: dict) -> None:
     """Run 0 of the coarse fixed study equals the loop-filter bank on its record (state
     model average, s posterior); the RMSE, ratio and NEES the notebook plots are the numpy
     statistics of the per-run outputs, with the chi-square NEES interval."""
     import jax
     from scipy.stats import chi2
 
-    monkeypatch.setenv("ADAPTIVE_JAX_NOTEBOOK_SMALL", "1")
-    ns = run_notebook("montecarlo_study.ipynb")
     study = ns["first"]
     th, x, y = ns["draw"](jax.random.fold_in(ns["key"], 0))
     want = _bank_reference(ns["hypotheses"](ns["N_COARSE"]), y, ns["ts"])
