@@ -20,6 +20,10 @@ TESTS = ROOT / "tests"
 
 # run before the notebook's first cell: warnings fail the run, as in the test suite
 _SETUP = "import warnings\nwarnings.simplefilter('error')"
+# At the small sizes XLA's compile time is most of a notebook's cost and its run time little:
+# the backend's cheapest optimisation level cuts the CPU time by about a quarter (the results
+# are checked against the references at the same tolerances). A person's XLA_FLAGS win.
+_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 
 def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) -> None:
@@ -43,7 +47,12 @@ def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) 
             )
         )
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-    env = {**os.environ, "ADAPTIVE_JAX_NOTEBOOK_SMALL": "1", "PYTHONPATH": path}
+    env = {
+        "XLA_FLAGS": _XLA_FLAGS,
+        **os.environ,
+        "ADAPTIVE_JAX_NOTEBOOK_SMALL": "1",
+        "PYTHONPATH": path,
+    }
     client = NotebookClient(
         run,
         timeout=timeout_s,
