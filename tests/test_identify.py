@@ -113,6 +113,12 @@ def test_decimated_theta_consistent():
     np.testing.assert_allclose(idn.decimate(y, 4), [(0 + 2 + 3) / 3, 5.5, 9.5])
 
 
+# One record length for the identification tests at 1 Hz: the bank, its refinement and the
+# dense references compile once per shape (record length, hypothesis set, saves), so tests on
+# records of the same length share their compiled programs within one run.
+N_REC = 3000
+
+
 def _simulate(structure, th, f, n, seed):
     model = idn.error_model(structure, bias_sigma=0.5)
     ts = jnp.arange(1, n + 1) / f
@@ -120,14 +126,18 @@ def _simulate(structure, th, f, n, seed):
 
 
 @pytest.mark.parametrize(
-    "truth,th",
+    "truth,th,n",
     [
-        ("WN+B", {"sigma_wn": 0.04}),
-        ("WN+B+GM", {"sigma_wn": 0.04, "sigma_gm": 0.03, "tau_gm": 60.0}),
+        # WN+B on the shared length (was 5000): its grid probability stays above 0.998 on
+        # seeds 4-6, far from the 0.9 asserted
+        ("WN+B", {"sigma_wn": 0.04}, N_REC),
+        # GM: 5000 samples kept; on 3000 its Laplace nodes leave the prior's support (τ_gm's
+        # posterior is too wide), so the refinement is "truncated", not "refined"
+        ("WN+B+GM", {"sigma_wn": 0.04, "sigma_gm": 0.03, "tau_gm": 60.0}, 5000),
     ],
 )
-def test_identifies_structure_short_record(truth, th):
-    y = _simulate(truth, th, 1.0, 5000, seed=4)
+def test_identifies_structure_short_record(truth, th, n):
+    y = _simulate(truth, th, 1.0, n, seed=4)
     r = idn.identify(y, 1.0, ["WN+B", "WN+B+RW", "WN+B+GM"], n_saves=30)
     assert r.best == truth, r.probabilities[-1]
     assert r.probabilities[-1, r.structures.index(truth)] > 0.9
@@ -210,7 +220,7 @@ def test_refined_parameters_match_dense_grid_quadrature():
     """The refined posterior (Laplace region, 5×5 Gauss–Hermite nodes) against brute force: a
     dense 41×81 product grid over the whole support of the same prior density (cell volumes ×
     pdf), laid out without the refinement's results."""
-    f, n = 1.0, 3000
+    f, n = 1.0, N_REC
     y0 = _white_record(n)
     (h,) = idn.candidate_hypotheses(y0, f, ["WN+B+RW"])
     s_rw = 3.0 * float(np.min(np.asarray(h.nodes()["sigma_rw"])))
@@ -246,7 +256,7 @@ def test_posterior_pressed_on_the_grid_edge_is_the_truncated_one():
     principal axes cut by the support ("truncated"), against brute force: a dense 61×61
     product grid over the whole support of the same prior, then one over its own mean ± 8 SD
     (within the support)."""
-    f, n = 1.0, 3000
+    f, n = 1.0, N_REC
     (h0,) = idn.candidate_hypotheses(_white_record(n), f, ["WN+B+RW"])
     th = {"sigma_wn": 0.04, "sigma_rw": 1.5 * float(np.max(np.asarray(h0.nodes()["sigma_rw"])))}
     y = _simulate("WN+B+RW", th, f, n, seed=5)
@@ -286,7 +296,7 @@ def test_posterior_pressed_on_the_grid_edge_is_the_truncated_one():
 
 @pytest.fixture
 def npz(tmp_path):
-    y = _simulate("WN+B+GM", {"sigma_wn": 0.04, "sigma_gm": 0.03, "tau_gm": 40.0}, 1.0, 3000, 6)
+    y = _simulate("WN+B+GM", {"sigma_wn": 0.04, "sigma_gm": 0.03, "tau_gm": 40.0}, 1.0, N_REC, 6)
     y = np.stack([y, y], 1)
     y[100:110, 0] = np.nan
     path = tmp_path / "rec.npz"
@@ -369,8 +379,11 @@ def test_decided_is_the_structure_above_threshold_at_the_end():
     d = r.to_dict()
     assert d["decided"] == "WN+B+GM" and d["first_crossing"] == "WN+B"
     # on a real run: the decided structure is above the threshold at the end
-    y = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (3000,))) * 0.1
-    ident = idn.identify(y, 1.0, ["WN+B", "WN+B+RW"], threshold=0.6, refine=False, evidence="grid")
+    y = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (N_REC,))) * 0.1
+    # (10 saves: the shapes of the evidence-mode test's grid runs, compiled once)
+    ident = idn.identify(
+        y, 1.0, ["WN+B", "WN+B+RW"], threshold=0.6, n_saves=10, refine=False, evidence="grid"
+    )
     if ident.decided is not None:
         k = ident.structures.index(ident.decided)
         assert ident.probabilities[-1, k] > 0.6
@@ -566,7 +579,7 @@ def test_refined_evidence_matches_dense_quadrature():
     under the same log-uniform prior."""
     from adaptive_jax.bank import run_bank
 
-    n = 2000
+    n = N_REC  # any length: the reference is exact (the refinement's compiled shapes)
     y = _white_record(n, seed=11) + 0.3
     (h,) = idn.candidate_hypotheses(y, 1.0, ["WN+B"])
     ts = jnp.arange(1, n + 1) / 1.0
@@ -594,7 +607,7 @@ def test_identify_evidence_modes_and_nested_truth():
     structure's look-alikes take probability from it (the reason for the factor)."""
     from adaptive_jax.bank import run_bank
 
-    y = _white_record(3000, seed=5, sd=0.1)
+    y = _white_record(N_REC, seed=5, sd=0.1)
     both = ["WN+B", "WN+B+RW"]
     r = idn.identify(y, 1.0, both, n_saves=10, evidence="auto", refine=False)
     assert r.decided == "WN+B" and r.evidence == "grid" and r.final_probabilities is None
@@ -606,8 +619,9 @@ def test_identify_evidence_modes_and_nested_truth():
     assert r.p_end("WN+B") == pytest.approx(d["final_probabilities"]["WN+B"])
     with pytest.raises(ValueError, match="evidence"):
         idn.identify(y, 1.0, both, evidence="dense")
-    # a nested RW truth against GM+RW
-    n = 5000
+    # a nested RW truth against GM+RW; 3000 samples (was 5000): the grid still gives the
+    # truth 0.99993, the refined evidences with the factor 0.99988 and without it 0.92 (seed 8)
+    n = N_REC
     y0 = _white_record(n)
     (rw_h,) = idn.candidate_hypotheses(y0, 1.0, ["WN+B+RW"])
     rw = float(np.unique(np.asarray(rw_h.nodes()["sigma_rw"]))[1])
