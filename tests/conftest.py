@@ -22,7 +22,7 @@ FILE_CPU_S = {
     "test_smooth.py": 105,
     "test_bank.py": 95,
     "test_montecarlo.py": 90,
-    "test_identify.py": 90,
+    "test_identify.py": 420,
     "test_bank_shared.py": 80,
     "test_trust_bank.py": 45,
     "test_adaptive_kf.py": 25,
