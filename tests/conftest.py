@@ -51,7 +51,7 @@ def pytest_unconfigure(config):
 # `/usr/bin/time -f "%U %S" python -m pytest tests/<file> -q -n 0` (user + system, with the
 # run's compilation cache; subprocesses included); refresh a file's number when its cost moves.
 FILE_CPU_S = {
-    "test_identify.py": 480,
+    "test_identify.py": 420,
     "test_refine.py": 350,
     "test_notebooks_paper.py": 150,
     "test_north_finding.py": 113,
