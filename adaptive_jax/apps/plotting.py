@@ -96,13 +96,19 @@ def north_finding_figure(
     for ax in axes:
         _log_labels(ax)
     panel_letters(axes)
+    return _finish(fig, path, title, caption_text, dpi=100)
+
+
+def _finish(fig, path, title, caption_text, dpi):
+    """Title and caption line, then the figure written to `path` (and closed), or returned
+    when `path` is None (a notebook shows it)."""
     if title:
         fig.suptitle(title)
     caption(fig, caption_text)
     if path is None:
         return fig
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    fig.savefig(path, dpi=dpi)
+    _pyplot().close(fig)
     return None
 
 
@@ -261,16 +267,9 @@ def montecarlo_figure(path, summary: dict, title: str = "", *, caption_text: str
             _outside_legend(ax, handles)
         _log_labels(ax)
     panel_letters(axes[: len(kinds)])
-    if title:
-        fig.suptitle(title)
     if caption_text is None:
         caption_text = _settings_caption(summary, width=int(45 * ncol))
-    caption(fig, caption_text)
-    if path is None:
-        return fig
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return None
+    return _finish(fig, path, title, caption_text, dpi=110)
 
 
 def _outside_legend(ax, handles):

@@ -13,7 +13,7 @@ import equinox as eqx
 from .._grid import Hypothesis
 from ..bank import BankResult, run_bank
 from .host import refine_schedule
-from .options import AbstractSchedule, HostGrid, LocalGrid, RefineOptions, check_options
+from .options import _REPLACED, AbstractSchedule, HostGrid, LocalGrid, RefineOptions, check_options
 from .result import Refinement
 from .traced import refine_in_jit
 
@@ -80,7 +80,8 @@ def run_refined(
     density). `bank_kwargs` go to `run_bank` (and its `structure` also to the refinement).
     Raises ValueError for bad options, TypeError for a keyword of the old interface.
     """
-    old = {k: bank_kwargs.pop(k) for k in list(bank_kwargs) if k in _OLD_KEYWORDS}
+    # keywords of the old interface are refused by name; the rest go to the bank
+    old = {k: bank_kwargs.pop(k) for k in list(bank_kwargs) if k in _REPLACED}
     options = check_options("run_refined", options, old, RefineOptions())
     structure = bank_kwargs.get("structure", "auto")
     if schedule is not None or isinstance(options.fallback, HostGrid):
@@ -96,11 +97,3 @@ def run_refined(
         return RefinedBankResult(res, tuple(r.outcome for r in reports), tuple(reports))
     hyps, outcome = refine_in_jit(hypotheses, ys, ts, options, priors=priors, structure=structure)
     return RefinedBankResult(run_bank(hyps, ys, ts, **bank_kwargs), (outcome,))
-
-
-# keywords of the old interface that `run_refined` refuses by name (the rest go to the bank)
-_OLD_KEYWORDS = (
-    "refine_at", "refine_kwargs", "num_nodes", "width", "rule", "rotate", "outer_nodes",
-    "fallback", "fallback_nodes", "solver", "max_steps", "newton_tol", "mode_threshold",
-    "max_starts", "exact_hessian",
-)  # fmt: skip
