@@ -129,10 +129,12 @@ def _same_subpackage(a: str, b: str) -> bool:
     return "." in a + b and a.split(".")[0] == b.split(".")[0]
 
 
-def _violations():
+def _violations(modules=None):
+    """The violations in `modules` (default: the package as scanned)."""
+    mods = MODULES if modules is None else modules
     found = set()
-    graph = {m: set() for m in MODULES}
-    for mod, (imports, private_attrs) in MODULES.items():
+    graph = {m: set() for m in mods}
+    for mod, (imports, private_attrs) in mods.items():
         for target, names, inside in imports:
             external = target.startswith("!")
             name = target[1:] if external else target
@@ -142,9 +144,9 @@ def _violations():
                 continue
             targets = []
             if name == "":
-                targets = [n for n in names if n in MODULES] or ["__init__"]
-            elif name in MODULES or any(m.startswith(name + ".") for m in MODULES):
-                sub = [f"{name}.{n}" for n in names if f"{name}.{n}" in MODULES]
+                targets = [n for n in names if n in mods] or ["__init__"]
+            elif name in mods or any(m.startswith(name + ".") for m in mods):
+                sub = [f"{name}.{n}" for n in names if f"{name}.{n}" in mods]
                 targets = sub or [name]
             for t in targets:
                 if t == mod:
@@ -153,7 +155,7 @@ def _violations():
                 if _layer(t) > _layer(mod):
                     found.add(("upward", mod, t))
                 for n in names:
-                    is_module = f"{name}.{n}".lstrip(".") in MODULES  # `from . import _kalman`
+                    is_module = f"{name}.{n}".lstrip(".") in mods  # `from . import _kalman`
                     if n.startswith("_") and not n.startswith("__") and not is_module:
                         if not _same_subpackage(mod, t):
                             found.add(("private", mod, f"{t}.{n}"))
@@ -208,8 +210,18 @@ def test_the_check_sees_violations():
     tree = ast.parse(src)
     funcs = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)]
     inner = [n for n in ast.walk(funcs[0]) if isinstance(n, ast.ImportFrom)]
-    assert [_resolve("_models", False, n) for n in inner] == ["apps.cli", "bank.step"]
-    assert _layer("apps.cli") > _layer("_models") and _layer("bank.step") > _layer("_models")
+    resolved = [_resolve("_models", False, n) for n in inner]
+    assert resolved == ["apps.cli", "bank.step"]
+    # the same imports as a module map: the check reports all three kinds for them
+    synthetic = {
+        "_models": ([(resolved[0], ("main",), True), (resolved[1], ("_kadd",), True)], set()),
+        "apps.cli": ([], set()),
+        "bank.step": ([], set()),
+    }
+    found = _violations(synthetic)
+    assert ("upward", "_models", "apps.cli") in found
+    assert ("inside_function", "_models", "bank.step") in found
+    assert ("private", "_models", "bank.step._kadd") in found
 
 
 def test_help_lists_the_public_api():
