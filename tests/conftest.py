@@ -6,7 +6,17 @@ import os
 import shutil
 import tempfile
 
-import jax
+# XLA:CPU's classic (non-MLIR) fusion emitters compile the suite's programs in about 60 % of
+# the time of the default emitters, and most of the suite's time is compilation. They run the
+# same optimised HLO; `test_numerics.py` checks that the default emitters give the same
+# numbers on the bank and the refinement. Set here, before jax starts its backend, and so
+# inherited by the xdist workers, the subprocesses and the notebook kernels. A person's own
+# choice of emitter in XLA_FLAGS wins.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

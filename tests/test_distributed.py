@@ -45,7 +45,8 @@ def _clean_env(devices: int) -> dict:
         if k in keep or not k.startswith(("SLURM_", "OMPI_", "JAX_"))
     }
     env["JAX_PLATFORMS"] = "cpu"
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"
+    env["XLA_FLAGS"] = flags.strip()
     return env
 
 

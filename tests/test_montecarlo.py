@@ -215,7 +215,8 @@ def test_four_devices_equal_one(tmp_path):
         assert jax.device_count() == 4, jax.devices()
         toy(10, chunk=7, out={str(out)!r})  # batch 8 = 7 runs + 1 padding; last chunk 3 + 5
         """
-    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
+    env = {"XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
     proc = _subprocess(code, env)
     assert proc.returncode == 0, proc.stderr
     one = toy(10, chunk=7, keep_runs=True)

@@ -22,8 +22,16 @@ TESTS = ROOT / "tests"
 _SETUP = "import warnings\nwarnings.simplefilter('error')"
 # At the small sizes XLA's compile time is most of a notebook's cost and its run time little:
 # the backend's cheapest optimisation level cuts the CPU time by about a quarter (the results
-# are checked against the references at the same tolerances). A person's XLA_FLAGS win.
+# are checked against the references at the same tolerances), on top of the suite's own
+# flags (tests/conftest.py). A person's own optimisation level in XLA_FLAGS wins.
 _XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
+def _kernel_xla_flags() -> str:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" in flags:
+        return flags
+    return f"{flags} {_XLA_FLAGS}".strip()
 
 
 def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) -> None:
@@ -48,8 +56,8 @@ def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) 
         )
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {
-        "XLA_FLAGS": _XLA_FLAGS,
         **os.environ,
+        "XLA_FLAGS": _kernel_xla_flags(),
         "ADAPTIVE_JAX_NOTEBOOK_SMALL": "1",
         "PYTHONPATH": path,
     }

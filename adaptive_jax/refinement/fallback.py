@@ -52,14 +52,17 @@ def _local_grid_traced(problem, spec: _Spec, c0, s0, counts, ys, ts, local: Loca
         floor = jnp.stack(w) / 4.0
         return mean, jnp.maximum(jnp.sqrt(var), floor), fin
 
-    m, sd = jnp.clip(c0, lo, hi), s0
-    fin = jnp.asarray(False)
-    for _ in range(local.passes - 1):
+    # the passes in one loop, so the program holds one bank pass, not `passes` of them: each
+    # pass lays the grid on the previous pass' moments (where it had a finite posterior)
+    def one_pass(_, carry):
+        m, sd = carry[:2]
         m_new, sd_new, f = moments(m, sd)
-        m, sd = jnp.where(f, m_new, m), jnp.where(f, sd_new, sd)
-        fin = fin | f
+        return jnp.where(f, m_new, m), jnp.where(f, sd_new, sd), m, sd, m_new, sd_new, f
+
+    m0 = jnp.clip(c0, lo, hi)
+    init = (m0, s0, m0, s0, m0, s0, jnp.asarray(False))
+    _, _, m, sd, m_last, sd_last, f = jax.lax.fori_loop(0, local.passes, one_pass, init)
     axes, w = lay(m, sd)
-    m_last, sd_last, f = moments(m, sd)
     logvol = [jnp.full((counts[i],), jnp.log(w[i]), dt) for i in range(d)]
     return axes, logvol, m_last, sd_last, f
 

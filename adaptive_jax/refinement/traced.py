@@ -117,28 +117,28 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
     mode_weight = jnp.where(mask[order], rel[order], 0.0)
     start = U0[best]
 
-    # 2. optimise in u (from the best node; from the next maxima too where there are several)
-    fit = _fit_traced(problem, start, spec.spacing, ys, ts, opts)
+    # 2. optimise in u from the best node and, where there are several maxima, from the next
+    # ones too: all starts in one batched solve, so the program holds one solver (and one bank
+    # pass inside it), not one per start. A start that is not a further local maximum repeats
+    # the best node: its lanes follow the first one step for step and cost no extra steps.
     distinct = jnp.asarray(False)
     if opts.max_starts > 1 and cov_lp.shape[0] > 1:
         extra = jnp.where(jnp.arange(cov_lp.shape[0]) == best, -jnp.inf, cov_lp)
         extra = jnp.where(mask, extra, -jnp.inf)
         n_extra = min(opts.max_starts - 1, cov_lp.shape[0] - 1)
         eidx = jnp.argsort(-extra)[:n_extra]
-        evalid = jnp.isfinite(extra[eidx])
-
-        def others(_):
-            fits = jax.vmap(lambda u0: _fit_traced(problem, u0, spec.spacing, ys, ts, opts))(
-                U0[eidx]
-            )
-            du = fits["u"] - fit["u"][None, :]
-            H0 = fit["hessian"]
-            md = jnp.einsum("si,ij,sj->s", du, H0, du)
-            same = jnp.isfinite(md) & (jnp.abs(md) < 0.01)
-            same = same & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(fit["u"]))
-            return jnp.any(evalid & ~same)
-
-        distinct = jax.lax.cond(num_modes > 1, others, lambda _: jnp.asarray(False), None)
+        evalid = jnp.isfinite(extra[eidx]) & (num_modes > 1)
+        starts = jnp.concatenate([start[None, :], jnp.where(evalid[:, None], U0[eidx], start)])
+        fits = jax.vmap(lambda u0: _fit_traced(problem, u0, spec.spacing, ys, ts, opts))(starts)
+        fit = jax.tree.map(lambda x: x[0], fits)
+        du = fits["u"][1:] - fit["u"][None, :]
+        H0 = fit["hessian"]
+        md = jnp.einsum("si,ij,sj->s", du, H0, du)
+        same = jnp.isfinite(md) & (jnp.abs(md) < 0.01)
+        same = same & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(fit["u"]))
+        distinct = jnp.any(evalid & ~same)
+    else:
+        fit = _fit_traced(problem, start, spec.spacing, ys, ts, opts)
     multimodal = (num_modes > 1) & distinct
 
     u, H, grad = fit["u"], fit["hessian"], fit["grad"]
