@@ -1,20 +1,29 @@
 """Test configuration: float64 everywhere (tests that need float32 use explicit float32 arrays),
-one compilation cache shared by every process of a run, and the order in which the two xdist
-workers receive the test files."""
+XLA's cheap compilation, one compilation cache shared by every process of a run, and the order
+in which the two xdist workers receive the test files."""
 
 import os
 import shutil
 import tempfile
 
-# XLA:CPU's classic (non-MLIR) fusion emitters compile the suite's programs in about 60 % of
-# the time of the default emitters, and most of the suite's time is compilation. They run the
-# same optimised HLO; `test_numerics.py` checks that the default emitters give the same
-# numbers on the bank and the refinement. Set here, before jax starts its backend, and so
-# inherited by the xdist workers, the subprocesses and the notebook kernels. A person's own
-# choice of emitter in XLA_FLAGS wins.
-TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+# Most of the suite's time is XLA compilation of programs that then run for milliseconds. The
+# suite compiles them the cheap way: XLA:CPU's classic (non-MLIR) fusion emitters at the
+# lowest backend optimisation level, which cuts the compile time of a bank or a refinement by
+# 3 to 4 times and slows the compiled code down (2 to 6 times on long records); in all, the
+# suite takes about 15 % less CPU than with the classic emitters alone and 40 % less than with
+# XLA's defaults. The optimised HLO is the same: `test_emitters.py` checks that XLA's default
+# compilation gives the same numbers on the bank's paths and the refinement. Set here, before
+# jax starts its backend, and so inherited by the xdist workers, the subprocesses and the
+# notebook kernels. A person's own setting of either in XLA_FLAGS wins.
+TEST_XLA_FLAGS = {
+    "xla_cpu_use_fusion_emitters": "false",
+    "xla_backend_optimization_level": "0",
+}
+_flags = os.environ.get("XLA_FLAGS", "")
+for _name, _value in TEST_XLA_FLAGS.items():
+    if _name not in _flags:
+        _flags = f"{_flags} --{_name}={_value}".strip()
+os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402
 

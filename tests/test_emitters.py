@@ -1,6 +1,7 @@
-"""The suite compiles with XLA:CPU's classic fusion emitters (tests/conftest.py: they compile
-faster). Users run the default emitters: the same programs compiled with them give the same
-numbers — the bank's fast path and its per-node reference path, and the traced refinement."""
+"""The suite compiles the cheap way (tests/conftest.py: XLA:CPU's classic fusion emitters at
+the lowest backend optimisation level). Users run XLA's defaults: the same programs compiled
+with them give the same numbers — the bank's fast path and its per-node reference path, and the
+traced refinement."""
 
 import os
 
@@ -16,11 +17,13 @@ from adaptive_jax.refinement import result_codes, run_refined
 pytestmark = pytest.mark.skipif(
     jax.default_backend() != "cpu", reason="the emitter choice is XLA:CPU's"
 )
-DEFAULT = {"xla_cpu_use_fusion_emitters": True}
+# XLA's own defaults (DebugOptions): the MLIR fusion emitters, optimisation level 3
+DEFAULT = {"xla_cpu_use_fusion_emitters": True, "xla_backend_optimization_level": 3}
 
 
-def test_suite_compiles_with_the_classic_emitters():
-    assert "--xla_cpu_use_fusion_emitters=false" in os.environ.get("XLA_FLAGS", "")
+def test_suite_compiles_the_cheap_way():
+    flags = os.environ.get("XLA_FLAGS", "")
+    assert "xla_cpu_use_fusion_emitters" in flags and "xla_backend_optimization_level" in flags
 
 
 def _both(fn, *args):

@@ -603,12 +603,8 @@ def test_refined_evidence_matches_dense_quadrature():
     assert lz[0] == pytest.approx(ref, abs=0.02)
 
 
-def test_identify_evidence_modes_and_nested_truth():
-    """The "auto" mode keeps a grid decision and refines an undecided record; with the look-alike
-    factor the refined evidences still decide a nested RW truth, without it the bigger
-    structure's look-alikes take probability from it (the reason for the factor)."""
-    from adaptive_jax.bank import run_bank
-
+def test_identify_evidence_modes():
+    """The "auto" mode keeps a grid decision and refines an undecided record."""
     y = _white_record(N_REC, seed=5, sd=0.1)
     both = ["WN+B", "WN+B+RW"]
     r = idn.identify(y, 1.0, both, n_saves=10, evidence="auto", refine=False)
@@ -621,6 +617,18 @@ def test_identify_evidence_modes_and_nested_truth():
     assert r.p_end("WN+B") == pytest.approx(d["final_probabilities"]["WN+B"])
     with pytest.raises(ValueError, match="evidence"):
         idn.identify(y, 1.0, both, evidence="dense")
+
+
+@pytest.mark.slow  # two refinements of a 4-parameter structure (~80 CPU s); the default run
+# keeps the grid-level nested truth (test_soft_pruning_prior_mass_and_nested_truth), the
+# look-alike density (test_lookalike_density_is_the_soft_pruning_as_a_normalised_density) and
+# the refined evidence against quadrature (test_refined_evidence_matches_dense_quadrature)
+def test_refined_evidence_decides_a_nested_truth_with_the_lookalike_factor():
+    """With the look-alike factor the refined evidences still decide a nested RW truth, without
+    it the bigger structure's look-alikes take probability from it (the reason for the
+    factor)."""
+    from adaptive_jax.bank import run_bank
+
     # a nested RW truth against GM+RW; 3000 samples (was 5000): the grid still gives the
     # truth 0.99993, the refined evidences with the factor 0.99988 and without it 0.92 (seed 8)
     n = N_REC

@@ -20,20 +20,6 @@ TESTS = ROOT / "tests"
 
 # run before the notebook's first cell: warnings fail the run, as in the test suite
 _SETUP = "import warnings\nwarnings.simplefilter('error')"
-# At the small sizes XLA's compile time is most of a notebook's cost and its run time little:
-# the backend's cheapest optimisation level cuts the CPU time by about a quarter (the results
-# are checked against the references at the same tolerances), on top of the suite's own
-# flags (tests/conftest.py). A person's own optimisation level in XLA_FLAGS wins.
-_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-
-
-def _kernel_xla_flags() -> str:
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_optimization_level" in flags:
-        return flags
-    return f"{flags} {_XLA_FLAGS}".strip()
-
-
 def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) -> None:
     """Execute `notebooks/<name>` headless in a fresh kernel at the small sizes, then, when
     `check` ("module:function", a module in tests/) is given, call that function with the
@@ -57,7 +43,6 @@ def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) 
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {
         **os.environ,
-        "XLA_FLAGS": _kernel_xla_flags(),
         "ADAPTIVE_JAX_NOTEBOOK_SMALL": "1",
         "PYTHONPATH": path,
     }
