@@ -20,6 +20,8 @@ TESTS = ROOT / "tests"
 
 # run before the notebook's first cell: warnings fail the run, as in the test suite
 _SETUP = "import warnings\nwarnings.simplefilter('error')"
+
+
 def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) -> None:
     """Execute `notebooks/<name>` headless in a fresh kernel at the small sizes, then, when
     `check` ("module:function", a module in tests/) is given, call that function with the
