@@ -60,38 +60,39 @@ def pytest_unconfigure(config):
         shutil.rmtree(_OWN_CACHE.pop(), ignore_errors=True)
 
 
-# Approximate CPU seconds of each file in the default run (one process per file on a 2-core
+# Approximate seconds of each file in the default run (one process per file on a 2-core
 # CPU; most of it is XLA compilation). pyproject runs the suite as `-n 2 --dist loadfile
 # --no-loadscope-reorder`: whole files, handed in collection order to whichever worker is free.
 # Collecting the longest files first (the longest-processing-time rule) lets the two workers
 # finish together; by default xdist orders files by their number of tests, which put a long
 # file with few tests last and left one worker idle for minutes. A file not listed goes last;
-# a stale number only costs balance, never coverage. Measured per file as
-# `/usr/bin/time -f "%U %S" python -m pytest tests/<file> -q -n 0` (user + system, with the
-# run's compilation cache; subprocesses included); refresh a file's number when its cost moves.
+# a stale number only costs balance, never coverage. Measured as the sum of each file's test
+# durations in a whole run (`python -m pytest --durations=0`, both workers busy); refresh a
+# file's number when its cost moves.
 FILE_CPU_S = {
-    "test_identify.py": 420,
-    "test_refine.py": 350,
-    "test_notebooks_paper.py": 150,
-    "test_north_finding.py": 113,
-    "test_notebooks_models.py": 105,
-    "test_smooth.py": 105,
-    "test_bank.py": 95,
-    "test_bank_shared.py": 80,
-    "test_error_analysis.py": 77,
-    "test_montecarlo.py": 74,
-    "test_notebooks.py": 60,
-    "test_trust_bank.py": 45,
-    "test_adaptive_kf.py": 25,
-    "test_baselines.py": 25,
-    "test_study_folder.py": 22,
-    "test_kalman.py": 20,
-    "test_distributed.py": 18,
-    "test_models.py": 12,
-    "test_plotting.py": 8,
-    "test_numerics.py": 7,
-    "test_layers.py": 5,
-    "test_grid.py": 3,
+    "test_identify.py": 180,
+    "test_refine.py": 110,
+    "test_notebooks_models.py": 82,
+    "test_notebooks_paper.py": 79,
+    "test_smooth.py": 59,
+    "test_notebooks.py": 49,
+    "test_north_finding.py": 44,
+    "test_montecarlo.py": 43,
+    "test_bank.py": 38,
+    "test_error_analysis.py": 38,
+    "test_bank_shared.py": 32,
+    "test_kalman.py": 30,
+    "test_adaptive_kf.py": 27,
+    "test_emitters.py": 20,
+    "test_trust_bank.py": 20,
+    "test_study_folder.py": 16,
+    "test_baselines.py": 11,
+    "test_distributed.py": 9,
+    "test_models.py": 7,
+    "test_plotting.py": 5,
+    "test_numerics.py": 4,
+    "test_layers.py": 3,
+    "test_grid.py": 2,
 }
 
 

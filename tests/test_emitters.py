@@ -51,16 +51,17 @@ def test_bank_paths_agree_across_emitters(structure):
 
 
 def test_traced_refinement_agrees_across_emitters():
-    model = aj.GaussMarkov(aj.Param("s"), aj.Param("tau")) + aj.WhiteNoise(0.3)
-    axes = {"s": np.geomspace(0.05, 3.0, 7), "tau": np.geomspace(2.0, 200.0, 7)}
-    h = aj.Hypothesis(model, axes, name="GM")
-    ts = jnp.arange(1.0, 401.0)
-    _, y = aj.simulate(model, {"s": 0.5, "tau": 20.0}, jax.random.PRNGKey(0), ts)
+    # one refined parameter (the smallest refinement program: the solver, the local-grid
+    # fallback and the refined bank are all in it)
+    model = aj.RandomConstant(1.0) + aj.WhiteNoise(aj.Param("sigma"))
+    h = aj.Hypothesis(model, {"sigma": np.geomspace(0.05, 5.0, 9)}, name="WN")
+    ts = jnp.arange(1.0, 301.0)
+    _, y = aj.simulate(model, {"sigma": 0.7}, jax.random.PRNGKey(0), ts)
 
     def fn(y):
         rr = run_refined([h], y, ts, save_every=len(ts))
         o, r = rr.refinement[0], rr.bank
-        return o.result._value, o.map_u, r.log_evidence[-1], r.theta_mean[0]["s"][-1]
+        return o.result._value, o.map_u, r.log_evidence[-1], r.theta_mean[0]["sigma"][-1]
 
     ours, default = _both(fn, y[:, 0])
     assert int(ours[0]) == int(default[0]) == result_codes()["successful"]
