@@ -267,13 +267,24 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         lost = jnp.sum(jnp.where(out, mass, 0.0)) / jnp.maximum(jnp.sum(mass), 1e-300)
         need = (~ok & ~(result == R.multimodal)) | (ok & (lost > 1e-3))
 
-        def grid(_):
+        def grid(c0, s0):
             return _local_grid_traced(problem, spec, c0, s0, counts, ys, ts, opts.local)
 
-        # skipped where refined (under vmap both branches run: the grid costs 4 batched passes)
-        shapes = jax.eval_shape(grid, None)
-        axes_l, lv_l, loc_m, loc_s, fin_l = jax.lax.cond(
-            need, grid, lambda _: jax.tree.map(lambda x: jnp.ones(x.shape, x.dtype), shapes), None
+        # computed only where needed: a loop of at most one pass rather than a `lax.cond`,
+        # because under `jax.vmap` over records a cond computes its branch for every record,
+        # while a loop runs while any record needs it (none: the grid's passes cost nothing).
+        # The body reads its inputs through the loop's flag: a body independent of the carry
+        # would be hoisted out of the loop by XLA (loop-invariant code motion) and always run.
+        def once(c):
+            done = c[0]
+            return jnp.asarray(True), grid(
+                jnp.where(done, jnp.nan, c0), jnp.where(done, jnp.nan, s0)
+            )
+
+        shapes = jax.eval_shape(grid, c0, s0)
+        unused = jax.tree.map(lambda x: jnp.ones(x.shape, x.dtype), shapes)
+        _, (axes_l, lv_l, loc_m, loc_s, fin_l) = jax.lax.while_loop(
+            lambda c: need & ~c[0], once, (jnp.asarray(False), unused)
         )
         U_l = jnp.stack([g.reshape(-1) for g in jnp.meshgrid(*axes_l, indexing="ij")], -1)
         lq_l = sum(g.reshape(-1) for g in jnp.meshgrid(*lv_l, indexing="ij"))
