@@ -20,7 +20,8 @@ the bank (eqs (5)-(8))
     shared_estimates -> SharedEstimates
 refinement (the subpackage `adaptive_jax.refinement`; `refine` here is the function)
     RefineOptions(rule=GaussHermite | Regular, solver=LatticeNewton | optx minimiser,
-    fallback=LocalGrid | CoarseGrid | HostGrid); refine -> RefineReport / HypothesisRefinement,
+    fallback=LocalGrid | CoarseGrid | HostGrid); refine -> RefineReport / HypothesisRefinement
+    (its RefineStatus),
     refine_schedule (schedule=Doubling() or lengths), run_refined -> RefinedBankResult,
     refine_in_jit -> Refinement / RefinedHypothesis, RefineResult (its codes)
 beside the bank
@@ -128,6 +129,7 @@ from .refinement import LatticeNewton as LatticeNewton
 from .refinement import Refinement as Refinement
 from .refinement import RefinedHypothesis as RefinedHypothesis
 from .refinement import RefineResult as RefineResult
+from .refinement import RefineStatus as RefineStatus
 from .refinement import refine_in_jit as refine_in_jit
 # isort: on
 

@@ -98,12 +98,14 @@ from .result import RefinedHypothesis as RefinedHypothesis
 from .result import Refinement as Refinement
 from .result import RefineReport as RefineReport
 from .result import RefineResult as RefineResult
+from .result import RefineStatus as RefineStatus
 from .result import result_codes as result_codes
 from .result import result_name as result_name
 from .run import RefinedBankResult as RefinedBankResult
 from .run import run_refined as run_refined
 from .solver import LatticeNewton as LatticeNewton
 from .traced import refine_in_jit as refine_in_jit
+from .transform import Transform as Transform
 
 __all__ = [
     "REFINED_STATUSES",
@@ -120,6 +122,8 @@ __all__ = [
     "RefineOptions",
     "RefineReport",
     "RefineResult",
+    "RefineStatus",
+    "Transform",
     "RefinedBankResult",
     "RefinedHypothesis",
     "Refinement",

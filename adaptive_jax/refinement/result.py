@@ -4,6 +4,7 @@ side's readable `HypothesisRefinement` / `RefineReport`."""
 
 from __future__ import annotations
 
+import enum
 from typing import Any
 
 import equinox as eqx
@@ -14,7 +15,25 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .transform import _from_u
 
-REFINED_STATUSES = ("refined", "truncated")
+
+class RefineStatus(enum.StrEnum):
+    """What the host-side `refine` did with one hypothesis (`HypothesisRefinement.status`). A
+    string enum: `status == "refined"` reads as it did when statuses were strings, and it is
+    written to JSON as its value. `refined` and `truncated` count as refined."""
+
+    REFINED = "refined"
+    TRUNCATED = "truncated"  # no Laplace region: the posterior followed on a local grid
+    MULTIMODAL = "multimodal"
+    NOT_CONVERGED = "not_converged"
+    HESSIAN_NOT_PD = "hessian_not_pd"
+    NONFINITE = "nonfinite"
+    AT_BOUNDARY = "at_boundary"
+    TOO_WIDE = "too_wide"
+    NO_COVARIANCE_AXES = "no_covariance_axes"
+    NO_PRIOR_PDF = "no_prior_pdf"
+
+
+REFINED_STATUSES = (RefineStatus.REFINED, RefineStatus.TRUNCATED)
 
 _RESULT_NAMES = (
     "successful",
@@ -70,11 +89,11 @@ class HypothesisRefinement(eqx.Module):
     """
 
     name: str
-    status: str
+    status: RefineStatus = eqx.field(converter=RefineStatus)
     message: str
     cov_names: tuple
     mean_names: tuple
-    transforms: dict  # cov name -> "log" | "angle" | "identity"
+    transforms: dict  # cov name -> Transform
     start_theta: dict | None  # best coarse node
     map_theta: dict | None  # θ(u*), u* the mode of the density of u
     map_u: np.ndarray | None

@@ -3,8 +3,19 @@ axis, the angle itself on a circular one, θ otherwise; log |dθ/du| for the cha
 
 from __future__ import annotations
 
+import enum
+
 import jax.numpy as jnp
 import numpy as np
+
+
+class Transform(enum.StrEnum):
+    """How a covariance parameter is mapped to the unconstrained coordinate u (static, a string
+    enum like the bank's `Structure`: `kind == "log"` reads as it did when kinds were strings)."""
+
+    LOG = "log"  # a positive axis: u = log θ, |dθ/du| = θ
+    ANGLE = "angle"  # a circular axis: u = θ, periodic
+    IDENTITY = "identity"  # any other axis: u = θ
 
 
 def _to_u(kind, theta):
@@ -20,7 +31,7 @@ def _log_jac(kinds, u):
     return sum((u[i] for i, k in enumerate(kinds) if k == "log"), jnp.zeros((), u.dtype))
 
 
-def _transform_of(values, period) -> str:
+def _transform_of(values, period) -> Transform:
     if period is not None:
-        return "angle"
-    return "log" if np.all(np.asarray(values) > 0) else "identity"
+        return Transform.ANGLE
+    return Transform.LOG if np.all(np.asarray(values) > 0) else Transform.IDENTITY
