@@ -50,6 +50,23 @@ def _local_max_mask(lp, periodic):
     return is_max & jnp.isfinite(lp)
 
 
+def _at_most_once(need, fn, *args):
+    """fn(*args) where `need`, else zeros shaped as its output, without computing fn where
+    nothing needs it: a loop of at most one pass rather than a `lax.cond`, because under
+    `jax.vmap` over records a cond computes its branch for every record, while a loop runs
+    while any record needs it (none: fn costs nothing). The body reads its inputs through the
+    loop's flag: a body independent of the carry would be hoisted out of the loop by XLA
+    (loop-invariant code motion) and always run."""
+    unused = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(fn, *args))
+
+    def once(carry):
+        done = carry[0]
+        through = jax.tree.map(lambda a: jnp.where(done, jnp.zeros_like(a), a), args)
+        return jnp.asarray(True), fn(*through)
+
+    return jax.lax.while_loop(lambda c: need & ~c[0], once, (jnp.asarray(False), unused))[1]
+
+
 def _fit_traced(problem, u0, spacing, ys, ts, opts: _Options):
     """One optimisation from u0 (traceable): the lattice solver, or another minimiser on
     forward-mode gradients whitened by the autodiff Hessian at the start."""
@@ -117,28 +134,25 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
     mode_weight = jnp.where(mask[order], rel[order], 0.0)
     start = U0[best]
 
-    # 2. optimise in u from the best node and, where there are several maxima, from the next
-    # ones too: all starts in one batched solve, so the program holds one solver (and one bank
-    # pass inside it), not one per start. A start that is not a further local maximum repeats
-    # the best node: its lanes follow the first one step for step and cost no extra steps.
+    # 2. optimise in u (from the best node; from the next maxima too where there are several)
+    fit = _fit_traced(problem, start, spec.spacing, ys, ts, opts)
     distinct = jnp.asarray(False)
     if opts.max_starts > 1 and cov_lp.shape[0] > 1:
         extra = jnp.where(jnp.arange(cov_lp.shape[0]) == best, -jnp.inf, cov_lp)
         extra = jnp.where(mask, extra, -jnp.inf)
         n_extra = min(opts.max_starts - 1, cov_lp.shape[0] - 1)
         eidx = jnp.argsort(-extra)[:n_extra]
-        evalid = jnp.isfinite(extra[eidx]) & (num_modes > 1)
-        starts = jnp.concatenate([start[None, :], jnp.where(evalid[:, None], U0[eidx], start)])
-        fits = jax.vmap(lambda u0: _fit_traced(problem, u0, spec.spacing, ys, ts, opts))(starts)
-        fit = jax.tree.map(lambda x: x[0], fits)
-        du = fits["u"][1:] - fit["u"][None, :]
-        H0 = fit["hessian"]
-        md = jnp.einsum("si,ij,sj->s", du, H0, du)
-        same = jnp.isfinite(md) & (jnp.abs(md) < 0.01)
-        same = same & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(fit["u"]))
-        distinct = jnp.any(evalid & ~same)
-    else:
-        fit = _fit_traced(problem, start, spec.spacing, ys, ts, opts)
+        evalid = jnp.isfinite(extra[eidx])
+
+        def others(starts, u_fit, H0):
+            fits = jax.vmap(lambda u0: _fit_traced(problem, u0, spec.spacing, ys, ts, opts))(starts)
+            du = fits["u"] - u_fit[None, :]
+            md = jnp.einsum("si,ij,sj->s", du, H0, du)
+            same = jnp.isfinite(md) & (jnp.abs(md) < 0.01)
+            same = same & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(u_fit))
+            return jnp.any(evalid & ~same)
+
+        distinct = _at_most_once(num_modes > 1, others, U0[eidx], fit["u"], fit["hessian"])
     multimodal = (num_modes > 1) & distinct
 
     u, H, grad = fit["u"], fit["hessian"], fit["grad"]
@@ -270,22 +284,7 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         def grid(c0, s0):
             return _local_grid_traced(problem, spec, c0, s0, counts, ys, ts, opts.local)
 
-        # computed only where needed: a loop of at most one pass rather than a `lax.cond`,
-        # because under `jax.vmap` over records a cond computes its branch for every record,
-        # while a loop runs while any record needs it (none: the grid's passes cost nothing).
-        # The body reads its inputs through the loop's flag: a body independent of the carry
-        # would be hoisted out of the loop by XLA (loop-invariant code motion) and always run.
-        def once(c):
-            done = c[0]
-            return jnp.asarray(True), grid(
-                jnp.where(done, jnp.nan, c0), jnp.where(done, jnp.nan, s0)
-            )
-
-        shapes = jax.eval_shape(grid, c0, s0)
-        unused = jax.tree.map(lambda x: jnp.ones(x.shape, x.dtype), shapes)
-        _, (axes_l, lv_l, loc_m, loc_s, fin_l) = jax.lax.while_loop(
-            lambda c: need & ~c[0], once, (jnp.asarray(False), unused)
-        )
+        axes_l, lv_l, loc_m, loc_s, fin_l = _at_most_once(need, grid, c0, s0)
         U_l = jnp.stack([g.reshape(-1) for g in jnp.meshgrid(*axes_l, indexing="ij")], -1)
         lq_l = sum(g.reshape(-1) for g in jnp.meshgrid(*lv_l, indexing="ij"))
         lj_l = _log_jac(kinds, U_l.T) if logs else jnp.zeros(U_l.shape[0], dtype)
