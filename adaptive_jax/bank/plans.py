@@ -42,7 +42,8 @@ class Structure(enum.StrEnum):
 
     AUTO = "auto"  # the fastest exact path: regression where χ is linear, else shared
     SHARED = "shared"  # covariance nodes shared by their mean nodes, no regression sums
-    GENERAL = "general"  # one independent filter per grid node: the reference path
+    GENERAL = "general"  # one independent filter per grid node: the reference path (χ from
+    # its linear form B(t) g(θ) where the model declares one, as on the shared path)
 
     @classmethod
     def of(cls, value: Structure | str) -> Structure:
@@ -165,8 +166,9 @@ def _analyse(h: Hypothesis, structure: Structure, dtype):
     cov_names = dependent_params(cov_part, probe, t, t) & set(names)
     lin = model.linear_chi()
     regression = linear = False
-    if structure is not Structure.GENERAL and lin is not None:
-        # χ = B(t) g(θ) with B free of grid parameters: per node only g varies
+    if lin is not None:
+        # χ = B(t) g(θ) with B free of grid parameters: per node only g varies (every path,
+        # the per-node one included: p multiply-adds per node instead of the model's χ)
         linear = not (dependent_params(lambda th, t: lin[0](th, t), probe, t) & set(names))
     if structure is Structure.AUTO and linear:
         x0_deps = dependent_params(lambda th: model.initial(th)[0], probe) & set(names)
