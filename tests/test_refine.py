@@ -356,6 +356,56 @@ def test_lattice_newton_equals_the_autodiff_path(problem_2d):
     assert np.all(errors((z_a, m_a), exact) < 0.02)
 
 
+QUICK = dict(coarse_start=True, newton_tol=0.5, solver=LatticeNewton(fine=0.5, atol=0.5))
+
+
+def test_coarse_start_stops_sooner_on_the_same_posterior(problem_1d):
+    """`coarse_start`: the solver starts at the vertex of the parabola through the coarse
+    log-posterior at the best node and its neighbours (here 6.5 posterior SDs apart), its
+    first lattice laid in the parabola's SDs, so a solver that accepts a step below 0.5 SD
+    from a ±1 SD lattice stops after one step. Same posterior as the default solve: mode within
+    0.05 SD, Laplace SD within 5 %, and the refined bank's evidence and moments against the
+    quadrature as tight as the default's."""
+    model, ys, ts, exact = problem_1d
+    nodes = ref.log_midpoints(LO1, HI1, 40)
+    coarse = aj.Hypothesis(model, {"sigma": nodes}, prior=PRIOR1)
+    cg = CoarseGrid()
+    h_a, rep_a = refine([coarse], ys, ts, opts(9, Regular, fallback=cg), priors=[PRIOR1])
+    h_b, rep_b = refine([coarse], ys, ts, opts(9, Regular, fallback=cg, **QUICK), priors=[PRIOR1])
+    a, b = rep_a[0], rep_b[0]
+    assert a.status == b.status == "refined", (rep_a, rep_b)
+    assert b.steps == 1 < a.steps, (a.steps, b.steps)
+    assert a.start_theta["sigma"] in nodes  # the default starts at the best node
+    assert np.min(np.abs(nodes - b.start_theta["sigma"])) > 1e-3 * b.start_theta["sigma"]
+    sd_u = math.sqrt(a.laplace_cov_u[0, 0])
+    assert abs(b.map_u[0] - a.map_u[0]) < 0.05 * sd_u
+    assert math.sqrt(b.laplace_cov_u[0, 0]) == pytest.approx(sd_u, rel=0.05)
+    err_a = errors(bank_moments(h_a, ys, ts, ["sigma"]), exact)
+    err_b = errors(bank_moments(h_b, ys, ts, ["sigma"]), exact)
+    assert np.all(err_b < 2e-2) and np.all(err_b < err_a + 1e-3), (err_a, err_b)
+
+
+def test_coarse_start_refuses_a_quadratic_that_misses_the_coarse_posterior(problem_2d):
+    """In 2-D the coarse fit has residuals: on a 9 × 9 grid 4 to 10 posterior SDs apart the
+    quadratic misses the 3 × 3 neighbourhood by more than half a nat, so the solver starts at
+    the best node as by default (the looser solver still stops a step sooner), on the same
+    posterior against the quadrature."""
+    model, ys, ts, exact = problem_2d
+    axes = {"s": ref.log_midpoints(SLO, SHI, 9), "tau": ref.log_midpoints(TLO, THI, 9)}
+    coarse = aj.Hypothesis(model, axes, prior=prior2)
+    cg = CoarseGrid()
+    _, rep_a = refine([coarse], ys, ts, opts(5, fallback=cg), priors=[prior2])
+    h_b, rep_b = refine([coarse], ys, ts, opts(5, fallback=cg, **QUICK), priors=[prior2])
+    a, b = rep_a[0], rep_b[0]
+    assert a.status == b.status == "refined", (rep_a, rep_b)
+    assert b.start_theta == a.start_theta and b.steps < a.steps, (a.steps, b.steps)
+    H = np.linalg.inv(a.laplace_cov_u)
+    du = b.map_u - a.map_u
+    assert math.sqrt(du @ H @ du) < 0.2
+    np.testing.assert_allclose(b.laplace_cov_u, a.laplace_cov_u, rtol=0.1)
+    assert np.all(errors(bank_moments(h_b, ys, ts, ["s", "tau"]), exact) < 0.02)
+
+
 # --------------------------------------------------------------------------------------------
 # Failure modes are reported and the coarse grid kept
 
@@ -764,6 +814,36 @@ def test_edge_posteriors_fall_back_to_a_local_grid_that_matches_quadrature(edge_
             assert mom[k][1][i] == pytest.approx(s0, rel=0.12), (i, k)
         _, crs = bank_moments([h], Y[i], ts, ["s"])
         assert crs["s"][1] < 0.05 * mom0["s"][1], (i, crs, mom0)
+
+
+def test_edge_fallback_skips_the_solve_where_the_coarse_mode_is_on_the_edge(edge_records):
+    """`edge_fallback` (with the quick coarse-start solver of the north-finding job): a record
+    whose best coarse node lies on the grid's edge runs no lattice step (steps 0, code
+    at_boundary) and goes straight to the local grid; every record's posterior still matches
+    the 100 × 100 quadrature to the tolerances of the test above."""
+    Y, ts, exact = edge_records
+    h = gm_hypothesis(7)
+    options = RefineOptions(rule=GaussHermite(num_nodes=7), edge_fallback=True, **QUICK)
+
+    @jax.jit
+    @jax.vmap
+    def run(y):
+        rr = run_refined([h], y, ts, options, save_every=len(ts))
+        o, r = rr.refinement[0], rr.bank
+        mom = {k: (r.theta_mean[0][k][-1], r.theta_sd[0][k][-1]) for k in ("s", "tau")}
+        return o.result._value, o.at_edge, o.steps, o.local_grid, r.log_evidence[-1, 0], mom
+
+    code, edge, steps, local, z, mom = jax.device_get(run(jnp.asarray(Y)))
+    codes = result_codes()
+    assert np.any(edge), edge  # some record has its coarse mode on the edge
+    assert np.all(steps[edge] == 0) and np.all(code[edge] == codes["at_boundary"]), (steps, code)
+    assert np.all(local[edge]), local
+    assert np.all(steps[~edge] >= 1), steps
+    for i, (z0, mom0) in enumerate(exact):
+        assert abs(z[i] - z0) < 0.03, (i, z[i], z0)
+        for k, (m0, s0) in mom0.items():
+            assert abs(mom[k][0][i] - m0) < 0.05 * s0, (i, k, mom[k][0][i], m0, s0)
+            assert mom[k][1][i] == pytest.approx(s0, rel=0.12), (i, k)
 
 
 @pytest.mark.slow  # two more compilations (~20 s on 2 cores); the float64 test above is default

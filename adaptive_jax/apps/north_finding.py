@@ -64,7 +64,7 @@ from .._grid import Hypothesis, circular_axis, log_axis
 from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
 from ..baselines import running_lsq, signal_parameter_bound
 from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
-from ..refinement import RefineOptions, Regular, result_codes, run_refined
+from ..refinement import LatticeNewton, RefineOptions, Regular, result_codes, run_refined
 
 EARTH_RATE_DEG_H = 15.041
 
@@ -261,7 +261,19 @@ def refine_options(cfg: NorthFinding) -> RefineOptions:
     Laplace region (σ_w SD too small, log-evidence off by tenths of a nat before ~15 s).
     Regular rather than Gauss–Hermite: the cells of both parts tile one range. One optimiser
     start (`max_starts=1`): extra starts would run in every record under `vmap`; the number of
-    coarse maxima is still reported."""
+    coarse maxima is still reported.
+
+    The solver starts from the coarse posterior's own quadratic fit (`coarse_start`) and
+    accepts a Newton step below half a posterior SD from a lattice of ±1 SD
+    (`LatticeNewton(fine=0.5, atol=0.5)`, `newton_tol=0.5`): usually one lattice pass
+    instead of three. Each pass is a scan over the whole record, so the refined job costs the
+    coarse pass, one lattice pass and the refined bank's pass. Looser than the defaults on
+    purpose: the Laplace fit only places the refined nodes, which span ±`refine_width` SDs
+    (plus the outer cells), and the posterior moments come from the bank on those nodes, so a
+    mode off by a few hundredths of an SD changes nothing the job reports. A best coarse node
+    on its grid's edge goes straight to the local grid (`edge_fallback`): under a Wiener truth
+    the Gauss–Markov hypothesis' τ piles against the end of its prior, where the solver would
+    otherwise walk 6 to 8 lattice passes to the boundary before falling back."""
     counts = {
         "sigma_w": cfg.n_sigma_w,
         "markov_sigma": cfg.n_markov_sigma,
@@ -273,7 +285,14 @@ def refine_options(cfg: NorthFinding) -> RefineOptions:
         width=cfg.refine_width,
         outer_nodes=outer,
     )
-    return RefineOptions(rule=rule, max_starts=1)
+    return RefineOptions(
+        rule=rule,
+        max_starts=1,
+        solver=LatticeNewton(fine=0.5, atol=0.5),
+        newton_tol=0.5,
+        coarse_start=True,
+        edge_fallback=True,
+    )
 
 
 def estimate_run(cfg: NorthFinding, K, ys, observed=True):

@@ -259,6 +259,21 @@ class RefineOptions(eqx.Module):
         `max_starts` − 1 more starts), and distinct optima mean several modes.
     exact_hessian: with `LatticeNewton`, replace the fitted Laplace Hessian by the autodiff
         one at the mode (forward over forward mode: about 8 passes over the record).
+    coarse_start: with `LatticeNewton`, start from the quadratic fit of the coarse
+        log-posterior over the best node's neighbours (its mode and curvature, read off the
+        coarse pass: no extra pass), so that the first lattice is already laid in posterior SDs
+        around a point near the mode; a solver whose `fine` spacing admits that first lattice
+        (e.g. `LatticeNewton(fine=0.5, atol=0.5)` with `newton_tol=0.5`) then often stops after
+        one step. Used on product grids with at least 3 nodes per covariance axis and no
+        periodic covariance axis, where the fit's curvature is positive definite and its mode
+        lies within one coarse step of the best node (not on the grid's edge); elsewhere the
+        start is the best node, with the coarse spacing as the first lattice's scale.
+    edge_fallback: with `LatticeNewton`, a best coarse node on the coarse grid's edge (a
+        non-periodic axis' first or last node) skips the solver: the result is `at_boundary`
+        and the fallback takes over at once (`LocalGrid`: the posterior on its support). A
+        posterior piled against the end of the grid has no Laplace region inside it; without
+        this the solver walks to the edge first (under a Wiener truth the Gauss–Markov
+        hypothesis' τ runs to the end of its prior: 6 to 8 lattice passes per record).
     """
 
     rule: AbstractNodeRule = GaussHermite()
@@ -269,6 +284,8 @@ class RefineOptions(eqx.Module):
     mode_threshold: float = 1e-3
     max_starts: int = 4
     exact_hessian: bool = False
+    coarse_start: bool = False
+    edge_fallback: bool = False
 
     def __check_init__(self):
         if isinstance(self.rule, str):
@@ -301,10 +318,11 @@ class RefineOptions(eqx.Module):
         _positive_count("RefineOptions", "max_starts", self.max_starts)
         _positive_float("RefineOptions", "newton_tol", self.newton_tol)
         _positive_float("RefineOptions", "mode_threshold", self.mode_threshold)
-        if not isinstance(self.exact_hessian, bool | np.bool_):
-            raise ValueError(
-                f"RefineOptions.exact_hessian must be a bool, got {self.exact_hessian!r}"
-            )
+        for name in ("exact_hessian", "coarse_start", "edge_fallback"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(
+                    f"RefineOptions.{name} must be a bool, got {getattr(self, name)!r}"
+                )
 
     def with_solver(self, num_cov: int) -> optx.AbstractMinimiser:
         """The solver for `num_cov` covariance parameters (the lattice grows as 5^d / 3^d:

@@ -94,7 +94,7 @@ class HypothesisRefinement(eqx.Module):
     cov_names: tuple
     mean_names: tuple
     transforms: dict  # cov name -> Transform
-    start_theta: dict | None  # best coarse node
+    start_theta: dict | None  # the solver's start: the best coarse node (`coarse_start`: fitted)
     map_theta: dict | None  # θ(u*), u* the mode of the density of u
     map_u: np.ndarray | None
     laplace_cov_u: np.ndarray | None  # (d, d) in u
@@ -239,7 +239,7 @@ class RefinedHypothesis(eqx.Module):
     hessian_pd: Bool[Array, ""]
     optimiser_result: Int[Array, ""]  # index into the optimistix RESULTS names (`_result_names`)
     steps: Int[Array, ""]
-    start_u: Float[Array, " d"]  # best coarse node
+    start_u: Float[Array, " d"]  # the solver's start: best coarse node, or `coarse_start`'s fit
     at_edge: Bool[Array, ""]  # the best coarse node lies on the edge of its grid
     num_modes: Int[Array, ""]  # coarse local maxima with weight ≥ mode_threshold of the top
     mode_u: Float[Array, "Q d"]  # those maxima (heaviest first; rows past num_modes unused)

@@ -110,9 +110,12 @@ class LatticeNewton(optx.AbstractMinimiser):
     interface and not used: the tolerance is already relative (in SDs).
 
     The starting scale comes from `options["scale"]` ((d,) or (d, d): the first lattice is
-    y + scale·h0·k), default the identity. y must be a 1-D array of 1 to 6 parameters. The
-    state after the solve (`Solution.state`) holds the fitted value, gradient and Hessian at
-    the last lattice's centre and the last Newton decrement.
+    y + scale·h0·k), default the identity; `options["stop"]` (a boolean, default False) True
+    ends the solve before its first step (y is returned, the state's value is inf): under
+    `jax.vmap` a record that needs no solve then costs the batch no lattice passes. y must be
+    a 1-D array of 1 to 6 parameters. The state after the solve (`Solution.state`) holds the
+    fitted value, gradient and Hessian at the last lattice's centre and the last Newton
+    decrement.
     """
 
     rtol: float = 0.0
@@ -149,7 +152,7 @@ class LatticeNewton(optx.AbstractMinimiser):
             boundary=jnp.asarray(False),
             y_ok=y,
             seen_ok=jnp.asarray(False),
-            terminate=jnp.asarray(False),
+            terminate=jnp.asarray((options or {}).get("stop", False), bool),
             result=optx.RESULTS.successful,
         )
 
@@ -249,11 +252,12 @@ class LatticeNewton(optx.AbstractMinimiser):
 
 
 @eqx.filter_jit
-def _minimise_lattice(problem: _Problem, u0, scale, ys, ts, solver, max_steps):
+def _minimise_lattice(problem: _Problem, u0, scale, ys, ts, solver, max_steps, stop=False):
     def f(u, args):
         return -problem.log_target(u, ys, ts)
 
-    sol = optx.minimise(f, solver, u0, options={"scale": scale}, max_steps=max_steps, throw=False)
+    options = {"scale": scale, "stop": stop}
+    sol = optx.minimise(f, solver, u0, options=options, max_steps=max_steps, throw=False)
     codes = jnp.stack([sol.result == getattr(optx.RESULTS, n) for n in _result_names()])
     st = sol.state
     return dict(

@@ -38,6 +38,8 @@ class _Options:
     inner: tuple = ()  # per covariance axis: nodes of the rule over ±width Laplace SDs
     outer: tuple = ()  # per covariance axis: graded cells on each side out to the coarse range
     local: LocalGrid | None = None  # the local-grid fallback (`_local_grid_traced`), or none
+    coarse_start: bool = False  # start from the coarse posterior's quadratic fit (`_coarse_fit`)
+    edge_fallback: bool = False  # a best coarse node on the grid's edge: no solve, the fallback
 
 
 class _Spec(eqx.Module):

@@ -67,11 +67,59 @@ def _at_most_once(need, fn, *args):
     return jax.lax.while_loop(lambda c: need & ~c[0], once, (jnp.asarray(False), unused))[1]
 
 
-def _fit_traced(problem, u0, spacing, ys, ts, opts: _Options):
-    """One optimisation from u0 (traceable): the lattice solver, or another minimiser on
-    forward-mode gradients whitened by the autodiff Hessian at the start."""
+def _coarse_fit(spec: _Spec, logp, best, start, scale):
+    """The start of `RefineOptions.coarse_start`: a quadratic fitted (least squares) to the
+    coarse log-density in u (logp, (Mc,)) over the 3^d neighbourhood of the best node; its mode
+    and the whitening of its curvature (u = mode + A z, z in posterior SDs) where the curvature
+    is positive definite, the mode within one coarse step of the best node and (d ≥ 2) the
+    quadratic within half a nat of every point, else the given (start, scale). Product grids,
+    3 or more nodes per axis, no periodic axis; else unchanged."""
+    csize = spec.csize
+    if not spec.product or any(spec.periodic) or min(csize) < 3:
+        return start, scale
+    d = len(csize)
+    idx = jnp.stack(jnp.unravel_index(best, csize))
+    offs = np.stack(np.meshgrid(*([np.arange(-1, 2)] * d), indexing="ij"), -1).reshape(-1, d)
+    lim = jnp.asarray(np.asarray(csize) - 1)
+    nb = jnp.clip(idx[None, :] + jnp.asarray(offs), 0, lim[None, :])
+    inside = jnp.all((idx >= 1) & (idx <= lim - 1))
+    flat = jnp.ravel_multi_index(tuple(nb.T), csize, mode="clip")
+    du = spec.coarse_u[flat] - start[None, :]  # (3^d, d)
+    f = logp[flat] - logp[best]
+    pairs = [(i, j) for i in range(d) for j in range(i, d)]
+    X = jnp.concatenate(
+        [jnp.ones((du.shape[0], 1), du.dtype), du]
+        + [(du[:, i] * du[:, j] * (0.5 if i == j else 1.0))[:, None] for i, j in pairs],
+        axis=1,
+    )
+    f0 = jnp.where(jnp.isfinite(f), f, 0.0)
+    beta = jnp.linalg.lstsq(X, f0)[0]
+    g = beta[1 : d + 1]
+    Hq = jnp.zeros((d, d), du.dtype)
+    for c, (i, j) in enumerate(pairs):
+        Hq = Hq.at[i, j].set(beta[1 + d + c]).at[j, i].set(beta[1 + d + c])
+    N = -Hq  # the fitted precision (negative Hessian of the log-density)
+    eye = jnp.eye(d, dtype=du.dtype)
+    # d ≥ 2: 3^d points for (d + 1)(d + 2)/2 coefficients; a quadratic that misses them by
+    # more than half a nat is no model of the posterior there (d = 1: exact through 3 points)
+    fits = jnp.max(jnp.abs(X @ beta - f0)) <= 0.5
+    ok = inside & fits & jnp.all(jnp.isfinite(f)) & jnp.all(jnp.isfinite(N))
+    eig = jnp.linalg.eigvalsh(jnp.where(ok, N, eye))
+    ok = ok & (eig[0] > 0)
+    N = jnp.where(ok, N, eye)
+    step = jnp.linalg.solve(N, g)
+    ok = ok & jnp.all(jnp.abs(step) <= spec.spacing)
+    L = jnp.linalg.cholesky(N)
+    A = jax.scipy.linalg.solve_triangular(L, eye, lower=True).T  # Aᵀ N A = I
+    return jnp.where(ok, start + step, start), jnp.where(ok, A, scale)
+
+
+def _fit_traced(problem, u0, scale, ys, ts, opts: _Options, stop=False):
+    """One optimisation from u0 (traceable): the lattice solver (first lattice u0 + scale·h·k,
+    scale (d, d); `stop` True skips its steps), or another minimiser on forward-mode
+    gradients whitened by the autodiff Hessian at the start."""
     if opts.lattice:
-        out = _minimise_lattice(problem, u0, spacing, ys, ts, opts.solver, opts.max_steps)
+        out = _minimise_lattice(problem, u0, scale, ys, ts, opts.solver, opts.max_steps, stop)
         if opts.exact_hessian:
             _, g, H = _derivatives(problem, out["u"], ys, ts)
             out = {**out, "grad": g, "hessian": H}
@@ -81,7 +129,7 @@ def _fit_traced(problem, u0, spacing, ys, ts, opts: _Options):
     w, V = jnp.linalg.eigh(jnp.where(ok, H0, jnp.eye(u0.shape[0], dtype=u0.dtype)))
     w = jnp.abs(w)
     w = jnp.maximum(w, 1e-8 * jnp.max(w) + 1e-300)
-    A = jnp.where(ok, V / jnp.sqrt(w)[None, :], jnp.diag(spacing))
+    A = jnp.where(ok, V / jnp.sqrt(w)[None, :], scale)
     g0 = jnp.where(jnp.isfinite(v0), -v0, 0.0)
     u, code, steps = _minimise(problem, u0, A, g0, ys, ts, opts.solver, opts.max_steps)
     v, g, H = _derivatives(problem, u, ys, ts)
@@ -132,10 +180,13 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
     order = jnp.argsort(-jnp.where(mask, cov_lp, -jnp.inf))[:Q]
     mode_u = U0[order]
     mode_weight = jnp.where(mask[order], rel[order], 0.0)
-    start = U0[best]
+    start, scale = U0[best], jnp.diag(spec.spacing)
+    if opts.coarse_start:
+        start, scale = _coarse_fit(spec, cov_lp - spec.coarse_u_logvol, best, start, scale)
+    skip = at_edge & opts.edge_fallback  # `RefineOptions.edge_fallback`: no solve
 
     # 2. optimise in u (from the best node; from the next maxima too where there are several)
-    fit = _fit_traced(problem, start, spec.spacing, ys, ts, opts)
+    fit = _fit_traced(problem, start, scale, ys, ts, opts, stop=skip)
     distinct = jnp.asarray(False)
     if opts.max_starts > 1 and cov_lp.shape[0] > 1:
         extra = jnp.where(jnp.arange(cov_lp.shape[0]) == best, -jnp.inf, cov_lp)
@@ -145,7 +196,9 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         evalid = jnp.isfinite(extra[eidx])
 
         def others(starts, u_fit, H0):
-            fits = jax.vmap(lambda u0: _fit_traced(problem, u0, spec.spacing, ys, ts, opts))(starts)
+            fits = jax.vmap(
+                lambda u0: _fit_traced(problem, u0, jnp.diag(spec.spacing), ys, ts, opts)
+            )(starts)
             du = fits["u"] - u_fit[None, :]
             md = jnp.einsum("si,ij,sj->s", du, H0, du)
             same = jnp.isfinite(md) & (jnp.abs(md) < 0.01)
@@ -250,7 +303,7 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
     result = R.where(~pd, R.hessian_not_pd, result)
     result = R.where(~finite, R.nonfinite, result)
     if opts.lattice:
-        result = R.where(fit["boundary"], R.at_boundary, result)
+        result = R.where(fit["boundary"] | skip, R.at_boundary, result)
     result = R.where(multimodal, R.multimodal, result)
     ok = result == R.successful
 
@@ -426,6 +479,8 @@ def _options(h, spec: _Spec, options: RefineOptions, host: bool = False) -> _Opt
         local=fb
         if not host and isinstance(fb, LocalGrid) and "angle" not in spec.problem.kinds
         else None,
+        coarse_start=bool(options.coarse_start and lattice),
+        edge_fallback=bool(options.edge_fallback and lattice),
     )
 
 
