@@ -105,6 +105,30 @@ def test_headings_near_the_wrap_point(wrap_runs, i):
     assert abs(err[-1]) < 4 * float(wrap_runs["sd_deg"][i, -1]) + 2.0
 
 
+def test_refined_job_calibrates_sigma_w_where_its_coarse_grid_cannot():
+    """`NorthFinding(refine=True)` in a small study (the Wiener hypothesis, the default 300 s
+    and 24 σ_w nodes, 90 headings): every run refines its σ_w grid on its own record (code 0),
+    and the refined σ_w posterior is calibrated at the end of the record (RMSE / RMS SD
+    within 3 Monte Carlo SEs of 1), while the same runs on the coarse grid, whose nodes lie
+    several posterior SDs apart at 300 s, are not (benchmarks: 0.96 against 1.66 over 512
+    runs). The refined axis has as many nodes as the coarse one: with 8 coarse nodes its 6
+    inner nodes lie 3 SDs apart, too few for the quadrature (ratio 0.5)."""
+    R2 = 16
+    se = 1 / math.sqrt(2 * R2)
+    kw = dict(duration_s=300.0, n_heading=90, hypotheses="wiener")
+    ratios = {}
+    for refine in (True, False):
+        cfg = nf.NorthFinding(**kw, refine=refine)
+        runs = nfm.run_study(cfg, R2, seed=5, batch=16, baselines=False)
+        s = nf.summarise(cfg, runs)
+        ratios[refine] = s["sigma_w_rmse"][-1] / s["sigma_w_rms_sd"][-1]
+        if refine:
+            assert np.all(np.asarray(runs["refine_result_wiener"]) == 0)
+            assert s["refine_result_counts"]["wiener"] == {"successful": R2}
+    assert abs(ratios[True] - 1) < 3 * se, ratios
+    assert abs(ratios[False] - 1) > 3 * se, ratios
+
+
 def test_cli_small_job_writes_table_plot_and_json(tmp_path, capsys):
     from adaptive_jax.apps.cli import main
 
