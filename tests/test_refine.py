@@ -816,6 +816,29 @@ def test_edge_posteriors_fall_back_to_a_local_grid_that_matches_quadrature(edge_
         assert crs["s"][1] < 0.05 * mom0["s"][1], (i, crs, mom0)
 
 
+@pytest.mark.parametrize("outer", [0, 3])
+def test_local_grid_with_outer_cells_holds_the_early_posterior(edge_records, outer):
+    """A local-grid fallback under a rule with outer cells (`Regular(outer_nodes=...)`) lays
+    its inner cells on the whole record's posterior and adds graded cells out to the coarse
+    range, as the Laplace nodes do. After 30 of the 1000 samples the posterior is far wider than
+    the record's: with 3 outer cells per side (3 inner) the log-evidence there matches the
+    100 × 100 quadrature of that prefix within 0.1 nats (measured +0.008; 2 outer cells −0.7,
+    1: −1.0); with all 9 cells on the final posterior it is cut by more than a nat (−3.2).
+    The coarse 9 × 9 grid itself is within 0.02 nats there."""
+    Y, ts, _ = edge_records
+    y = Y[0]  # a posterior against the prior's edge: the local grid takes over
+    te = 30
+    options = RefineOptions(rule=Regular(num_nodes=9 - 2 * outer, outer_nodes=outer))
+    rr = run_refined([gm_hypothesis(9)], y, ts, options, save_every=te)
+    assert bool(rr.refinement[0].local_grid)
+    z = float(rr.bank.log_evidence[0, 0])  # after te samples
+    z0 = bank_moments([gm_hypothesis(100)], y[:te], ts[:te], ["s"])[0]
+    if outer:
+        assert abs(z - z0) < 0.1, (z, z0)
+    else:
+        assert z < z0 - 1.0, (z, z0)
+
+
 def test_edge_fallback_skips_the_solve_where_the_coarse_mode_is_on_the_edge(edge_records):
     """`edge_fallback` (with the quick coarse-start solver of the north-finding job): a record
     whose best coarse node lies on the grid's edge runs no lattice step (steps 0, code

@@ -322,7 +322,12 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
         Hd = jnp.diag(H)
         s0 = jnp.where(jnp.isfinite(Hd) & (Hd > 0), 1.0 / jnp.sqrt(jnp.abs(Hd)), spec.spacing)
         s0 = jnp.clip(s0, 0.25 * spec.spacing, spec.u_edges[:, 1] - spec.u_edges[:, 0])
-        counts = tuple(opts.counts)
+        # with outer cells on an axis (`Regular(outer_nodes=...)`) the local grid lays its
+        # inner cells on the record's posterior and adds the same graded cells out to the
+        # coarse range as the Laplace nodes: the earlier saved steps' wider posteriors (and
+        # with them the evidence) are not cut to the final posterior's region
+        outer = opts.outer or (0,) * d
+        counts = tuple(c - 2 * o for c, o in zip(opts.counts, outer, strict=True))
         # also where the support's edge cuts off more than 1e-3 of the Laplace Gaussian's mass
         # on the refined nodes: the posterior is truncated there, not Gaussian
         du = U - u[None, :]
@@ -338,6 +343,14 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
             return _local_grid_traced(problem, spec, c0, s0, counts, ys, ts, opts.local)
 
         axes_l, lv_l, loc_m, loc_s, fin_l = _at_most_once(need, grid, c0, s0)
+        if any(outer):
+            ext = [
+                _with_outer_cells(a, lv, jnp.exp(lv[0]), spec.u_edges[i], outer[i])
+                if outer[i]
+                else (a, lv)
+                for i, (a, lv) in enumerate(zip(axes_l, lv_l, strict=True))
+            ]
+            axes_l, lv_l = [e[0] for e in ext], [e[1] for e in ext]
         U_l = jnp.stack([g.reshape(-1) for g in jnp.meshgrid(*axes_l, indexing="ij")], -1)
         lq_l = sum(g.reshape(-1) for g in jnp.meshgrid(*lv_l, indexing="ij"))
         lj_l = _log_jac(kinds, U_l.T) if logs else jnp.zeros(U_l.shape[0], dtype)
