@@ -146,7 +146,10 @@ class LocalGrid(AbstractFallback):
     u with the refined layout's node count per axis over [m − width·s, m + width·s] ∩ the
     coarse grid's range (m, s: posterior mean and SD in u), re-laid `passes` times on its own
     posterior moments (one batched pass each): the posterior truncated by the support and
-    resolved by its cells. Also used where a `successful` Laplace Gaussian has more than 1e-3
+    resolved by its cells. Under a rule with outer cells (`Regular(outer_nodes=...)`) the
+    passes lay the inner cells and the rule's graded outer cells reach out to the coarse
+    grid's range, as around the Laplace nodes (the early saved steps' wider posteriors are not
+    cut to the record's). Also used where a `successful` Laplace Gaussian has more than 1e-3
     of its mass outside the prior's support. A hypothesis with an angle covariance axis keeps
     its coarse grid."""
 
