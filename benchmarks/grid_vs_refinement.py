@@ -50,8 +50,8 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from adaptive_jax import run_bank  # noqa: E402
 
+from adaptive_jax import run_bank  # noqa: E402
 from adaptive_jax.apps import north_finding as nf  # noqa: E402
 from adaptive_jax.apps import north_finding_mc as nfm  # noqa: E402
 from adaptive_jax.montecarlo import chi2_quantile, ratio_interval  # noqa: E402
