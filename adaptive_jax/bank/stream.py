@@ -16,7 +16,7 @@ from jaxtyping import Array, Int
 from .._grid import Hypothesis
 from .._numerics import logsumexp as _safe_lse
 from .plans import Plan, Structure, make_plans, node_arrays, without_pdf
-from .step import init_carry, join_carry, node_logw, split_carry, step_one, step_split
+from .step import init_carry, node_logw, step_one
 from .summary import summarise
 
 
@@ -110,31 +110,18 @@ def bank_init(
     )
 
 
-def advance(state: BankState, y, t, dt, obs=None, split: bool = False) -> BankState:
-    """Every sub-bank one step on (`step_one`), then the probability floor (no decision).
-
-    `split`: the state's carries are in the record loop's split form (`split_carries`)."""
-    step = step_split if split else step_one
+def advance(state: BankState, y, t, dt, obs=None) -> BankState:
+    """Every sub-bank one step on (`step_one`), then the probability floor (no decision)."""
     carries = tuple(
-        step(p, a, c, y, t, dt, obs)
+        step_one(p, a, c, y, t, dt, obs)
         for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
     )
-    if split:
-        carries = tuple(c[0] for c in carries)
     state = eqx.tree_at(
         lambda s: (s.carries, s.step, s.t_prev), state, (carries, state.step + 1, t)
     )
     if state.floor > 0:
-        joined = split_carries(state, False) if split else state
-        state = eqx.tree_at(lambda s: s.log_offset, state, _apply_floor(joined).log_offset)
+        state = _apply_floor(state)
     return state
-
-
-def split_carries(state: BankState, on: bool = True) -> BankState:
-    """The state with its carries split into entries (on) or joined back into arrays (off):
-    the record loop steps split carries (`_entries`) and converts once per block."""
-    conv = split_carry if on else join_carry
-    return eqx.tree_at(lambda s: s.carries, state, tuple(conv(c) for c in state.carries))
 
 
 def _log_evidence(state: BankState):
