@@ -25,7 +25,7 @@ PACKAGE = pathlib.Path(adaptive_jax.__file__).parent
 LAYERS = (
     ("core", ("_numerics", "_result", "_jsonio", "_progress", "_version", "_devices")),
     ("models", ("_models",)),
-    ("kalman", ("_kalman", "_entries", "_filter")),
+    ("kalman", ("_kalman", "_filter")),
     ("grids", ("_grid",)),
     ("bank", ("bank",)),
     ("refine", ("refinement",)),

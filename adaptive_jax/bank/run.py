@@ -23,15 +23,7 @@ from .._grid import Hypothesis
 from .._result import hypothesis_index
 from .plans import Structure
 from .step import with_local_sums
-from .stream import (
-    BankState,
-    BankSummary,
-    advance,
-    bank_init,
-    bank_summary,
-    observe_decision,
-    split_carries,
-)
+from .stream import BankState, BankSummary, advance, bank_init, bank_summary, observe_decision
 
 
 class BankResult(eqx.Module):
@@ -97,30 +89,23 @@ def _scan_record(state: BankState, ys, ts, dts, save_every: int, unroll: int, ob
     state, static = eqx.partition(state, eqx.is_array)
     scanned = obs is not None and obs is not True
 
-    def steps(st, inp):  # the loop over steps (split entries where `uses_split`)
-        st, static_s = eqx.partition(split_carries(eqx.combine(st, static)), eqx.is_array)
-
-        def step(st, inp):
-            y, t, dt = inp[:3]
-            o = inp[3] if scanned else obs
-            st = advance(eqx.combine(st, static_s), y, t, dt, o, True)
-            return eqx.filter(st, eqx.is_array), None
-
-        st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
-        return eqx.filter(split_carries(eqx.combine(st, static_s), False), eqx.is_array)
+    def step(st, inp):
+        y, t, dt = inp[:3]
+        o = inp[3] if scanned else obs
+        return eqx.filter(advance(eqx.combine(st, static), y, t, dt, o), eqx.is_array), None
 
     local = any(p.regression for p in plans)
 
     def sub_block(st, inp):
         st = eqx.tree_at(lambda s: s.carries, st, with_local_sums(st.carries, True))
-        st = steps(st, inp)
+        st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
         return eqx.tree_at(lambda s: s.carries, st, with_local_sums(st.carries, False)), None
 
     def block(st, inp):
         L = inp[0].shape[0]
         sub = _sub_length(L) if local else None
         if sub is None:
-            st = steps(st, inp)
+            st, _ = jax.lax.scan(step, st, inp, unroll=unroll)
         else:  # the data sums in sub-blocks (`with_local_sums`)
             parts = jax.tree.map(lambda a: a.reshape((L // sub, sub) + a.shape[1:]), inp)
             st, _ = jax.lax.scan(sub_block, st, parts)

@@ -17,7 +17,6 @@ from .._grid import Hypothesis
 from .._numerics import logsumexp as _safe_lse
 from .plans import Plan, Structure, make_plans, node_arrays, without_pdf
 from .step import init_carry, node_logw, step_one
-from .step_split import join_carry, split_carry, step_split, uses_split
 from .summary import summarise
 
 
@@ -111,38 +110,18 @@ def bank_init(
     )
 
 
-def advance(state: BankState, y, t, dt, obs=None, split: bool = False) -> BankState:
-    """Every sub-bank one step on (`step_one`), then the probability floor (no decision).
-
-    `split`: the state's carries are in the record loop's form (`split_carries`): the
-    sub-banks that `uses_split` are stepped on split entries (`step_split`)."""
-
-    def one(p, a, c):
-        if split and uses_split(p):
-            return step_split(p, a, c, y, t, dt, obs)[0]
-        return step_one(p, a, c, y, t, dt, obs)
-
+def advance(state: BankState, y, t, dt, obs=None) -> BankState:
+    """Every sub-bank one step on (`step_one`), then the probability floor (no decision)."""
     carries = tuple(
-        one(p, a, c) for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
+        step_one(p, a, c, y, t, dt, obs)
+        for p, a, c in zip(state.plans, state.arrays, state.carries, strict=True)
     )
     state = eqx.tree_at(
         lambda s: (s.carries, s.step, s.t_prev), state, (carries, state.step + 1, t)
     )
     if state.floor > 0:
-        joined = split_carries(state, False) if split else state
-        state = eqx.tree_at(lambda s: s.log_offset, state, _apply_floor(joined).log_offset)
+        state = _apply_floor(state)
     return state
-
-
-def split_carries(state: BankState, on: bool = True) -> BankState:
-    """The state with the carries of the sub-banks that `uses_split` split into entries (on)
-    or joined back into arrays (off); the others are unchanged. The record loop converts once
-    per block of steps."""
-    conv = split_carry if on else join_carry
-    carries = tuple(
-        conv(c) if uses_split(p) else c for p, c in zip(state.plans, state.carries, strict=True)
-    )
-    return eqx.tree_at(lambda s: s.carries, state, carries)
 
 
 def _log_evidence(state: BankState):
