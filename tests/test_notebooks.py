@@ -43,10 +43,17 @@ def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) 
             )
         )
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+    # one XLA device, as a notebook gets by default: a test that ran the CLI in this worker may
+    # have left one device per core in XLA_FLAGS (`use_all_cpu_cores`), and the Monte Carlo
+    # notebook's refined study sharded over two CPU devices hung on this 2-core machine (its
+    # kernel idle in `device_get`; open: see benchmarks/README.md)
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    flags = [f for f in flags if not f.startswith("--xla_force_host_platform_device_count")]
     env = {
         **os.environ,
         "ADAPTIVE_JAX_NOTEBOOK_SMALL": "1",
         "PYTHONPATH": path,
+        "XLA_FLAGS": " ".join(flags),
     }
     client = NotebookClient(
         run,
