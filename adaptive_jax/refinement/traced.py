@@ -183,7 +183,8 @@ def _refine_traced(spec: _Spec, ys, ts, coarse_lw, opts: _Options):
     start, scale = U0[best], jnp.diag(spec.spacing)
     if opts.coarse_start:
         start, scale = _coarse_fit(spec, cov_lp - spec.coarse_u_logvol, best, start, scale)
-    skip = at_edge & opts.edge_fallback  # `RefineOptions.edge_fallback`: no solve
+    # `RefineOptions.edge_fallback`: no solve (without it the program is unchanged)
+    skip = at_edge if opts.edge_fallback else False
 
     # 2. optimise in u (from the best node; from the next maxima too where there are several)
     fit = _fit_traced(problem, start, scale, ys, ts, opts, stop=skip)
