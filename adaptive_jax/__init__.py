@@ -32,7 +32,7 @@ beside the bank
     sage_husa, covariance_matching, vb_akf -> AdaptiveKFResult
 studies
     monte_carlo -> MonteCarloResult, Metrics, Quantity, load_study, load_runs,
-    StudyFolderInUse, init_distributed
+    StudyFolderInUse, init_distributed, use_all_cpu_cores
 sensor error identification
     identify_error_model -> Identification, allan_deviation, theoretical_adev,
     candidate_hypotheses, CANDIDATES
@@ -97,6 +97,7 @@ from .montecarlo import MonteCarloResult as MonteCarloResult
 from .montecarlo import Quantity as Quantity
 from .montecarlo import StudyFolderInUse as StudyFolderInUse
 from ._devices import init_distributed as init_distributed
+from ._devices import use_all_cpu_cores as use_all_cpu_cores
 from .montecarlo import load_runs as load_runs
 from .montecarlo import load_study as load_study
 from .montecarlo import monte_carlo as monte_carlo

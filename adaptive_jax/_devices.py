@@ -36,13 +36,49 @@ def _usable_cores() -> int:
 
 def use_all_cpu_cores(count: int | None = None) -> None:
     """Ask XLA for `count` (default: the cores this process may use) host devices, unless
-    XLA_FLAGS already sets it."""
+    XLA_FLAGS already sets it or JAX has started in this process (then the flag would change
+    nothing here and only reach the processes this one starts, such as notebook kernels).
+
+    Also gives the CPU client a thread pool of more threads than devices (PJRT_NPROC, unless
+    set): the client runs each device's share of a multi-device program on a thread of that
+    pool, which waits there for work queued to the same pool, so with as many threads as
+    devices a refined study deadlocked (see `cpu_pool_size`)."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if _FLAG in flags:
+    if _FLAG in flags or _jax_started():
         return
     n = count if count is not None else _usable_cores()
     if n > 1:
         os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+        if not any(os.environ.get(k, "").strip() for k in _POOL_ENV):
+            os.environ["PJRT_NPROC"] = str(max(n + 1, _usable_cores()))
+
+
+# the environment variables XLA's CPU client sizes its thread pool by, in its order
+_POOL_ENV = ("PJRT_NPROC", "NPROC")
+
+
+def cpu_pool_size() -> int:
+    """Threads of XLA's CPU client pool: PJRT_NPROC or NPROC where set to an integer, else
+    the cores this process may use (as XLA reads them when the client starts).
+
+    A program over n CPU devices occupies n of those threads for as long as it runs, and the
+    work those threads wait for is queued to the same pool: with n threads or fewer, such a
+    program can wait forever (observed: a vmapped refined study over 2 devices on 2 cores,
+    idle in device_get; fixed-grid studies happened to pass). `monte_carlo` uses at most
+    cpu_pool_size() - 1 CPU devices."""
+    for k in _POOL_ENV:
+        v = os.environ.get(k, "").strip()
+        if v.isdigit():
+            return int(v)
+    return _usable_cores()
+
+
+def _jax_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+    except ImportError:  # pragma: no cover - a JAX without the module: assume not started
+        return False
+    return bool(xla_bridge.backends_are_initialized())
 
 
 def _check_coordinator(coordinator) -> None:

@@ -28,6 +28,10 @@ os.environ["XLA_FLAGS"] = _flags
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# JAX starts here, on the devices the environment gives (one CPU device unless XLA_FLAGS says
+# otherwise): a CLI test run in-process then cannot split this process into one device per
+# core (`use_all_cpu_cores` leaves a started JAX alone), whichever test a worker runs first
+jax.devices()
 
 # Most of the suite's time is XLA compilation, and many tests compile the same program: the
 # two xdist workers, the CLI and Monte Carlo subprocesses, notebook kernels, and closures that

@@ -47,6 +47,7 @@ def _clean_env(devices: int) -> dict:
     env["JAX_PLATFORMS"] = "cpu"
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"
     env["XLA_FLAGS"] = flags.strip()
+    env["PJRT_NPROC"] = str(devices + 1)  # more CPU pool threads than devices (docs/montecarlo.md)
     return env
 
 

@@ -216,7 +216,7 @@ def test_four_devices_equal_one(tmp_path):
         toy(10, chunk=7, out={str(out)!r})  # batch 8 = 7 runs + 1 padding; last chunk 3 + 5
         """
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
-    env = {"XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
+    env = {"XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu", "PJRT_NPROC": "5"}
     proc = _subprocess(code, env)
     assert proc.returncode == 0, proc.stderr
     one = toy(10, chunk=7, keep_runs=True)
@@ -224,6 +224,28 @@ def test_four_devices_equal_one(tmp_path):
     for k in one.per_run:  # bit for bit on CPU (XLA: same per-device code for batches >= 2)
         assert np.array_equal(one.per_run[k], four.per_run[k], equal_nan=True), k
     assert_same(four, one)
+
+
+def test_devices_beyond_the_cpu_pool_are_left_out_with_a_warning(tmp_path):
+    """Two CPU devices and a client pool of two threads: a program over both can deadlock
+    (docs/montecarlo.md, "Cores"), so the study runs on one of them, says so, and gives the
+    same results."""
+    out = tmp_path / "two"
+    code = f"""
+        import warnings
+        assert jax.device_count() == 2, jax.devices()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            toy(6, chunk=4, out={str(out)!r})
+        msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+        assert len(msgs) == 1 and "sharded over 1 of them" in msgs[0], msgs
+        assert "PJRT_NPROC=3" in msgs[0], msgs
+        """
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    env = {"XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu", "PJRT_NPROC": "2"}
+    proc = _subprocess(code, env)
+    assert proc.returncode == 0, proc.stderr
+    assert_same(load_study(out), toy(6, chunk=4))
 
 
 def test_bad_input_refused(tmp_path):
@@ -375,3 +397,14 @@ def test_report_shows_run_counts(tmp_path, capsys):
     assert "runs" in text.splitlines()[1]  # the table's header names the run-count column
     assert f"{n0} of 20 runs with computed SD 0" in text
     assert f"probabilities over 20 runs, {20 - nbad} at the last step ({nbad} not finite)" in text
+
+
+def test_use_all_cpu_cores_leaves_a_started_process_alone(monkeypatch):
+    """Once JAX has started, the device-count flag could only reach child processes (a CLI
+    run in-process by a test once gave the notebook kernels started after it two devices)."""
+    from adaptive_jax._devices import use_all_cpu_cores
+
+    jax.devices()
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    use_all_cpu_cores(4)
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"

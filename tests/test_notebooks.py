@@ -22,7 +22,9 @@ TESTS = ROOT / "tests"
 _SETUP = "import warnings\nwarnings.simplefilter('error')"
 
 
-def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) -> None:
+def run_notebook(
+    name: str, check: str | None = None, timeout_s: float = 600.0, devices: int = 1
+) -> None:
     """Execute `notebooks/<name>` headless in a fresh kernel at the small sizes, then, when
     `check` ("module:function", a module in tests/) is given, call that function with the
     kernel's globals in the same kernel. Raises nbclient's CellExecutionError (with the
@@ -43,17 +45,20 @@ def run_notebook(name: str, check: str | None = None, timeout_s: float = 600.0) 
             )
         )
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-    # one XLA device, as a notebook gets by default: a test that ran the CLI in this worker may
-    # have left one device per core in XLA_FLAGS (`use_all_cpu_cores`), and the Monte Carlo
-    # notebook's refined study sharded over two CPU devices hung on this 2-core machine (its
-    # kernel idle in `device_get`; open: see benchmarks/README.md)
+    # `devices` XLA CPU devices (1, as a notebook gets by default): a test that ran the CLI in
+    # this worker may have left one device per core in XLA_FLAGS (`use_all_cpu_cores`)
     flags = os.environ.get("XLA_FLAGS", "").split()
     flags = [f for f in flags if not f.startswith("--xla_force_host_platform_device_count")]
+    pool = {}
+    if devices > 1:  # and a CPU pool of more threads than devices, as use_all_cpu_cores sets
+        flags.append(f"--xla_force_host_platform_device_count={devices}")
+        pool = {"PJRT_NPROC": str(devices + 1)}
     env = {
         **os.environ,
         "ADAPTIVE_JAX_NOTEBOOK_SMALL": "1",
         "PYTHONPATH": path,
         "XLA_FLAGS": " ".join(flags),
+        **pool,
     }
     client = NotebookClient(
         run,

@@ -81,7 +81,10 @@ def check_streaming(ns: dict) -> None:
 
 
 def test_montecarlo_notebook():
-    run_notebook("montecarlo_study.ipynb", "test_notebooks_paper:check_montecarlo")
+    # on two XLA CPU devices, as `adaptive-jax montecarlo` runs a study on a 2-core host: the
+    # notebook's refined study deadlocked there while the runs axis was one program
+    # partitioned over the devices (now one program per device)
+    run_notebook("montecarlo_study.ipynb", "test_notebooks_paper:check_montecarlo", devices=2)
 
 
 def check_montecarlo(ns: dict) -> None:
@@ -91,6 +94,7 @@ def check_montecarlo(ns: dict) -> None:
     import jax
     from scipy.stats import chi2
 
+    assert jax.local_device_count() == 2  # the studies ran over two devices
     study = ns["first"]
     th, x, y = ns["draw"](jax.random.fold_in(ns["key"], 0))
     want = _bank_reference(ns["hypotheses"](ns["N_COARSE"]), y, ns["ts"])

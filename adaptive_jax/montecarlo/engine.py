@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import os
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -13,7 +14,7 @@ import jax
 import numpy as np
 from jax._src import distributed as jax_distributed
 
-from .._devices import init_distributed
+from .._devices import cpu_pool_size, init_distributed
 from .._progress import Progress
 from .folder import (
     _LOCK_FILE,
@@ -137,6 +138,27 @@ def _make_batch_fn(run_fn, key, devices):
     return fn, sharding
 
 
+def _safe_cpu_devices(devices: list) -> list:
+    """At most cpu_pool_size() - 1 CPU devices (`adaptive_jax._devices.cpu_pool_size`: a
+    program over as many CPU devices as the client's pool has threads can deadlock), with a
+    warning saying how to use them all."""
+    cpu = [d for d in devices if d.platform == "cpu"]
+    pool = cpu_pool_size()
+    if len(cpu) < 2 or len(cpu) < pool:
+        return devices
+    keep = max(pool - 1, 1)
+    warnings.warn(
+        f"monte_carlo: {len(cpu)} CPU devices but XLA's CPU thread pool has {pool} threads; "
+        f"a program over that many devices can deadlock, so the runs are sharded over "
+        f"{keep} of them. To use all, set PJRT_NPROC={len(cpu) + 1} (or more) in the "
+        "environment before JAX starts (adaptive_jax.use_all_cpu_cores does).",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+    drop = set(cpu[keep:])
+    return [d for d in devices if d not in drop]
+
+
 def monte_carlo(
     run_fn: Callable[[Any], Mapping[str, Any]],
     runs: int,
@@ -202,6 +224,7 @@ def monte_carlo(
     devices = list(devices) if devices is not None else jax.local_devices()
     if not devices:
         raise ValueError("devices is empty")
+    devices = _safe_cpu_devices(devices)
     nproc, proc = jax.process_count(), jax.process_index()
     nchunks = -(-runs // chunk)
     settings = dict(settings or {})
