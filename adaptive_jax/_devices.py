@@ -23,6 +23,7 @@ import os
 
 import jax
 from jax._src import distributed as jax_distributed
+from jax._src import xla_bridge
 
 _FLAG = "--xla_force_host_platform_device_count"
 
@@ -74,10 +75,6 @@ def cpu_pool_size() -> int:
 
 
 def _jax_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-    except ImportError:  # pragma: no cover - a JAX without the module: assume not started
-        return False
     return bool(xla_bridge.backends_are_initialized())
 
 

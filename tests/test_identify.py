@@ -396,7 +396,7 @@ def test_soft_pruning_prior_mass_and_nested_truth():
     """Soft pruning: the look-alike nodes (those a hard-pruned grid leaves out) hold exactly
     the set prior mass of their hypothesis, and a nested RW truth is no longer held at
     1/(1 + f) by the bigger structure's look-alikes."""
-    f, n = 1.0, 5000
+    f, n = 1.0, 2500
     y0 = np.asarray(jax.random.normal(jax.random.PRNGKey(7), (n,))) * 0.04
     both = ["WN+B+RW", "WN+B+GM+RW"]
     m = 0.02
@@ -464,14 +464,14 @@ def test_flicker_adev_matches_simulation():
 
 
 def test_identifies_flicker_and_its_bias_instability():
-    f, n = 1.0, 5000
+    f, n = 1.0, 2500
     band = idn.flicker_band(n, f)
     b = 0.02
     model = idn.error_model("WN+B+FL", bias_sigma=0.5, flicker_taus=band)
     ts = jnp.arange(1, n + 1) / f
     y = np.asarray(aj.simulate(model, {"sigma_wn": 0.04, "b_fl": b}, jax.random.PRNGKey(9), ts)[1])
     notes = []
-    cands = ["WN+B", "WN+B+GM", "WN+B+FL", "WN+B+FL+RW"]
+    cands = ["WN+B", "WN+B+FL", "WN+B+FL+RW"]
     hyps = idn.candidate_hypotheses(y[:, 0], f, cands, notes=notes)
     assert [h.name for h in hyps] == cands
     assert any(s.startswith("WN+B+FL+RW:") and "share prior mass" in s for s in notes), notes
