@@ -938,3 +938,23 @@ def test_shared_estimates_most_probable_and_model_average(harmonic_problem):
         aj.shared_estimates(r, states={"walk": (0,)})
     with pytest.raises(ValueError, match="no hypothesis"):
         aj.shared_estimates(r, params=("sigma",))
+
+
+def test_outer_cells_tile_to_the_range_and_leave_a_thin_gap_empty():
+    """The graded outer cells tile [lo, first inner cell] exactly; a gap to the range's end
+    thinner than a thousandth of an inner cell gets zero-weight nodes, not cells a rounding
+    error wide (whose nodes, mapped back to θ, once coincided at the prior's edge)."""
+    from adaptive_jax.refinement.laplace import _with_outer_cells
+
+    h = 0.1
+    ax = jnp.arange(5) * h  # inner cells tile [-0.05, 0.45]
+    lq = jnp.log(jnp.full(5, h))
+    nodes, lw = _with_outer_cells(ax, lq, h, (jnp.asarray(-1.0), jnp.asarray(0.45 + 1e-7)), 3)
+    nodes, lw = np.asarray(nodes), np.asarray(lw)
+    wl = np.exp(lw[:3])
+    assert wl.sum() == pytest.approx(0.95, rel=1e-12)
+    edges = -0.05 - np.concatenate([[0.0], np.cumsum(wl[::-1])])  # from the block outwards
+    np.testing.assert_allclose(nodes[:3][::-1], 0.5 * (edges[:-1] + edges[1:]), rtol=1e-12)
+    assert np.all(np.diff(wl[::-1]) >= 0)  # widths grow away from the block
+    assert np.all(np.isneginf(lw[-3:])) and np.all(nodes[-3:] > 0.45)
+    assert np.unique(nodes).size == nodes.size

@@ -81,14 +81,15 @@ def _with_outer_cells(ax, lq, h_in, edges, n_out: int):
     """Regular inner nodes `ax` (spacing h_in, log weights lq) extended by `n_out` cells on
     each side out to the coarse range `edges` = (lo, hi) in u, their widths growing
     geometrically from h_in (`_graded_widths`); node = cell midpoint, weight = cell width (the
-    midpoint rule). A side the inner block already passes gets cells of log weight −inf (kept
-    as zero-weight nodes just outside the block, so the shape is static)."""
+    midpoint rule). A side the inner block already passes, or leaves less than a thousandth of
+    an inner cell to (cells that thin would put nodes a rounding error apart), gets cells of log
+    weight −inf (kept as zero-weight nodes just outside the block, so the shape is static)."""
     lo, hi = edges[0], edges[1]
     a = ax[0] - 0.5 * h_in  # the inner block's cell edges
     b = ax[-1] + 0.5 * h_in
 
     def side(start, D, sign):
-        use = D > 0
+        use = D > 1e-3 * h_in
         w = _graded_widths(h_in, jnp.where(use, D, h_in), n_out)
         right = jnp.cumsum(w)
         mid = start + sign * (right - 0.5 * w)

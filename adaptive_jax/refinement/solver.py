@@ -46,17 +46,30 @@ def _lattice(d: int) -> np.ndarray:
     return Z
 
 
-def _cubic_design(Z) -> tuple:
-    """Design matrix [1, z, z_i z_j (i ≤ j), z_i z_j z_k (i ≤ j ≤ k)] and the (i, j) index pairs
-    of the quadratic part. The cubic terms keep the objective's skewness out of the gradient:
-    fitted by a quadratic alone, f‴ h² (Σk⁴/Σk²)/6 would shift the fitted mode."""
+def _poly_design(Z, cubic: bool = True) -> tuple:
+    """Design matrix [1, z, z_i z_j (i ≤ j), and with `cubic` z_i z_j z_k (i ≤ j ≤ k)] of the
+    points Z (n, d) (numpy or jax) and the (i, j) index pairs of the quadratic part; with
+    `_poly_hessian` the fitted coefficients give the quadratic's Hessian. The cubic terms keep
+    the objective's skewness out of the gradient: fitted by a quadratic alone, f‴ h² (Σk⁴/Σk²)/6
+    would shift the fitted mode."""
+    xp = np if isinstance(Z, np.ndarray) else jnp
     d = Z.shape[1]
     pairs = [(i, j) for i in range(d) for j in range(i, d)]
-    triples = [(i, j, k) for i in range(d) for j in range(i, d) for k in range(j, d)]
-    cols = [np.ones(Z.shape[0])] + [Z[:, i] for i in range(d)]
+    cols = [xp.ones(Z.shape[0], Z.dtype)] + [Z[:, i] for i in range(d)]
     cols += [Z[:, i] * Z[:, j] for i, j in pairs]
-    cols += [Z[:, i] * Z[:, j] * Z[:, k] for i, j, k in triples]
-    return np.stack(cols, -1), pairs
+    if cubic:
+        triples = [(i, j, k) for i in range(d) for j in range(i, d) for k in range(j, d)]
+        cols += [Z[:, i] * Z[:, j] * Z[:, k] for i, j, k in triples]
+    return xp.stack(cols, -1), pairs
+
+
+def _poly_hessian(beta, d: int, pairs):
+    """The symmetric Hessian of the fitted polynomial (coefficients `beta` of `_poly_design`):
+    the coefficient c of z_i z_j is H_ij = H_ji for i ≠ j and H_ii / 2 on the diagonal."""
+    q = jnp.stack([beta[1 + d + c] * (2.0 if i == j else 1.0) for c, (i, j) in enumerate(pairs)])
+    rows, cols = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+    H = jnp.zeros((d, d), beta.dtype).at[rows, cols].set(q)
+    return H.at[cols, rows].set(q)
 
 
 class _LatticeState(eqx.Module):
@@ -161,7 +174,7 @@ class LatticeNewton(optx.AbstractMinimiser):
         dt = y.dtype
         fine = self._fine(dt)
         Zl = _lattice(d)
-        X, pairs = _cubic_design(Zl)
+        X, pairs = _poly_design(Zl)
         centre = int(np.flatnonzero(np.all(Zl == 0, axis=1))[0])
         h = state.h
         U = y[None, :] + (h * jnp.asarray(Zl, dt)) @ state.A.T
@@ -174,12 +187,7 @@ class LatticeNewton(optx.AbstractMinimiser):
         # fit in lattice units k (well conditioned), then scale to z = h k
         beta = jnp.linalg.lstsq(sw * jnp.asarray(X, dt), jnp.sqrt(w) * jnp.where(fin, dF, 0.0))[0]
         g_k = beta[1 : d + 1]
-        Q_k = jnp.zeros((d, d), dt)
-        for c, (i, j) in enumerate(pairs):
-            v = beta[1 + d + c]
-            Q_k = Q_k.at[i, j].add(v if i != j else 2 * v)
-            if i != j:
-                Q_k = Q_k.at[j, i].add(v)
+        Q_k = _poly_hessian(beta, d, pairs)
         g_z, Q_z = g_k / h, Q_k / h**2
         eig = jnp.linalg.eigvalsh(Q_z)
         enough = jnp.sum(fin) >= X.shape[1]

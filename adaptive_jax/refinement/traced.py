@@ -20,7 +20,7 @@ from .laplace import _counts, _pad, _with_outer_cells
 from .options import HostGrid, LocalGrid, RefineOptions, check_options, per_name
 from .problem import _derivatives
 from .result import RefinedHypothesis, Refinement, RefineResult, _result_names
-from .solver import LatticeNewton, _minimise, _minimise_lattice
+from .solver import LatticeNewton, _minimise, _minimise_lattice, _poly_design, _poly_hessian
 from .spec import _Options, _prepare, _Spec
 from .transform import _from_u, _log_jac
 
@@ -86,19 +86,11 @@ def _coarse_fit(spec: _Spec, logp, best, start, scale):
     flat = jnp.ravel_multi_index(tuple(nb.T), csize, mode="clip")
     du = spec.coarse_u[flat] - start[None, :]  # (3^d, d)
     f = logp[flat] - logp[best]
-    pairs = [(i, j) for i in range(d) for j in range(i, d)]
-    X = jnp.concatenate(
-        [jnp.ones((du.shape[0], 1), du.dtype), du]
-        + [(du[:, i] * du[:, j] * (0.5 if i == j else 1.0))[:, None] for i, j in pairs],
-        axis=1,
-    )
+    X, pairs = _poly_design(du, cubic=False)
     f0 = jnp.where(jnp.isfinite(f), f, 0.0)
     beta = jnp.linalg.lstsq(X, f0)[0]
     g = beta[1 : d + 1]
-    Hq = jnp.zeros((d, d), du.dtype)
-    for c, (i, j) in enumerate(pairs):
-        Hq = Hq.at[i, j].set(beta[1 + d + c]).at[j, i].set(beta[1 + d + c])
-    N = -Hq  # the fitted precision (negative Hessian of the log-density)
+    N = -_poly_hessian(beta, d, pairs)  # the fitted precision (negative Hessian of log p)
     eye = jnp.eye(d, dtype=du.dtype)
     # d ≥ 2: 3^d points for (d + 1)(d + 2)/2 coefficients; a quadratic that misses them by
     # more than half a nat is no model of the posterior there (d = 1: exact through 3 points)
