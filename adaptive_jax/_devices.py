@@ -37,21 +37,26 @@ def _usable_cores() -> int:
 
 def use_all_cpu_cores(count: int | None = None) -> None:
     """Ask XLA for `count` (default: the cores this process may use) host devices, unless
-    XLA_FLAGS already sets it or JAX has started in this process (then the flag would change
-    nothing here and only reach the processes this one starts, such as notebook kernels).
+    XLA_FLAGS already sets a count (that one stands) or JAX has started in this process (then
+    nothing is set: it would change nothing here and only reach the processes this one starts,
+    such as notebook kernels).
 
     Also gives the CPU client a thread pool of more threads than devices (PJRT_NPROC, unless
     set): the client runs each device's share of a multi-device program on a thread of that
     pool, which waits there for work queued to the same pool, so with as many threads as
     devices a refined study deadlocked (see `cpu_pool_size`)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if _FLAG in flags or _jax_started():
+    if _jax_started():
         return
-    n = count if count is not None else _usable_cores()
-    if n > 1:
-        os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
-        if not any(os.environ.get(k, "").strip() for k in _POOL_ENV):
-            os.environ["PJRT_NPROC"] = str(max(n + 1, _usable_cores()))
+    flags = os.environ.get("XLA_FLAGS", "")
+    given = [f.partition("=")[2] for f in flags.split() if f.startswith(_FLAG + "=")]
+    if given:  # the person's own device count stands; the pool is still sized for it
+        n = int(given[-1]) if given[-1].isdigit() else 1
+    else:
+        n = count if count is not None else _usable_cores()
+        if n > 1:
+            os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+    if n > 1 and not any(os.environ.get(k, "").strip() for k in _POOL_ENV):
+        os.environ["PJRT_NPROC"] = str(max(n + 1, _usable_cores()))
 
 
 # the environment variables XLA's CPU client sizes its thread pool by, in its order

@@ -408,3 +408,22 @@ def test_use_all_cpu_cores_leaves_a_started_process_alone(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     use_all_cpu_cores(4)
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
+
+
+def test_use_all_cpu_cores_sizes_the_pool_for_a_given_device_count():
+    """A device count already in XLA_FLAGS stands, and the CPU pool gets one thread more."""
+    code = (
+        "import os\n"
+        "from adaptive_jax._devices import use_all_cpu_cores\n"
+        "use_all_cpu_cores()\n"
+        "print(os.environ['XLA_FLAGS'], '|', os.environ.get('PJRT_NPROC'))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("PJRT_NPROC", "NPROC")}
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=5"
+    env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(HERE), env.get("PYTHONPATH", "")])
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    pool = max(6, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    assert out.stdout.split() == ["--xla_force_host_platform_device_count=5", "|", str(pool)]
