@@ -13,7 +13,9 @@ over chunks of runs. Per estimator, at every saved step, over the runs where it 
   the same, and the Cramér–Rao bound;
 - log-evidence of the Wiener hypothesis against a fine fixed reference grid (`--ref-nodes`
   σ_w cells tiling the same support, the same heading grid) on the first `--ref-runs` runs:
-  RMS and max error;
+  RMS and max error; with both hypotheses, the Gauss–Markov log-evidence against a
+  `--ref-markov-nodes`² (σ_m, τ) reference tiling the same support, and each estimator's
+  P(Wiener) against the one the two references give, on the same runs;
 - per-run time (warm: compile excluded, measured apart), and per hypothesis how many runs each
   `RefineResult` code took.
 
@@ -87,15 +89,37 @@ def stats(err, sd):
 def reference_cfg(cfg: nf.NorthFinding, nodes: int) -> nf.NorthFinding:
     """The Wiener hypothesis alone on `nodes` log-spaced σ_w nodes whose cells tile exactly the
     support of the coarse grid's implied log-uniform prior (its outer cell edges)."""
-    lo, hi = cfg.sigma_w_range
-    half = 0.5 * math.log(hi / lo) / (cfg.n_sigma_w - 1)
-    a, b = math.log(lo) - half, math.log(hi) + half
-    du = (b - a) / nodes
     return dataclasses.replace(
         cfg,
         hypotheses="wiener",
         n_sigma_w=nodes,
-        sigma_w_range=(math.exp(a + du / 2), math.exp(b - du / 2)),
+        sigma_w_range=_tiling(*cfg.sigma_w_range, cfg.n_sigma_w, nodes),
+        refine=False,
+    )
+
+
+def _tiling(lo: float, hi: float, n_coarse: int, nodes: int) -> tuple[float, float]:
+    """The (first, last) of `nodes` log-spaced nodes whose cells tile exactly the support of
+    an n_coarse-node log axis on [lo, hi] with equal weights (its outer cell edges)."""
+    half = 0.5 * math.log(hi / lo) / (n_coarse - 1)
+    a, b = math.log(lo) - half, math.log(hi) + half
+    du = (b - a) / nodes
+    return math.exp(a + du / 2), math.exp(b - du / 2)
+
+
+def markov_reference_cfg(cfg: nf.NorthFinding, nodes: int) -> nf.NorthFinding:
+    """The Gauss–Markov hypothesis on `nodes` × `nodes` (σ_m, τ) cells tiling the support of
+    the job's coarse (σ_m, τ) grid (the same implied log-uniform prior), the same headings;
+    the Wiener hypothesis on one node (only the Gauss–Markov log-evidence is read)."""
+    return dataclasses.replace(
+        cfg,
+        hypotheses="both",
+        n_markov_sigma=nodes,
+        markov_sigma_range=_tiling(*cfg.markov_sigma_range, cfg.n_markov_sigma, nodes),
+        n_markov_tau=nodes,
+        markov_tau_range=_tiling(*cfg.markov_tau_range, cfg.n_markov_tau, nodes),
+        n_sigma_w=1,
+        sigma_w_range=(cfg.sigma_w, cfg.sigma_w),
         refine=False,
     )
 
@@ -137,6 +161,12 @@ def main():
     ap.add_argument("--hypotheses", choices=("both", "wiener"), default="both")
     ap.add_argument("--ref-runs", type=int, default=16)
     ap.add_argument("--ref-nodes", type=int, default=400)
+    ap.add_argument(
+        "--ref-markov-nodes",
+        type=int,
+        default=40,
+        help="(sigma_m, tau) nodes per axis of the Gauss-Markov fine reference (0: none)",
+    )
     ap.add_argument("--time-budget", type=float, default=None, help="stop after this many s")
     ap.add_argument(
         "--known-theta",
@@ -181,6 +211,16 @@ def main():
         return run_bank(ref_hyps, ys, ts_ref, save_every=base.save_stride).log_evidence[:, 0]
 
     ref_fn = jax.jit(jax.vmap(ref_one))
+    mref = args.ref_markov_nodes if args.hypotheses == "both" else 0
+    if mref:
+        mref_hyps = markov_reference_cfg(base, mref).hypotheses_list()[1:]
+
+        def mref_one(key):
+            _, _, ys = nf.simulate_run(base, key)
+            res = run_bank(mref_hyps, ys, ts_ref, save_every=base.save_stride, observed=True)
+            return res.log_evidence[:, 0]
+
+        mref_fn = jax.jit(jax.vmap(mref_one))
 
     def keys_of(lo, n):
         return jax.vmap(lambda r: jax.random.fold_in(root, r))(jnp.arange(lo, lo + n))
@@ -287,6 +327,20 @@ def main():
         if ref_file:
             np.save(ref_file, ref)
     ref_s = time.perf_counter() - t
+    # fine reference log-evidence of the Gauss–Markov hypothesis on the same runs
+    mref_z = None
+    if mref:
+        mfile = os.path.join(args.out, f"reference_markov_{mref}_{nref}.npy") if args.out else None
+        t = time.perf_counter()
+        if mfile and os.path.exists(mfile):
+            mref_z = np.load(mfile)
+        else:
+            mref_z = np.concatenate(
+                [np.asarray(mref_fn(keys_of(lo, min(8, nref - lo)))) for lo in range(0, nref, 8)]
+            )
+            if mfile:
+                np.save(mfile, mref_z)
+        ref_s += time.perf_counter() - t
 
     bound = np.degrees(np.asarray(nf.heading_bound(base)))[nfm.saved_steps(base)]
     report = {
@@ -323,6 +377,25 @@ def main():
             "rms": np.sqrt(np.mean(dz**2, 0)),
             "max_abs": np.max(np.abs(dz), 0),
         }
+        if mref_z is not None:
+            mi = base.hypothesis_names.index("markov")
+            dm = d["log_evidence"][:nref, :, mi] - mref_z
+            est["log_evidence_error_markov"] = {
+                "runs": nref,
+                "nodes": mref,
+                "rms": np.sqrt(np.mean(dm**2, 0)),
+                "max_abs": np.max(np.abs(dm), 0),
+            }
+            # P(Wiener) from the two fine references (equal hypothesis priors) against this
+            # estimator's on the same runs
+            p_ref = 1.0 / (1.0 + np.exp(np.clip(mref_z - ref, -700, 700)))
+            p_est = d["probabilities"][:nref, :, wi]
+            est["p_wiener_vs_reference"] = {
+                "runs": nref,
+                "estimator_mean": np.mean(p_est, 0),
+                "reference_mean": np.mean(p_ref, 0),
+                "rms_difference": np.sqrt(np.mean((p_est - p_ref) ** 2, 0)),
+            }
         if cfgs[name].refine:
             est["refine_result_counts"] = nf.code_counts(d, base.hypothesis_names)
         # mean posterior probability of each hypothesis per saved step: the model average's
@@ -339,7 +412,8 @@ def main():
     for name, est in report["estimators"].items():
         print(f"--- {name}")
         for q, s in est.items():
-            if q in ("refine_result_counts", "log_evidence_error", "mean_probability"):
+            skip = ("refine_result_counts", "log_evidence_error", "mean_probability")
+            if q in skip or q in ("log_evidence_error_markov", "p_wiener_vs_reference"):
                 continue
             for i in rows:
                 print(
@@ -357,6 +431,24 @@ def main():
                 for i in rows
             )
         )
+        if "log_evidence_error_markov" in est:
+            le, pw = est["log_evidence_error_markov"], est["p_wiener_vs_reference"]
+            print(
+                f"       log-evidence error (Markov, vs {le['nodes']}² reference, "
+                f"{le['runs']} runs): "
+                + ", ".join(
+                    f"t={t_saved[i]:.0f} RMS {le['rms'][i]:.3g} max {le['max_abs'][i]:.3g}"
+                    for i in rows
+                )
+            )
+            print(
+                "       P(wiener) on those runs, this / reference (RMS difference): "
+                + ", ".join(
+                    f"t={t_saved[i]:.0f} {pw['estimator_mean'][i]:.3f} / "
+                    f"{pw['reference_mean'][i]:.3f} ({pw['rms_difference'][i]:.3f})"
+                    for i in rows
+                )
+            )
         if "refine_result_counts" in est:
             print(f"       refinement results: {est['refine_result_counts']}")
         print(

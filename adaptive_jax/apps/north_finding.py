@@ -64,7 +64,14 @@ from .._grid import Hypothesis, circular_axis, log_axis
 from ..adaptive_kf import covariance_matching, sage_husa, vb_akf
 from ..baselines import running_lsq, signal_parameter_bound
 from ..error_analysis import HeadingError, KalmanEstimator, LSQEstimator, error_covariance
-from ..refinement import LatticeNewton, RefineOptions, Regular, result_codes, run_refined
+from ..refinement import (
+    CoarseGrid,
+    LatticeNewton,
+    RefineOptions,
+    Regular,
+    result_codes,
+    run_refined,
+)
 
 EARTH_RATE_DEG_H = 15.041
 
@@ -271,9 +278,18 @@ def refine_options(cfg: NorthFinding) -> RefineOptions:
     purpose: the Laplace fit only places the refined nodes, which span ±`refine_width` SDs
     (plus the outer cells), and the posterior moments come from the bank on those nodes, so a
     mode off by a few hundredths of an SD changes nothing the job reports. A best coarse node
-    on its grid's edge goes straight to the local grid (`edge_fallback`): under a Wiener truth
+    on its grid's edge goes straight to the fallback (`edge_fallback`): under a Wiener truth
     the Gauss–Markov hypothesis' τ piles against the end of its prior, where the solver would
-    otherwise walk 6 to 8 lattice passes to the boundary before falling back."""
+    otherwise walk 6 to 8 lattice passes to the boundary before falling back.
+
+    The fallback is the coarse grid itself (`CoarseGrid()`): a record whose refinement fails
+    gets the fixed job's answer for that hypothesis. Measured against fine reference grids on
+    the same 16 Wiener-truth runs (`benchmarks/grid_vs_refinement.py`, whose Gauss–Markov
+    reference has 40 × 40 (σ_m, τ) cells): the coarse grid's P(Wiener) is the reference's to
+    0.02 at 10–60 s, while the local-grid fallback (`LocalGrid()`, laid on the whole record's
+    posterior with graded outer cells) put the Gauss–Markov log-evidence 1.5–3 nats RMS low
+    early on and P(Wiener) at 60 s at 0.986 against the reference's 0.852, and cost 2.4× more
+    per run."""
     counts = {
         "sigma_w": cfg.n_sigma_w,
         "markov_sigma": cfg.n_markov_sigma,
@@ -292,6 +308,7 @@ def refine_options(cfg: NorthFinding) -> RefineOptions:
         newton_tol=0.5,
         coarse_start=True,
         edge_fallback=True,
+        fallback=CoarseGrid(),
     )
 
 
