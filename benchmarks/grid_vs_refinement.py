@@ -314,33 +314,25 @@ def main():
         for n in fns
     }
 
-    # fine reference log-evidence of the Wiener hypothesis on the first runs (cached in --out)
+    # fine reference log-evidences on the first runs (cached in --out): the Wiener hypothesis,
+    # and with both hypotheses the Gauss–Markov one on the same runs
     nref = min(args.ref_runs, R)
-    ref_file = os.path.join(args.out, f"reference_{nref}.npy") if args.out else None
-    t = time.perf_counter()
-    if ref_file and os.path.exists(ref_file):
-        ref = np.load(ref_file)
-    else:
-        ref = np.concatenate(
-            [np.asarray(ref_fn(keys_of(lo, min(8, nref - lo)))) for lo in range(0, nref, 8)]
+
+    def reference(fn, name):
+        path = os.path.join(args.out, f"{name}.npy") if args.out else None
+        if path and os.path.exists(path):
+            return np.load(path)
+        z = np.concatenate(
+            [np.asarray(fn(keys_of(lo, min(8, nref - lo)))) for lo in range(0, nref, 8)]
         )
-        if ref_file:
-            np.save(ref_file, ref)
+        if path:
+            np.save(path, z)
+        return z
+
+    t = time.perf_counter()
+    ref = reference(ref_fn, f"reference_{nref}")
+    mref_z = reference(mref_fn, f"reference_markov_{mref}_{nref}") if mref else None
     ref_s = time.perf_counter() - t
-    # fine reference log-evidence of the Gauss–Markov hypothesis on the same runs
-    mref_z = None
-    if mref:
-        mfile = os.path.join(args.out, f"reference_markov_{mref}_{nref}.npy") if args.out else None
-        t = time.perf_counter()
-        if mfile and os.path.exists(mfile):
-            mref_z = np.load(mfile)
-        else:
-            mref_z = np.concatenate(
-                [np.asarray(mref_fn(keys_of(lo, min(8, nref - lo)))) for lo in range(0, nref, 8)]
-            )
-            if mfile:
-                np.save(mfile, mref_z)
-        ref_s += time.perf_counter() - t
 
     bound = np.degrees(np.asarray(nf.heading_bound(base)))[nfm.saved_steps(base)]
     report = {
